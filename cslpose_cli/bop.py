@@ -434,6 +434,7 @@ class PoseEstimate:
     R: np.ndarray
     t: np.ndarray
     time: float = -1.0
+    line: int = 0  # 1-based line of the results CSV it was read from (0 = not read from a file)
 
 
 RESULTS_HEADER = "scene_id,im_id,obj_id,score,R,t,time"
@@ -488,7 +489,7 @@ def read_results(path: PathLike, *, check_rotations: bool = True) -> list[PoseEs
             raise FormatError(f"time {time} differs from the time {times[key]} of an earlier estimate of scene "
                               f"{scene_id}, image {im_id} (the time is per image)", path=path, entry=e)
         times[key] = time
-        out.append(PoseEstimate(scene_id, im_id, obj_id, score, R, t, time))
+        out.append(PoseEstimate(scene_id, im_id, obj_id, score, R, t, time, line=lineno))
     return out
 
 
