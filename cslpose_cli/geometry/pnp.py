@@ -45,7 +45,16 @@ def solve_pnp_ransac(points_obj: np.ndarray, uv: np.ndarray, K: np.ndarray, *, r
     if not ok or inl is None or len(inl) < 6:
         raise GeometryError("RANSAC PnP found no pose with >= 6 inliers")
     inl = idx[inl.ravel()]
-    rvec, tvec = cv2.solvePnPRefineLM(P[inl], q[inl], K, None, rvec, tvec)
+    # Refine on the inliers, then re-select the inliers with the refined pose and refine again:
+    # the minimal-sample RANSAC pose is rough, and inliers chosen against it trim the noise
+    # asymmetrically (which biases the depth).
+    for _ in range(3):
+        rvec, tvec = cv2.solvePnPRefineLM(P[inl], q[inl], K, None, rvec, tvec)
+        proj, _ = cv2.projectPoints(P[idx], rvec, tvec, K, None)
+        new = idx[np.linalg.norm(proj.reshape(-1, 2) - q[idx], axis=1) < reproj_px]
+        if len(new) < 6 or np.array_equal(new, inl):
+            break
+        inl = new
     R, _ = cv2.Rodrigues(rvec)
     inliers = np.zeros(len(P), dtype=bool)
     inliers[inl] = True
