@@ -1,7 +1,8 @@
-"""Pose from 2D-3D correspondences (OpenCV RANSAC PnP).
+"""Pose from 2D-3D correspondences: OpenCV RANSAC PnP, then the uncertainty-weighted refinement.
 
 points_obj (N, 3) mm model frame, uv (N, 2) px, K (3, 3) -> R_m2c (3, 3), t_m2c (3,) mm.
-The uncertainty-weighted refinement and depth fusion of the infer stage build on this.
+The refinement (Levenberg-Marquardt on SE(3), d^T Omega d per pixel, optional depth residuals)
+gives the 6 x 6 pose covariance as the inverse of its final Hessian.
 """
 
 from __future__ import annotations
@@ -59,3 +60,133 @@ def solve_pnp_ransac(points_obj: np.ndarray, uv: np.ndarray, K: np.ndarray, *, r
     inliers = np.zeros(len(P), dtype=bool)
     inliers[inl] = True
     return PnPResult(R_m2c=R, t_m2c=tvec.ravel(), inliers=inliers)
+
+
+@dataclass
+class RefinedPose:
+    """Result of :func:`refine_pose`.
+
+    R_m2c (3, 3), t_m2c (3,) mm; cov (6, 6): covariance of the left perturbation
+    xi = (omega [rad], v [mm]) with T = (Exp(omega) R, Exp(omega) t + v), i.e. in the camera frame,
+    the inverse of the final Gauss-Newton Hessian; cost: final sum of weighted squared residuals;
+    iterations: Levenberg-Marquardt steps taken.
+    """
+
+    R_m2c: np.ndarray
+    t_m2c: np.ndarray
+    cov: np.ndarray
+    cost: float
+    iterations: int
+
+
+def _so3_exp(w: np.ndarray) -> np.ndarray:
+    theta = float(np.linalg.norm(w))
+    Wx = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
+    if theta < 1e-12:
+        return np.eye(3) + Wx
+    return np.eye(3) + np.sin(theta) / theta * Wx + (1 - np.cos(theta)) / theta**2 * (Wx @ Wx)
+
+
+def _residuals(P, uv, K, R, t, info, depth, depth_info, want_jac: bool):
+    """Weighted residual blocks and their Jacobians w.r.t. xi = (omega, v).
+
+    Reprojection: d_i = pi(R P_i + t) - uv_i (2,), weight Omega_i (2, 2).
+    Depth: r_i = z_i - depth_i (1,), weight depth_info_i, only where depth_i > 0.
+    Returns (cost, H (6, 6), g (6,)) where H = sum J^T W J and g = sum J^T W r.
+    """
+    X = P @ R.T + t
+    x, y, z = X[:, 0], X[:, 1], X[:, 2]
+    fx, fy, cx, cy, s = K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]
+    u = fx * x / z + s * y / z + cx
+    v = fy * y / z + cy
+    d = np.stack([u - uv[:, 0], v - uv[:, 1]], axis=-1)  # (N, 2)
+    Od = np.einsum("nij,nj->ni", info, d)
+    cost = float(np.einsum("ni,ni->", d, Od))
+    if depth is not None:
+        has = depth > 0
+        rz = np.where(has, z - depth, 0.0)
+        wz = np.where(has, depth_info, 0.0)
+        cost += float(np.sum(wz * rz * rz))
+    if not want_jac:
+        return cost, None, None
+    # dX/dxi = [-[X]x, I] (N, 3, 6)
+    J_X = np.zeros((len(P), 3, 6))
+    J_X[:, 0, 1], J_X[:, 0, 2] = z, -y
+    J_X[:, 1, 0], J_X[:, 1, 2] = -z, x
+    J_X[:, 2, 0], J_X[:, 2, 1] = y, -x
+    J_X[:, 0, 3] = J_X[:, 1, 4] = J_X[:, 2, 5] = 1.0
+    iz = 1.0 / z
+    J_pi = np.zeros((len(P), 2, 3))
+    J_pi[:, 0, 0] = fx * iz
+    J_pi[:, 0, 1] = s * iz
+    J_pi[:, 0, 2] = -(fx * x + s * y) * iz * iz
+    J_pi[:, 1, 1] = fy * iz
+    J_pi[:, 1, 2] = -fy * y * iz * iz
+    J = np.einsum("nij,njk->nik", J_pi, J_X)  # (N, 2, 6)
+    H = np.einsum("nji,njk,nkl->il", J, info, J)
+    g = np.einsum("nji,nj->i", J, Od)
+    if depth is not None:
+        Jz = J_X[:, 2, :]  # (N, 6)
+        H += np.einsum("n,ni,nj->ij", wz, Jz, Jz)
+        g += np.einsum("n,n,ni->i", wz, rz, Jz)
+    return cost, H, g
+
+
+def refine_pose(points_obj: np.ndarray, uv: np.ndarray, K: np.ndarray, R0: np.ndarray, t0: np.ndarray, *,
+                info: np.ndarray | None = None, depth: np.ndarray | None = None,
+                depth_info: np.ndarray | float | None = None, iterations: int = 20) -> RefinedPose:
+    """Uncertainty-weighted Levenberg-Marquardt refinement on SE(3), with optional depth fusion.
+
+    Minimises sum_i d_i^T Omega_i d_i (+ sum_i w_i (z_i - depth_i)^2 where depth_i > 0), with
+    d_i = pi(R p_i + t) - uv_i the reprojection residual of the (destarred) object point p_i.
+
+    points_obj (N, 3) mm model frame; uv (N, 2) px; K (3, 3); R0 (3, 3), t0 (3,) mm initial pose;
+    info (N, 2, 2) 1/px^2 information matrices Omega_i (default identity: 1 px noise);
+    depth (N,) mm measured z-depth at each pixel (0 = none); depth_info (N,) or scalar 1/mm^2
+    (default 1 / (5 mm)^2). Returns :class:`RefinedPose`; the covariance is the inverse Hessian,
+    which is the pose covariance when Omega and depth_info are the true inverse noise covariances.
+    """
+    K = check_K(K)
+    P = np.asarray(points_obj, dtype=np.float64).reshape(-1, 3)
+    q = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+    info = np.broadcast_to(np.eye(2), (len(P), 2, 2)) if info is None else np.asarray(info, dtype=np.float64)
+    if depth is not None:
+        depth = np.asarray(depth, dtype=np.float64).reshape(-1)
+        depth_info = np.broadcast_to(np.asarray(1.0 / 25.0 if depth_info is None else depth_info, float), depth.shape)
+    if len(P) < 3:
+        raise GeometryError(f"only {len(P)} correspondences for the refinement (need >= 3)")
+    R, t = np.asarray(R0, dtype=np.float64), np.asarray(t0, dtype=np.float64).reshape(3)
+    if np.any((P @ R.T + t)[:, 2] <= 0):
+        raise GeometryError("initial pose puts points behind the camera")
+    cost, H, g = _residuals(P, q, K, R, t, info, depth, depth_info, True)
+    lam, it = 1e-3, 0
+    for it in range(1, iterations + 1):
+        A = H + lam * np.diag(np.maximum(np.diag(H), 1e-9))
+        try:
+            step = -np.linalg.solve(A, g)
+        except np.linalg.LinAlgError:
+            raise GeometryError("the pose refinement is singular (degenerate correspondences)") from None
+        dR = _so3_exp(step[:3])
+        R_new, t_new = dR @ R, dR @ t + step[3:]
+        if np.any((P @ R_new.T + t_new)[:, 2] <= 0):
+            lam *= 10
+            continue
+        new_cost, _, _ = _residuals(P, q, K, R_new, t_new, info, depth, depth_info, False)
+        if new_cost < cost:
+            R, t = R_new, t_new
+            U, _, Vt = np.linalg.svd(R)  # keep R exactly orthonormal
+            R = U @ Vt
+            converged = cost - new_cost < 1e-10 * max(cost, 1.0) or np.abs(step).max() < 1e-10
+            cost, H, g = _residuals(P, q, K, R, t, info, depth, depth_info, True)
+            lam = max(lam / 10, 1e-9)
+            if converged:
+                break
+        else:
+            lam *= 10
+            if lam > 1e8:
+                break
+    try:
+        cov = np.linalg.inv(H)
+    except np.linalg.LinAlgError:
+        raise GeometryError("the pose covariance is singular (degenerate correspondences)") from None
+    return RefinedPose(R_m2c=R, t_m2c=t, cov=cov, cost=cost, iterations=it)
