@@ -1,0 +1,108 @@
+"""Outputs of ``cslpose eval`` for one results file, all written atomically:
+
+* ``{stem}_scores_bop19.json``: the scores (toolkit keys first, then recall per threshold, per
+  object, per symmetry class and bookkeeping);
+* ``{stem}_errors.csv`` (optional): one row per scored (estimate, valid GT) pair with its raw and
+  normalised errors and whether it was matched at each error's middle threshold;
+* ``{stem}_recall.png`` (optional): recall against threshold per error type.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from ..fileio import atomic_path, write_text_atomic
+from .dataset import EvalDataset
+from .pipeline import EvalResult, normalised_errors
+from .score import VSD_TAUS
+
+
+def output_paths(results_path: Path, out_dir: Path | None) -> dict[str, Path]:
+    """Where the outputs of one results file go: ``out_dir`` or the CSV's folder."""
+    folder = Path(out_dir) if out_dir is not None else results_path.parent
+    stem = results_path.name[:-4] if results_path.name.lower().endswith(".csv") else results_path.name
+    return {"json": folder / f"{stem}_scores_bop19.json", "errors": folder / f"{stem}_errors.csv",
+            "plot": folder / f"{stem}_recall.png"}
+
+
+def _json_safe(value):
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    return value
+
+
+def write_scores(path: Path, scores: dict) -> None:
+    write_text_atomic(path, json.dumps(_json_safe(scores), indent=2) + "\n")
+
+
+ERRORS_HEADER = (["scene_id", "im_id", "obj_id", "line", "score", "rank", "gt_id", "visib_fract",
+                  "mssd_mm", "mssd_norm", "mspd_px", "mspd_norm"] + [f"vsd_tau{t:.2f}" for t in VSD_TAUS])
+
+
+def write_errors_csv(path: Path, result: EvalResult, dataset: EvalDataset) -> int:
+    """Per-pair errors (see the module doc); returns the number of rows. mssd_mm is 'inf' when the
+    model centres are a diameter or more apart (the toolkit does not compute it then)."""
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(ERRORS_HEADER)
+    rows = 0
+    for case, errs in zip(result.cases, result.errors):
+        t = case.target
+        infos = dataset.scenes[t.scene_id].gt_info[t.im_id]
+        norm = normalised_errors(dataset, case, errs)
+        for i, ei in enumerate(case.est_idx):
+            est = result.estimates[ei]
+            for j, gi in enumerate(case.gt_ids):
+                w.writerow([t.scene_id, t.im_id, t.obj_id, est.line, f"{est.score:.6g}", i, int(gi),
+                            f"{infos[gi].visib_fract:.4f}", f"{errs.mssd[i, j]:.6g}", f"{norm['mssd'][i, j]:.6g}",
+                            f"{errs.mspd[i, j]:.6g}", f"{norm['mspd'][i, j]:.6g}",
+                            *(f"{v:.6g}" for v in errs.vsd[i, j])])
+                rows += 1
+    write_text_atomic(path, buf.getvalue())
+    return rows
+
+
+def plot_recalls(path: Path, scores: dict, title: str = "") -> None:
+    """Recall against threshold for VSD (one thin line per tau, their mean bold), MSSD, MSPD."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    per = scores["recall_per_threshold"]
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.8), sharey=True)
+    vsd = np.asarray(per["vsd"]["recall"])
+    th = per["vsd"]["thresholds"]
+    cmap = plt.get_cmap("viridis")
+    for k, tau in enumerate(per["vsd"]["taus"]):
+        axes[0].plot(th, vsd[k], color=cmap(k / max(1, len(vsd) - 1)), lw=0.8, alpha=0.8,
+                     label=f"tau {tau:.2f}" if k in (0, len(vsd) - 1) else None)
+    axes[0].plot(th, vsd.mean(axis=0), color="k", lw=2, label="mean over tau")
+    axes[0].set_title(f"VSD  AR {scores['bop19_average_recall_vsd']:.3f}")
+    axes[0].set_xlabel("threshold (VSD error)")
+    axes[0].legend(fontsize=7, loc="lower right")
+    axes[1].plot(per["mssd"]["thresholds"], per["mssd"]["recall"], "o-", color="tab:blue")
+    axes[1].set_title(f"MSSD  AR {scores['bop19_average_recall_mssd']:.3f}")
+    axes[1].set_xlabel("threshold (fraction of diameter)")
+    axes[2].plot(per["mspd"]["thresholds"], per["mspd"]["recall"], "o-", color="tab:orange")
+    axes[2].set_title(f"MSPD  AR {scores['bop19_average_recall_mspd']:.3f}")
+    axes[2].set_xlabel("threshold (px at 640 px width)")
+    axes[0].set_ylabel("recall")
+    for ax in axes:
+        ax.set_ylim(-0.02, 1.02)
+        ax.grid(alpha=0.3)
+    fig.suptitle(f"{title}  AR {scores['bop19_average_recall']:.4f}".strip())
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110)
+    plt.close(fig)
