@@ -36,6 +36,7 @@ def _root(
 # Each command lives in its own module and registers itself on `app` when imported.
 from . import symmetry as _symmetry  # noqa: E402,F401
 from . import demo as _demo  # noqa: E402,F401
+from . import eval as _eval  # noqa: E402,F401
 from .models import models_app  # noqa: E402
 app.add_typer(models_app, name="models")
 

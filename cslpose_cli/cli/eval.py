@@ -1,0 +1,104 @@
+"""``cslpose eval RESULTS.csv [more.csv] --dataset DATASET --split SPLIT``: BOP19 scores."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from . import app
+from ._common import console, err_console, handle_errors, warn
+
+
+def _scores_table(title: str, scores: dict) -> Table:
+    t = scores["bop19_average_time_per_image"]
+    table = Table(title=title, caption="time per image: " + ("unknown" if t < 0 else f"{t:.3f} s"))
+    for col in ("", "instances", "AR", "AR_VSD", "AR_MSSD", "AR_MSPD"):
+        table.add_column(col, justify="left" if col == "" else "right")
+    table.add_row("[bold]all[/]", str(scores["num_instances"]),
+                  *(f"[bold]{scores[k]:.4f}[/]" for k in ("bop19_average_recall", "bop19_average_recall_vsd",
+                                                           "bop19_average_recall_mssd", "bop19_average_recall_mspd")),
+                  end_section=True)
+    for name, g in scores["recall_per_symmetry_class"].items():
+        table.add_row(f"{name} ({len(g['objects'])} obj)", str(g["instances"]),
+                      *(f"{g[k]:.4f}" for k in ("ar", "ar_vsd", "ar_mssd", "ar_mspd")))
+    table.rows[-1].end_section = True
+    for obj_id, g in scores["recall_per_object"].items():
+        table.add_row(f"obj {obj_id} ({g['symmetry_class']})", str(g["instances"]),
+                      *(f"{g[k]:.4f}" for k in ("ar", "ar_vsd", "ar_mssd", "ar_mspd")))
+    return table
+
+
+@app.command("eval")
+@handle_errors
+def eval_cmd(
+    results: List[Path] = typer.Argument(..., help="BOP results CSV files (scene_id,im_id,obj_id,score,R,t,time)."),
+    dataset: Path = typer.Option(..., "--dataset", "-d", help="BOP dataset folder (models_eval/, "
+                                 "test_targets_bop19.json, SPLIT/)."),
+    split: str = typer.Option(..., "--split", "-s", help="Split folder of the dataset, e.g. test."),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="Folder for the outputs (default: beside each CSV)."),
+    errors_csv: bool = typer.Option(False, "--errors-csv", help="Also write {stem}_errors.csv: the errors of "
+                                    "every scored (estimate, GT) pair."),
+    plot: bool = typer.Option(False, "--plot", help="Also write {stem}_recall.png: recall against threshold."),
+    workers: Optional[int] = typer.Option(None, "--workers", "-j", min=1, help="Processes rendering VSD depth "
+                                          "(default: the CPUs available, at most 8; 1 = in this process)."),
+    vsd_delta: float = typer.Option(15.0, "--vsd-delta", min=0.0, help="VSD visibility tolerance in mm "
+                                    "(BOP: 15; 5 for ITODD)."),
+) -> None:
+    """Score pose estimates with the BOP19 protocol: VSD, MSSD, MSPD and their mean, AR.
+
+    Per results file this writes {stem}_scores_bop19.json (the BOP toolkit's keys
+    bop19_average_recall[_vsd|_mssd|_mspd], bop19_average_time_per_image, and recall per object,
+    per symmetry class and per threshold) and prints a table. Targets come from
+    DATASET/test_targets_bop19.json (or are computed from scene_gt_info when it is absent);
+    models from DATASET/models_eval/.
+    """
+    from ..evaluation import EvalConfig, evaluate, load_dataset
+    from ..evaluation.report import output_paths, plot_recalls, write_errors_csv, write_scores
+    from ..evaluation.vsd import default_workers
+
+    ds = load_dataset(dataset, split)
+    for note in ds.notices:
+        warn(note)
+    config = EvalConfig(vsd_delta=vsd_delta, workers=workers or default_workers())
+    summary = []
+    for path in results:
+        columns = [TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn()]
+        with Progress(*columns, console=err_console, transient=True, disable=not sys.stderr.isatty()) as bar:
+            tasks: dict[str, int] = {}
+
+            def progress(stage: str, done: int, total: int) -> None:
+                if stage not in tasks:
+                    tasks[stage] = bar.add_task(f"{path.name}: {stage}", total=total)
+                bar.update(tasks[stage], completed=done)
+
+            result = evaluate(path, ds, config, progress=progress)
+        paths = output_paths(path, out)
+        write_scores(paths["json"], result.scores)
+        written = [paths["json"]]
+        if errors_csv:
+            write_errors_csv(paths["errors"], result, ds)
+            written.append(paths["errors"])
+        if plot:
+            plot_recalls(paths["plot"], result.scores, title=path.name)
+            written.append(paths["plot"])
+        s = result.scores
+        console.print(_scores_table(f"{path.name}: {s['num_estimates_scored']} of {s['num_estimates']} estimates "
+                                    f"scored, {s['num_targets']} targets", s))
+        for p in written:
+            console.print(f"wrote {p}", highlight=False)
+        summary.append((path.name, s))
+    if len(summary) > 1:
+        table = Table(title="BOP19 average recall")
+        for col in ("results", "AR", "AR_VSD", "AR_MSSD", "AR_MSPD", "time/image (s)"):
+            table.add_column(col, justify="left" if col == "results" else "right")
+        for name, s in summary:
+            t = s["bop19_average_time_per_image"]
+            table.add_row(name, *(f"{s[k]:.4f}" for k in ("bop19_average_recall", "bop19_average_recall_vsd",
+                                                          "bop19_average_recall_mssd", "bop19_average_recall_mspd")),
+                          "unknown" if t < 0 else f"{t:.3f}")
+        console.print(table)
