@@ -1,0 +1,183 @@
+"""The csl network: a DenseNet-like encoder/decoder with skip connections (SELU, LeCun-normal init).
+
+Input: ``image (B, 1, S, S)`` float32, a normalised grayscale crop (see ``data.normalise``), S a
+multiple of 16. Outputs at half resolution ``(B, C, S/2, S/2)``, one tensor per head:
+
+* ``seg`` (1): segmentation logit of the instance (sigmoid -> probability);
+* ``star`` (3) and ``dash`` (3) for csl, or ``xyz`` (3) for the object-coordinate baselines: mm
+  (the network's linear output times the per-object ``coord_scale`` in mm);
+* ``w`` (4): W, row-major 2 x 2, with the pixel information Omega = W^T W (1/px^2) of the
+  reprojection residual in ORIGINAL-image pixels;
+* ``depth_w`` (1): s with the depth information omega = s^2 (1/mm^2) of the depth residual.
+
+With several objects in one network (``share_objects``) every head has one slice per object and
+``obj_index (B,)`` picks it: the trunk is shared, the last 1 x 1 convolution is per object.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from ..config import ModelConfig
+
+CSL_HEADS = {"seg": 1, "star": 3, "dash": 3, "w": 4, "depth_w": 1}
+BASELINE_HEADS = {"seg": 1, "xyz": 3, "w": 4, "depth_w": 1}
+COORD_HEADS = ("star", "dash", "xyz")
+
+
+def heads_for(method: str) -> dict[str, int]:
+    """Head name -> channels for a training method (csl, plain, pmos, imos)."""
+    return dict(CSL_HEADS if method == "csl" else BASELINE_HEADS)
+
+
+def _lecun_normal_(module: nn.Module) -> None:
+    """LeCun-normal weights (std = 1 / sqrt(fan_in)), the initialisation SELU's self-normalisation
+    assumes; zero biases. For a transposed conv the fan-in is in_channels * (k / stride)^2."""
+    for m in module.modules():
+        if isinstance(m, nn.Conv2d):
+            fan_in = m.in_channels // m.groups * m.kernel_size[0] * m.kernel_size[1]
+        elif isinstance(m, nn.ConvTranspose2d):
+            fan_in = m.in_channels * max(1, m.kernel_size[0] // m.stride[0]) * max(1, m.kernel_size[1] // m.stride[1])
+        else:
+            continue
+        nn.init.normal_(m.weight, 0.0, 1.0 / math.sqrt(fan_in))
+        if m.bias is not None:
+            nn.init.zeros_(m.bias)
+
+
+def _conv(c_in: int, c_out: int, k: int, stride: int = 1) -> nn.Sequential:
+    return nn.Sequential(nn.Conv2d(c_in, c_out, k, stride=stride, padding=k // 2), nn.SELU())
+
+
+class DenseBlock(nn.Module):
+    """``layers`` dense layers (1 x 1 bottleneck to 4 g, then 3 x 3 to g), each concatenated to its
+    input: (B, c, H, W) -> (B, c + layers * g, H, W)."""
+
+    def __init__(self, c_in: int, layers: int, growth: int):
+        super().__init__()
+        self.layers = nn.ModuleList()
+        c = c_in
+        for _ in range(layers):
+            self.layers.append(nn.Sequential(_conv(c, 4 * growth, 1), _conv(4 * growth, growth, 3)))
+            c += growth
+        self.out_channels = c
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        for layer in self.layers:
+            x = torch.cat([x, layer(x)], dim=1)
+        return x
+
+
+class Encoder(nn.Module):
+    """Four levels, each a strided conv (5 x 5 first, then 3 x 3) and a dense block: features at
+    1/2, 1/4, 1/8 and 1/16 of the input."""
+
+    def __init__(self, cfg: ModelConfig):
+        super().__init__()
+        self.levels = nn.ModuleList()
+        self.channels: list[int] = []
+        c = 1
+        for i, (w, n, g) in enumerate(zip(cfg.widths, cfg.dense_layers, cfg.growth)):
+            block = DenseBlock(w, n, g)
+            self.levels.append(nn.Sequential(_conv(c, w, 5 if i == 0 else 3, stride=2), block))
+            c = block.out_channels
+            self.channels.append(c)
+
+    def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
+        feats = []
+        for level in self.levels:
+            x = level(x)
+            feats.append(x)
+        return feats
+
+
+class Decoder(nn.Module):
+    """Three levels: 2 x 2 transposed conv (x2 up), concatenation with the encoder feature of the
+    same size (the horizontal connection), dense block. 1/16 -> 1/2 of the input."""
+
+    def __init__(self, cfg: ModelConfig, enc_channels: list[int]):
+        super().__init__()
+        self.ups = nn.ModuleList()
+        self.blocks = nn.ModuleList()
+        c = enc_channels[-1]
+        for d, (w, n, g) in enumerate(zip(cfg.decoder_widths, cfg.decoder_layers, cfg.decoder_growth)):
+            self.ups.append(nn.Sequential(nn.ConvTranspose2d(c, w, 2, stride=2), nn.SELU()))
+            block = DenseBlock(w + enc_channels[2 - d], n, g)
+            self.blocks.append(block)
+            c = block.out_channels
+        self.out_channels = c
+
+    def forward(self, feats: list[torch.Tensor]) -> torch.Tensor:
+        x = feats[-1]
+        for d, (up, block) in enumerate(zip(self.ups, self.blocks)):
+            x = block(torch.cat([up(x), feats[2 - d]], dim=1))
+        return x
+
+
+class CslNet(nn.Module):
+    """Encoder, one decoder per head (``decoders: separate``, as the authors) or one shared decoder,
+    and a linear 1 x 1 output per head (and per object when ``n_objects > 1``).
+
+    coord_scale_mm: (n_objects,) mm per output unit of the coordinate heads.
+    """
+
+    def __init__(self, cfg: ModelConfig, heads: dict[str, int], n_objects: int = 1,
+                 coord_scale_mm: list[float] | None = None):
+        super().__init__()
+        self.heads = dict(heads)
+        self.n_objects = int(n_objects)
+        self.encoder = Encoder(cfg)
+        names = list(self.heads)
+        if cfg.decoders == "separate":
+            self.decoders = nn.ModuleDict({h: Decoder(cfg, self.encoder.channels) for h in names})
+        else:
+            self.decoders = nn.ModuleDict({"shared": Decoder(cfg, self.encoder.channels)})
+        self.outputs = nn.ModuleDict()
+        for h in names:
+            dec = self.decoders[h] if h in self.decoders else self.decoders["shared"]
+            self.outputs[h] = nn.Conv2d(dec.out_channels, self.heads[h] * self.n_objects, 1)
+        _lecun_normal_(self)
+        with torch.no_grad():
+            # Start the uncertainty heads near a broad, valid information: W = I (1 px), s = 0.1 (10 mm).
+            for h, bias in (("w", [1.0, 0.0, 0.0, 1.0]), ("depth_w", [0.1])):
+                if h in self.outputs:
+                    self.outputs[h].weight.mul_(0.01)
+                    self.outputs[h].bias.copy_(torch.tensor(bias * self.n_objects))
+        scale = torch.as_tensor(coord_scale_mm if coord_scale_mm is not None else [100.0] * self.n_objects,
+                                dtype=torch.float32)
+        if scale.shape != (self.n_objects,):
+            raise ValueError(f"coord_scale_mm must have {self.n_objects} entries")  # programming error
+        self.register_buffer("coord_scale_mm", scale)
+
+    def forward(self, image: torch.Tensor, obj_index: torch.Tensor | None = None,
+                heads: list[str] | None = None) -> dict[str, torch.Tensor]:
+        """image (B, 1, S, S) float32; obj_index (B,) int64 into the network's objects (None = 0);
+        heads: the heads to compute (None = all) -> {head: (B, C_head, S/2, S/2)} (coordinates in mm)."""
+        feats = self.encoder(image)
+        shared = self.decoders["shared"](feats) if "shared" in self.decoders else None
+        B = image.shape[0]
+        if obj_index is None:
+            obj_index = torch.zeros(B, dtype=torch.long, device=image.device)
+        out = {}
+        for h, c in self.heads.items():
+            if heads is not None and h not in heads:
+                continue
+            y = self.outputs[h](shared if shared is not None else self.decoders[h](feats))
+            if self.n_objects > 1:
+                y = y.view(B, self.n_objects, c, *y.shape[-2:])[torch.arange(B, device=y.device), obj_index]
+            if h in COORD_HEADS:
+                y = y * self.coord_scale_mm[obj_index].view(B, 1, 1, 1)
+            out[h] = y
+        return out
+
+
+def build_model(cfg: ModelConfig, method: str, n_objects: int = 1, coord_scale_mm: list[float] | None = None) -> CslNet:
+    """The network for a method (csl or a baseline) and ``n_objects`` objects."""
+    return CslNet(cfg, heads_for(method), n_objects, coord_scale_mm)
+
+
+def count_parameters(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())
