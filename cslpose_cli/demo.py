@@ -1,7 +1,7 @@
 """The demo's core: what the README's first command runs.
 
-At this stage of the project it is the csl geometry round trip on procedural parts, one per
-symmetry class: sample the visible surface at a random pose, encode star and dash, add noise,
+At this stage of the project it is the csl geometry round trip on the built-in parts (one per
+T-LESS symmetry class): sample the visible surface at a random pose, encode star and dash, add noise,
 destar, solve RANSAC PnP, and measure the pose error up to symmetry (MSSD / diameter).
 It grows into the full pipeline (render -> infer -> eval) as the stages land.
 """
@@ -26,25 +26,9 @@ class RoundTrip:
 
 
 def _parts():
-    import trimesh
+    from .render.builtin import builtin_objects
 
-    cyl = trimesh.creation.cylinder(radius=40, height=100, sections=64)
-    box2 = trimesh.creation.box(extents=(120, 60, 40))
-    box4 = trimesh.creation.box(extents=(80, 80, 50))
-    # A 2-fold part whose axis is parallel to z but offset by 7 mm (like T-LESS 25/26).
-    off = trimesh.creation.box(extents=(100, 50, 50))
-    off.apply_translation((-7, 0, 0))
-    lump = trimesh.util.concatenate([trimesh.creation.box(extents=(100, 50, 30)),
-                                     trimesh.creation.box(extents=(25, 25, 60), transform=np.array(
-                                         [[1, 0, 0, 30], [0, 1, 0, 10], [0, 0, 1, 15], [0, 0, 0, 1.0]]))])
-    z = np.array([0.0, 0.0, 1.0])
-    return [
-        ("cylinder", cyl, SymmetrySpec(0, z, np.zeros(3))),
-        ("box 2-fold", box2, SymmetrySpec(2, z, np.zeros(3))),
-        ("box 4-fold", box4, SymmetrySpec(4, z, np.zeros(3))),
-        ("offset 2-fold", off, SymmetrySpec(2, z, np.array([-7.0, 0.0, 0.0]))),
-        ("no symmetry", lump, SymmetrySpec()),
-    ]
+    return [(o.name, o.mesh(), o.symmetry) for o in builtin_objects()]
 
 
 def _mssd(p: np.ndarray, R_e, t_e, R_g, t_g, spec: SymmetrySpec) -> float:

@@ -16,7 +16,7 @@ def demo_cmd(
     noise: float = typer.Option(1.0, min=0.0, help="Gaussian noise (mm) added to the star and dash maps."),
     seed: int = typer.Option(0, help="Random seed."),
 ) -> None:
-    """Run the csl round trip on procedural parts of every symmetry class and print the errors.
+    """Run the csl round trip on the built-in parts (every symmetry class) and print the errors.
 
     For each part: random pose -> star and dash of the visible surface (+ noise) -> destar ->
     RANSAC PnP -> pose error up to symmetry (MSSD relative to the diameter).
