@@ -44,8 +44,8 @@ def eval_cmd(
     errors_csv: bool = typer.Option(False, "--errors-csv", help="Also write {stem}_errors.csv: the errors of "
                                     "every scored (estimate, GT) pair."),
     plot: bool = typer.Option(False, "--plot", help="Also write {stem}_recall.png: recall against threshold."),
-    workers: Optional[int] = typer.Option(None, "--workers", "-j", min=1, help="Processes rendering VSD depth "
-                                          "(default: the CPUs available, at most 8; 1 = in this process)."),
+    workers: Optional[int] = typer.Option(None, "--workers", "-j", min=1, help="Worker processes computing "
+                                          "the errors (default: the CPUs available, at most 8; 1 = in this process)."),
     vsd_delta: float = typer.Option(15.0, "--vsd-delta", min=0.0, help="VSD visibility tolerance in mm "
                                     "(BOP: 15; 5 for ITODD)."),
 ) -> None:
@@ -59,7 +59,7 @@ def eval_cmd(
     """
     from ..evaluation import EvalConfig, evaluate, load_dataset
     from ..evaluation.report import output_paths, plot_recalls, write_errors_csv, write_scores
-    from ..evaluation.vsd import default_workers
+    from ..evaluation.workers import default_workers
 
     ds = load_dataset(dataset, split)
     for note in ds.notices:

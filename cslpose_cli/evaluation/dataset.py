@@ -10,11 +10,9 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
 
 from .. import bop
 from ..errors import FormatError
-from .errors import ObjectGeometry, object_geometry
 
 TARGETS_FILE = "test_targets_bop19.json"
 #: visib_fract threshold of the instances counted by computed targets (the BOP19 rule).
@@ -49,15 +47,7 @@ class EvalDataset:
     scenes: dict[int, SceneData]
     image_size: tuple[int, int] | None
     notices: list[str] = field(default_factory=list)
-    _geometry: dict[int, ObjectGeometry] = field(default_factory=dict, repr=False)
     _sizes: dict[tuple[int, int], tuple[int, int]] = field(default_factory=dict, repr=False)
-
-    def geometry(self, obj_id: int) -> ObjectGeometry:
-        """Points, hull and symmetry expansion of one object (loaded once)."""
-        if obj_id not in self._geometry:
-            mesh = bop.read_model(self.model_path(obj_id))
-            self._geometry[obj_id] = object_geometry(np.asarray(mesh.vertices), self.infos[obj_id])
-        return self._geometry[obj_id]
 
     def model_path(self, obj_id: int) -> Path:
         return bop.model_path(self.models_dir, obj_id)

@@ -17,11 +17,10 @@ import numpy as np
 from .. import bop
 from ..errors import FormatError
 from .dataset import EvalDataset
-from .errors import mspd, mssd, sphere_projections_overlap
 from .matching import Case, build_cases, greedy_match
 from .score import (ERROR_TYPES, MSPD_THRESHOLDS, MSSD_THRESHOLDS, VSD_DELTA, VSD_TAUS, VSD_THRESHOLDS, Counts,
                     average_time_per_image, summarise)
-from .vsd import ImageTask, default_workers, run_vsd
+from .workers import ImageTask, default_workers, run_tasks
 
 Progress = Callable[[str, int, int], None]
 
@@ -66,54 +65,23 @@ def check_estimates(path: Path, estimates: list[bop.PoseEstimate], dataset: Eval
                               f"(known: {known})", path=path, entry=f"line {est.line}")
 
 
-def _pose_errors(dataset: EvalDataset, estimates: list[bop.PoseEstimate], cases: list[Case],
-                 progress: Progress | None) -> list[CaseErrors]:
-    """MSSD and MSPD of every pair; VSD left at NaN (filled by :func:`_vsd_errors`)."""
-    out = []
-    total = sum(len(c.est_idx) * len(c.gt_ids) for c in cases)
-    done = 0
-    for case in cases:
-        t = case.target
-        geom = dataset.geometry(t.obj_id)
-        gts = dataset.scenes[t.scene_id].gt[t.im_id]
-        K = dataset.scenes[t.scene_id].camera[t.im_id].K
-        E, G = len(case.est_idx), len(case.gt_ids)
-        e_mssd, e_mspd = np.empty((E, G)), np.empty((E, G))
-        for i, ei in enumerate(case.est_idx):
-            est = estimates[ei]
-            for j, gi in enumerate(case.gt_ids):
-                gt = gts[gi]
-                e_mssd[i, j] = mssd(geom, est.R, est.t, gt.R_m2c, gt.t_m2c)
-                e_mspd[i, j] = mspd(geom, K, est.R, est.t, gt.R_m2c, gt.t_m2c)
-        width = dataset.image_width_height(t.scene_id, t.im_id)[0]
-        out.append(CaseErrors(e_mssd, e_mspd, np.full((E, G, len(VSD_TAUS)), np.nan), width))
-        done += E * G
-        if progress and E * G:
-            progress("MSSD, MSPD", done, total)
-    return out
-
-
-def _vsd_errors(dataset: EvalDataset, estimates: list[bop.PoseEstimate], cases: list[Case],
-                errors: list[CaseErrors], config: EvalConfig, progress: Progress | None) -> None:
-    """Fill ``errors[*].vsd``: one task per image, pairs whose sphere projections overlap."""
+def compute_errors(dataset: EvalDataset, estimates: list[bop.PoseEstimate], cases: list[Case], config: EvalConfig,
+                   progress: Progress | None = None) -> list[CaseErrors]:
+    """MSSD, MSPD and VSD of every target's (estimate, valid GT) pairs, one task per image."""
+    errors = [CaseErrors(np.empty((len(c.est_idx), len(c.gt_ids))), np.empty((len(c.est_idx), len(c.gt_ids))),
+                         np.ones((len(c.est_idx), len(c.gt_ids), len(VSD_TAUS))),
+                         dataset.image_width_height(c.target.scene_id, c.target.im_id)[0]) for c in cases]
     tasks: dict[tuple[int, int], dict] = {}
     for ci, case in enumerate(cases):
         t = case.target
-        diameter = dataset.infos[t.obj_id].diameter
         gts = dataset.scenes[t.scene_id].gt[t.im_id]
-        errs = errors[ci].vsd
-        errs[:] = 1.0
         for i, ei in enumerate(case.est_idx):
             est = estimates[ei]
             for j, gi in enumerate(case.gt_ids):
-                if not sphere_projections_overlap(0.5 * diameter, est.t, gts[gi].t_m2c):
-                    continue  # the toolkit's shortcut: error 1 for every tau, without rendering
-                task = tasks.setdefault((t.scene_id, t.im_id), {"poses": [], "index": {}, "pairs": [], "diam": [],
-                                                                "slots": []})
+                task = tasks.setdefault((t.scene_id, t.im_id), {"poses": [], "index": {}, "pairs": [], "slots": []})
                 a = _pose_slot(task, ("est", int(ei)), (est.obj_id, est.R, est.t))
                 b = _pose_slot(task, ("gt", int(gi)), (t.obj_id, gts[gi].R_m2c, gts[gi].t_m2c))
                 task["pairs"].append((a, b))
-                task["diam"].append(diameter)
                 task["slots"].append((ci, i, j))
     image_tasks = []
     for (scene_id, im_id), task in tasks.items():
@@ -124,22 +92,24 @@ def _vsd_errors(dataset: EvalDataset, estimates: list[bop.PoseEstimate], cases: 
         image_tasks.append(ImageTask((scene_id, im_id), str(depth_path), cam.depth_scale, cam.K,
                                      dataset.image_width_height(scene_id, im_id), task["poses"],
                                      np.array(task["pairs"], dtype=np.int64).reshape(-1, 2),
-                                     np.array(task["diam"]), float(config.vsd_delta), VSD_TAUS))
+                                     float(config.vsd_delta), VSD_TAUS))
+    for obj_id in sorted({c.target.obj_id for c in cases if len(c.est_idx) and len(c.gt_ids)}):
+        if not dataset.model_path(obj_id).is_file():
+            raise FormatError("model not found", path=dataset.model_path(obj_id))
     total, done = sum(len(t.pairs) for t in image_tasks), 0
 
     def tick(n: int) -> None:
         nonlocal done
         done += n
         if progress:
-            progress("VSD", done, total)
+            progress("errors", done, total)
 
-    for model_obj in {p[0] for t in image_tasks for p in t.poses}:
-        if not dataset.model_path(model_obj).is_file():
-            raise FormatError("model not found", path=dataset.model_path(model_obj))
-    results = run_vsd(image_tasks, dataset.models_dir, workers=config.workers, progress=tick)
+    results = run_tasks(image_tasks, dataset.models_dir, dataset.infos, workers=config.workers, progress=tick)
     for key, task in tasks.items():
-        for (ci, i, j), row in zip(task["slots"], results[key]):
-            errors[ci].vsd[i, j] = row
+        r = results[key]
+        for p, (ci, i, j) in enumerate(task["slots"]):
+            errors[ci].mssd[i, j], errors[ci].mspd[i, j], errors[ci].vsd[i, j] = r.mssd[p], r.mspd[p], r.vsd[p]
+    return errors
 
 
 def _pose_slot(task: dict, key: tuple, pose: tuple) -> int:
@@ -180,8 +150,7 @@ def evaluate(results_path: str | Path, dataset: EvalDataset, config: EvalConfig 
     estimates = bop.read_results(results_path)
     check_estimates(results_path, estimates, dataset)
     cases = build_cases(dataset, estimates)
-    errors = _pose_errors(dataset, estimates, cases, progress)
-    _vsd_errors(dataset, estimates, cases, errors, config, progress)
+    errors = compute_errors(dataset, estimates, cases, config, progress)
     counts = count_matches(dataset, cases, errors)
     scores = summarise(counts, dataset.infos)
     scores["bop19_average_time_per_image"] = average_time_per_image(estimates)

@@ -1,17 +1,18 @@
-"""VSD over many pose pairs: each estimate and each GT rendered once, in parallel worker processes.
+"""Pose errors of many (estimate, GT) pairs, one image per task, in parallel worker processes.
 
-Work is split by image: a task carries the image's depth path, camera, the GT instances and the
-estimates to render, and the (estimate, GT) pairs to score. A worker renders each pose alone in the
-window where its model can appear (the renderer of :mod:`cslpose_cli.render.renderer`, one per
-worker process and image size), converts depth to distance only on the pairs' windows and returns
-the errors for every tau (:func:`cslpose_cli.evaluation.errors.vsd`). Pairs whose bounding-sphere
-projections do not overlap score 1 without rendering, as in the toolkit.
+A task carries one image's camera, test depth path, the poses to score (GTs and estimates) and the
+(estimate, GT) pairs. A worker computes MSSD and MSPD of every pair and VSD of the pairs whose
+bounding-sphere projections overlap (the others score 1, as in the toolkit): each pose is rendered
+once, alone, in the window where its model can appear (:mod:`cslpose_cli.render.renderer`, one
+renderer per worker process and image size), and depth is turned into distance only on the
+pairs' windows. Workers load each model once (mesh, hull, symmetry expansion).
 """
 
 from __future__ import annotations
 
 import multiprocessing
 import os
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -19,20 +20,24 @@ from typing import Callable
 import numpy as np
 
 from .. import bop
-from .errors import depth_to_distance, vsd
+from ..errors import FormatError
+from .errors import ObjectGeometry, depth_to_distance, mspd, mssd, object_geometry, sphere_projections_overlap, vsd
 
 #: The renderer's pixel convention used for VSD: "bop" reproduces the toolkit's renders (half a
 #: pixel up and left of the exact OpenCV projection), which the agreement figures rely on.
 PIXEL_CONVENTION = "bop"
+#: Below this many pairs per worker, extra processes cost more to start than they save.
+PAIRS_PER_WORKER = 64
 
 
 @dataclass
 class ImageTask:
-    """VSD work of one image.
+    """The work of one image.
 
-    depth_path, depth_scale: the test depth PNG (mm = png * depth_scale); K (3, 3); size (W, H);
-    poses: (obj_id, R_m2c (3, 3), t_m2c (3,) mm) to render, GTs and estimates alike; pairs: (P, 2)
-    int indices into ``poses`` (estimate, GT); diameters: (P,) mm; delta mm; taus (T,).
+    key: (scene_id, im_id); depth_path, depth_scale: the test depth PNG (mm = png * depth_scale);
+    K (3, 3); size (W, H) px; poses: (obj_id, R_m2c (3, 3), t_m2c (3,) mm), GTs and estimates
+    alike; pairs: (P, 2) int indices into ``poses`` (estimate, GT), both of the same object;
+    delta: VSD visibility tolerance (mm); taus: (T,) VSD misalignment tolerances (x diameter).
     """
 
     key: tuple[int, int]
@@ -42,9 +47,18 @@ class ImageTask:
     size: tuple[int, int]
     poses: list[tuple[int, np.ndarray, np.ndarray]]
     pairs: np.ndarray
-    diameters: np.ndarray
     delta: float
     taus: np.ndarray
+
+
+@dataclass
+class PairErrors:
+    """Errors of a task's pairs: mssd (P,) mm (inf when the centres are a diameter or more apart),
+    mspd (P,) px, vsd (P, T)."""
+
+    mssd: np.ndarray
+    mspd: np.ndarray
+    vsd: np.ndarray
 
 
 def nearest_rotation(R: np.ndarray) -> np.ndarray:
@@ -54,12 +68,21 @@ def nearest_rotation(R: np.ndarray) -> np.ndarray:
     return U @ D @ Vt
 
 
-class _Worker:
-    """Per-process state: renderers by image size, models added on first use."""
+class Worker:
+    """Per-process state: models and their geometry loaded on first use, renderers by image size."""
 
-    def __init__(self, models_dir: str):
+    def __init__(self, models_dir: str | Path, infos: dict[int, bop.ModelInfo]):
         self.models_dir = Path(models_dir)
+        self.infos = infos
+        self.meshes: dict[int, object] = {}
+        self.geoms: dict[int, ObjectGeometry] = {}
         self.renderers: dict[tuple[int, int], object] = {}
+
+    def geometry(self, obj_id: int) -> ObjectGeometry:
+        if obj_id not in self.geoms:
+            self.meshes[obj_id] = bop.read_model(bop.model_path(self.models_dir, obj_id))
+            self.geoms[obj_id] = object_geometry(np.asarray(self.meshes[obj_id].vertices), self.infos[obj_id])
+        return self.geoms[obj_id]
 
     def renderer(self, size: tuple[int, int]):
         if size not in self.renderers:
@@ -68,35 +91,48 @@ class _Worker:
             self.renderers[size] = Renderer(size[0], size[1], pixel_convention=PIXEL_CONVENTION)
         return self.renderers[size]
 
-    def run(self, task: ImageTask) -> tuple[tuple[int, int], np.ndarray]:
+    def run(self, task: ImageTask) -> tuple[tuple[int, int], PairErrors]:
+        P, T = len(task.pairs), len(task.taus)
+        out = PairErrors(np.empty(P), np.empty(P), np.ones((P, T)))
+        render_pairs = []
+        for p, (ie, ig) in enumerate(task.pairs):
+            obj_id, R_e, t_e = task.poses[ie]
+            _, R_g, t_g = task.poses[ig]
+            geom = self.geometry(obj_id)
+            out.mssd[p] = mssd(geom, R_e, t_e, R_g, t_g)
+            out.mspd[p] = mspd(geom, task.K, R_e, t_e, R_g, t_g)
+            if sphere_projections_overlap(0.5 * geom.diameter, t_e, t_g):
+                render_pairs.append(p)
+        if render_pairs:
+            self._vsd(task, render_pairs, out.vsd)
+        return task.key, out
+
+    def _vsd(self, task: ImageTask, pair_ids: list[int], out: np.ndarray) -> None:
         W, H = task.size
-        ren = self.renderer(task.size)
         depth_test = bop.read_depth(task.depth_path, task.depth_scale)
         if depth_test.shape != (H, W):
-            from ..errors import FormatError
-
-            raise FormatError(f"depth image is {depth_test.shape[1]}x{depth_test.shape[0]}, expected {W}x{H}",
+            raise FormatError(f"depth image is {depth_test.shape[1]}x{depth_test.shape[0]} px, expected {W}x{H}",
                               path=task.depth_path)
-        needed = np.unique(task.pairs)
-        renders = {}
-        for i in needed:
+        ren = self.renderer(task.size)
+        renders: dict[int, tuple] = {}
+        for i in np.unique(task.pairs[pair_ids]):
             obj_id, R, t = task.poses[i]
             if not ren.has_model(obj_id):
-                ren.add_model(obj_id, bop.read_model(bop.model_path(self.models_dir, obj_id)))
+                self.geometry(obj_id)
+                ren.add_model(obj_id, self.meshes[obj_id])
             r = ren.render_instance(obj_id, task.K, nearest_rotation(R), t)  # only its window
             renders[int(i)] = _clip(r.window, r.depth, W, H)
-        out = np.ones((len(task.pairs), len(task.taus)))
-        for p, (ie, ig) in enumerate(task.pairs):
+        for p in pair_ids:
+            ie, ig = task.pairs[p]
             (we, de), (wg, dg) = renders[int(ie)], renders[int(ig)]
             box = _union(we, wg)
             if box is None:  # neither pose covers a pixel of the image: empty union, error 1
                 continue
             x0, y0, x1, y1 = box
-            d_est, d_gt = _paste(we, de, box), _paste(wg, dg, box)
-            d_test = depth_test[y0:y1, x0:x1]
-            out[p] = vsd(depth_to_distance(d_est, task.K, x0, y0), depth_to_distance(d_gt, task.K, x0, y0),
-                         depth_to_distance(d_test, task.K, x0, y0), task.delta, task.taus, float(task.diameters[p]))
-        return task.key, out
+            diameter = self.geoms[task.poses[ie][0]].diameter
+            out[p] = vsd(depth_to_distance(_paste(we, de, box), task.K, x0, y0),
+                         depth_to_distance(_paste(wg, dg, box), task.K, x0, y0),
+                         depth_to_distance(depth_test[y0:y1, x0:x1], task.K, x0, y0), task.delta, task.taus, diameter)
 
     def close(self) -> None:
         for r in self.renderers.values():
@@ -137,25 +173,32 @@ def _paste(window, depth, box) -> np.ndarray:
 _STATE: dict = {}
 
 
-def _init_worker(models_dir: str) -> None:
-    _STATE["worker"] = _Worker(models_dir)
+def _init_worker(models_dir: str, infos: dict) -> None:
+    _STATE["worker"] = Worker(models_dir, infos)
 
 
 def _run_task(task: ImageTask):
     return _STATE["worker"].run(task)
 
 
-def run_vsd(tasks: list[ImageTask], models_dir: str | Path, *, workers: int = 1,
-            progress: Callable[[int], None] | None = None) -> dict[tuple[int, int], np.ndarray]:
-    """Score every task; returns {task.key: (P, T) errors}. ``workers`` <= 1 renders in this
-    process; more start that many processes (spawned, each with its own GL context).
+def _context():
+    """fork where it is safe (Linux, no GL context in this process: workers start in ~0.1 s
+    with the parent's imports), else spawn."""
+    if sys.platform.startswith("linux") and "OpenGL" not in sys.modules:
+        return multiprocessing.get_context("fork")
+    return multiprocessing.get_context("spawn")
+
+
+def run_tasks(tasks: list[ImageTask], models_dir: str | Path, infos: dict[int, bop.ModelInfo], *, workers: int = 1,
+              progress: Callable[[int], None] | None = None) -> dict[tuple[int, int], PairErrors]:
+    """Errors of every task: {task.key: PairErrors}. ``workers`` <= 1, or a job too small to share,
+    runs in this process; otherwise that many processes (each with its own GL context).
     ``progress(n)`` is called with the number of pairs of each finished task."""
-    out: dict[tuple[int, int], np.ndarray] = {}
-    if not tasks:
-        return out
-    workers = max(1, min(workers, len(tasks)))
+    out: dict[tuple[int, int], PairErrors] = {}
+    total = sum(len(t.pairs) for t in tasks)
+    workers = max(1, min(workers, len(tasks), -(-total // PAIRS_PER_WORKER)))
     if workers == 1:
-        worker = _Worker(str(models_dir))
+        worker = Worker(models_dir, infos)
         try:
             for task in tasks:
                 key, errs = worker.run(task)
@@ -168,11 +211,9 @@ def run_vsd(tasks: list[ImageTask], models_dir: str | Path, *, workers: int = 1,
     from ..render.renderer import select_backend
 
     select_backend()  # probe once here; the workers inherit the choice through the environment
-    ctx = multiprocessing.get_context("spawn")
-    # Large tasks first, so that no worker is left with a long one at the end.
-    order = sorted(tasks, key=lambda t: -len(t.pairs))
-    with ctx.Pool(workers, initializer=_init_worker, initargs=(str(models_dir),)) as pool:
-        sizes = {t.key: len(t.pairs) for t in tasks}
+    order = sorted(tasks, key=lambda t: -len(t.pairs))  # long tasks first: no straggler at the end
+    sizes = {t.key: len(t.pairs) for t in tasks}
+    with _context().Pool(workers, initializer=_init_worker, initargs=(str(models_dir), infos)) as pool:
         for key, errs in pool.imap_unordered(_run_task, order, chunksize=1):
             out[key] = errs
             if progress:
@@ -181,7 +222,7 @@ def run_vsd(tasks: list[ImageTask], models_dir: str | Path, *, workers: int = 1,
 
 
 def default_workers() -> int:
-    """Worker processes for VSD: the CPUs this process may use, at most 8."""
+    """Worker processes: the CPUs this process may use, at most 8."""
     try:
         n = len(os.sched_getaffinity(0))
     except AttributeError:  # pragma: no cover - not Linux
