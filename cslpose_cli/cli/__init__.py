@@ -37,8 +37,11 @@ def _root(
 from . import symmetry as _symmetry  # noqa: E402,F401
 from . import demo as _demo  # noqa: E402,F401
 from . import eval as _eval  # noqa: E402,F401
+from . import toy as _toy  # noqa: E402,F401
 from .models import models_app  # noqa: E402
 app.add_typer(models_app, name="models")
+from . import render_gt as _render_gt  # noqa: E402,F401
+from . import encode as _encode  # noqa: E402,F401
 
 
 def main() -> None:

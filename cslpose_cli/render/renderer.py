@@ -351,6 +351,12 @@ class Renderer:
         self._spheres[key] = (c, float(np.linalg.norm(v - c, axis=1).max()))
         self._boxes[key] = (lo, hi)
 
+    def set_albedo(self, key: Hashable, albedo: float) -> None:
+        """Change the grey albedo (0..1) of a model for later shaded renders."""
+        a = float(np.clip(albedo, 0.0, 1.0))
+        for prim in self._meshes[key].primitives:
+            prim.material.baseColorFactor = np.array([a, a, a, 1.0])
+
     def has_model(self, key: Hashable) -> bool:
         return key in self._meshes
 

@@ -1,0 +1,49 @@
+"""``cslpose encode DATASET --split SPLIT``: object coordinates -> star/dash maps (NPZ per instance)."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from . import app
+from ._common import console, handle_errors, track
+
+
+@app.command("encode")
+@handle_errors
+def encode_cmd(
+    dataset: Path = typer.Argument(..., help="BOP dataset folder with obj_coords/ maps (from render-gt)."),
+    split: str = typer.Option(..., "--split", help="Split to encode, e.g. train_synth."),
+    models: Optional[Path] = typer.Option(None, "--models", help="Folder with models_info.json (symmetries; "
+                                          "default DATASET/models, else DATASET/models_eval)."),
+    show: int = typer.Option(0, "--show", help="Write N pictures (image | star | dash) beside the NPZ files."),
+    workers: int = typer.Option(0, "--workers", "-j", help="Worker processes (0 = one per core)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Re-encode existing maps (default: keep, resume)."),
+) -> None:
+    """Encode star and dash maps for every GT instance: SPLIT/SCENE/csl/{im}_{gt}.npz.
+
+    Star maps are invariant to the object's symmetry (check the pictures: symmetric twins look the
+    same); dash maps are the object points rotated into each pixel's viewing-ray frame.
+    """
+    from ..encode import plan_encode, run_encode, write_pictures
+    from ..render.jobs import default_workers
+
+    t0 = time.perf_counter()
+    plan = plan_encode(dataset, split, models_dir=models, overwrite=overwrite)
+    n_workers = workers if workers > 0 else default_workers()
+    # Encoding is light: more workers than images per second of work only adds start-up time.
+    n_workers = 1 if plan.instances < 200 else n_workers
+    done = 0
+    for _, _, k in track(run_encode(plan, n_workers), f"encoding {dataset / split}", total=len(plan.jobs)):
+        done += k
+    dt = time.perf_counter() - t0
+    msg = f"{done} instances encoded, {plan.skipped} already encoded"
+    if plan.missing_objcoords:
+        msg += f", {plan.missing_objcoords} without object coordinates (skipped)"
+    console.print(msg + f" ({dt:.1f} s)")
+    if show > 0:
+        pics = write_pictures(dataset, split, show, models)
+        console.print(f"{len(pics)} pictures written" + (f", e.g. {pics[0]}" if pics else ""))

@@ -1,0 +1,267 @@
+"""``render-gt --dataset DATASET --split SPLIT``: what an existing BOP split is missing.
+
+For a split with images, scene_camera.json and scene_gt.json (T-LESS train_pbr or test, or ours)
+this computes whichever of mask/, mask_visib/, scene_gt_info.json, the object-coordinate maps
+(obj_coords/) and DATASET/test_targets_bop19.json (test splits) are absent, by the BOP toolkit's
+rules (:mod:`cslpose_cli.render.gtinfo`). Existing BOP files are never replaced unless
+``overwrite``. The scene depth for visibility is the split's depth/ image, as in the toolkit; a
+split without depth images uses the depth rendered from all its GT instances instead.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from .. import bop
+from ..errors import FormatError
+from ..maps import objcoords_path, write_objcoords
+from . import gtinfo, jobs
+from .renderer import PIXEL_CONVENTIONS, Renderer
+
+TARGETS_NAME = "test_targets_bop19.json"
+
+
+@dataclass
+class ImageJob:
+    """One image to complete: which outputs to write."""
+
+    scene_id: int
+    im_id: int
+    masks: bool
+    masks_visib: bool
+    obj_coords: bool
+    info: bool  # compute the scene_gt_info entries (scene_gt_info.json missing or overwritten)
+
+
+@dataclass
+class DatasetPlan:
+    dataset: Path
+    split: str
+    models_dir: Path
+    width: int
+    height: int
+    delta: float
+    pixel_convention: str
+    overwrite: bool
+    jobs: list[ImageJob]
+    scenes_info: list[int]  # scenes whose scene_gt_info.json this run writes
+    images_per_scene: dict[int, list[int]] = field(default_factory=dict)
+    write_targets: bool = False
+    skipped_images: int = 0
+
+
+def _image_size(dataset: Path) -> tuple[int, int]:
+    cam = bop.read_camera(dataset / "camera.json")
+    return cam.width, cam.height
+
+
+def plan_dataset(dataset: str | Path, split: str, *, models_dir: str | Path | None = None,
+                 delta: float = gtinfo.DEFAULT_DELTA, pixel_convention: str = "opencv", obj_coords: bool = True,
+                 targets: bool | None = None, overwrite: bool = False, shard: tuple[int, int] = (1, 1)) -> DatasetPlan:
+    """Find what is missing. ``targets``: write test_targets_bop19.json (default: when the split's
+    name starts with "test" and the file is missing)."""
+    dataset = Path(dataset)
+    if pixel_convention not in PIXEL_CONVENTIONS:
+        raise FormatError(f"pixel convention must be one of {PIXEL_CONVENTIONS}", entry="--pixel-convention")
+    models_dir = Path(models_dir) if models_dir is not None else dataset / "models"
+    width, height = _image_size(dataset)
+    all_scenes = bop.scene_ids(dataset, split)
+    if not all_scenes:
+        raise FormatError("no scene folders (000000, 000001, ...) in the split", path=dataset / split)
+    used: set[int] = set()
+    job_list: list[ImageJob] = []
+    scenes_info: list[int] = []
+    per_scene: dict[int, list[int]] = {}
+    skipped = 0
+    for index, scene_id in enumerate(all_scenes):
+        if not jobs.in_shard(index, shard):
+            continue
+        sdir = bop.scene_dir(dataset, split, scene_id)
+        gts = bop.read_scene_gt(sdir / "scene_gt.json")
+        bop.read_scene_camera(sdir / "scene_camera.json")  # validate early (K shape, numbers)
+        for poses in gts.values():
+            used.update(g.obj_id for g in poses)
+        info_missing = overwrite or not (sdir / "scene_gt_info.json").exists()
+        if info_missing:
+            scenes_info.append(scene_id)
+        have_mask, have_visib = jobs.listing(sdir / "mask"), jobs.listing(sdir / "mask_visib")
+        have_oc = jobs.listing(sdir / "obj_coords")
+        records = jobs.done_images(dataset, split, scene_id)
+        per_scene[scene_id] = sorted(gts)
+        for im_id in sorted(gts):
+            names = [f"{im_id:06d}_{gt_id:06d}" for gt_id in range(len(gts[im_id]))]
+            need_m = overwrite or any(n + ".png" not in have_mask for n in names)
+            need_v = overwrite or any(n + ".png" not in have_visib for n in names)
+            need_o = obj_coords and (overwrite or any(n + ".npz" not in have_oc for n in names))
+            need_i = info_missing and im_id not in records
+            if need_m or need_v or need_o or need_i:
+                job_list.append(ImageJob(scene_id, im_id, need_m, need_v, need_o, info_missing))
+            else:
+                skipped += 1
+    jobs.load_models(models_dir, sorted(used))  # fail early: missing PLY, id not in models_info, metres
+    targets_path = dataset / TARGETS_NAME
+    if targets is None:
+        targets = split.startswith("test") and (overwrite or not targets_path.exists())
+    elif targets and targets_path.exists() and not overwrite:
+        raise FormatError("exists; pass --overwrite to replace it", path=targets_path)
+    return DatasetPlan(dataset, split, models_dir, width, height, float(delta), pixel_convention, overwrite, job_list,
+                       scenes_info, per_scene, bool(targets), skipped)
+
+
+_STATE: dict = {}
+
+
+def _init_worker(models_dir: str, width: int, height: int, pixel_convention: str, dataset: str, split: str,
+                 delta: float) -> None:
+    models = jobs.load_models(models_dir)
+    r = Renderer(width, height)
+    r_bop = Renderer(width, height, pixel_convention="bop") if pixel_convention == "bop" else None
+    for obj_id, m in models.items():
+        r.add_model(obj_id, m.mesh)
+        if r_bop is not None:
+            r_bop.add_model(obj_id, m.mesh)
+    _STATE.clear()
+    _STATE.update(models=models, renderer=r, renderer_bop=r_bop, dataset=Path(dataset), split=split, delta=delta,
+                  width=width, height=height, scenes={})
+
+
+def _scene(scene_id: int):
+    """A worker's cached scene_gt / scene_camera of a scene."""
+    cache = _STATE["scenes"]
+    if scene_id not in cache:
+        cache.clear()
+        sdir = bop.scene_dir(_STATE["dataset"], _STATE["split"], scene_id)
+        gts = bop.read_scene_gt(sdir / "scene_gt.json")
+        cache[scene_id] = (gts, bop.read_scene_camera(sdir / "scene_camera.json"))
+        _check_image_size(scene_id, min(gts))
+    return cache[scene_id]
+
+
+def _check_image_size(scene_id: int, im_id: int) -> None:
+    """The scene's first image must have camera.json's size (else masks would not line up)."""
+    for kind in ("rgb", "gray"):
+        p = bop.image_path(_STATE["dataset"], _STATE["split"], scene_id, im_id, kind)
+        if p.exists():
+            img = bop.read_image(p)
+            if img.shape[:2] != (_STATE["height"], _STATE["width"]):
+                raise FormatError(f"image is {img.shape[1]} x {img.shape[0]} but camera.json says "
+                                  f"{_STATE['width']} x {_STATE['height']}", path=p)
+            return
+
+
+def complete_image(job: ImageJob) -> tuple[int, int]:
+    """Compute and write one image's missing outputs (in a worker)."""
+    st = _STATE
+    dataset, split, W, H = st["dataset"], st["split"], st["width"], st["height"]
+    gts, cams = _scene(job.scene_id)
+    poses = gts[job.im_id]
+    if job.im_id not in cams:
+        raise FormatError(f"image {job.im_id} has GT but no camera entry",
+                          path=bop.scene_dir(dataset, split, job.scene_id) / "scene_camera.json")
+    cam = cams[job.im_id]
+    K = cam.K
+    for g in poses:
+        if g.obj_id not in st["models"]:
+            raise FormatError(f"image {job.im_id}: object {g.obj_id} has no model",
+                              path=bop.scene_dir(dataset, split, job.scene_id) / "scene_gt.json")
+    depth_path = bop.image_path(dataset, split, job.scene_id, job.im_id, "depth")
+    renders = gtinfo.render_instances(st["renderer"], K, poses)
+    if depth_path.exists():
+        scene_depth = bop.read_depth(depth_path, cam.depth_scale)
+        if scene_depth.shape != (H, W):
+            raise FormatError(f"depth image is {scene_depth.shape[1]} x {scene_depth.shape[0]} but camera.json says "
+                              f"{W} x {H}", path=depth_path)
+    else:
+        scene_depth = gtinfo.scene_depth_from_renders(renders, W, H)
+    exact = gtinfo.image_gt(renders, scene_depth, K, st["delta"])
+    if st["renderer_bop"] is not None:
+        gts_conv = gtinfo.image_gt(gtinfo.render_instances(st["renderer_bop"], K, poses), scene_depth, K, st["delta"])
+    else:
+        gts_conv = exact
+    for gt_id, (g, pose) in enumerate(zip(gts_conv, poses)):
+        if job.masks:
+            p = bop.mask_path(dataset, split, job.scene_id, job.im_id, gt_id)
+            if st_overwrite(p):
+                bop.write_mask(p, g.mask)
+        if job.masks_visib:
+            p = bop.mask_path(dataset, split, job.scene_id, job.im_id, gt_id, visib=True)
+            if st_overwrite(p):
+                bop.write_mask(p, g.mask_visib)
+        if job.obj_coords:
+            p = objcoords_path(dataset, split, job.scene_id, job.im_id, gt_id)
+            if st_overwrite(p):
+                oc = gtinfo.object_coordinates(renders[gt_id], exact[gt_id].mask_visib, K, pose,
+                                               st["models"][pose.obj_id].info)
+                write_objcoords(p, oc)
+    if job.info:
+        jobs.write_record(jobs.record_path(dataset, split, job.scene_id, job.im_id), None, None,
+                          [g.info for g in gts_conv])
+    return job.scene_id, job.im_id
+
+
+def st_overwrite(path: Path) -> bool:
+    """Write ``path``? Yes if it is missing or the run overwrites."""
+    return _STATE.get("overwrite", False) or not path.exists()
+
+
+def _finalize_info(plan: DatasetPlan, scene_id: int) -> None:
+    infos = {}
+    for im_id in plan.images_per_scene[scene_id]:
+        infos[im_id] = jobs.read_record(jobs.record_path(plan.dataset, plan.split, scene_id, im_id))["scene_gt_info"]
+    bop.write_scene_gt_info(bop.scene_dir(plan.dataset, plan.split, scene_id) / "scene_gt_info.json", infos)
+
+
+def _write_targets(plan: DatasetPlan) -> Path:
+    targets = []
+    for scene_id in bop.scene_ids(plan.dataset, plan.split):
+        sdir = bop.scene_dir(plan.dataset, plan.split, scene_id)
+        gts = bop.read_scene_gt(sdir / "scene_gt.json")
+        infos = bop.read_scene_gt_info(sdir / "scene_gt_info.json")
+        for im_id in sorted(gts):
+            if im_id not in infos or len(infos[im_id]) != len(gts[im_id]):
+                raise FormatError(f"image {im_id}: scene_gt_info does not match scene_gt", path=sdir / "scene_gt_info.json")
+            targets += gtinfo.image_targets(scene_id, im_id, gts[im_id], infos[im_id])
+    path = plan.dataset / TARGETS_NAME
+    bop.write_targets(path, targets)
+    return path
+
+
+def run_dataset(plan: DatasetPlan, workers: int = 1) -> Iterator[tuple[int, int]]:
+    """Complete the plan's images (yielding (scene_id, im_id) as each is done), then write the
+    scene_gt_info.json of scenes that lacked it and, if planned, the test targets."""
+    remaining = {s: 0 for s in plan.scenes_info}
+    for j in plan.jobs:
+        if j.info:
+            remaining[j.scene_id] += 1
+    for s, n in remaining.items():
+        if n == 0:
+            _finalize_info(plan, s)
+    init_args = (str(plan.models_dir), plan.width, plan.height, plan.pixel_convention, str(plan.dataset), plan.split,
+                 plan.delta)
+    work = _Work(plan.overwrite)
+    for scene_id, im_id in jobs.run_jobs(plan.jobs, work, _init_worker, init_args, workers):
+        if scene_id in remaining:
+            remaining[scene_id] -= 1
+            if remaining[scene_id] == 0:
+                _finalize_info(plan, scene_id)
+        yield scene_id, im_id
+    if plan.write_targets:
+        _write_targets(plan)
+
+
+class _Work:
+    """Picklable job function carrying the overwrite flag into the workers."""
+
+    def __init__(self, overwrite: bool):
+        self.overwrite = overwrite
+
+    def __call__(self, job: ImageJob) -> tuple[int, int]:
+        _STATE["overwrite"] = self.overwrite
+        return complete_image(job)
+
+
+__all__ = ["plan_dataset", "run_dataset", "DatasetPlan", "ImageJob", "TARGETS_NAME"]
