@@ -38,6 +38,7 @@ from . import symmetry as _symmetry  # noqa: E402,F401
 from . import demo as _demo  # noqa: E402,F401
 from . import eval as _eval  # noqa: E402,F401
 from . import toy as _toy  # noqa: E402,F401
+from . import train as _train  # noqa: E402,F401
 from .models import models_app  # noqa: E402
 app.add_typer(models_app, name="models")
 from . import render_gt as _render_gt  # noqa: E402,F401

@@ -206,6 +206,8 @@ def _train_all(cfg: TrainRunConfig, dist: Dist, resume: bool, progress: Progress
             raise ConfigError("this folder already holds a run; pass --resume to continue it, or choose another "
                               "out folder", path=out)
         _check_resume_config(load_yaml(saved_cfg), cfg, saved_cfg)
+    if dist.world > 1:
+        torch.distributed.barrier()  # every rank has checked the folder before rank 0 writes to it
     if dist.main:
         out.mkdir(parents=True, exist_ok=True)
         if not saved_cfg.is_file():
@@ -268,7 +270,7 @@ def _train_network(cfg: TrainRunConfig, dist: Dist, name: str, index: int, count
                 "symmetries": {str(o): spec_to_dict(specs[o]) for o in obj_ids},
                 "coord_scale_mm": [float(scales[o]) for o in obj_ids], "config": to_dict(cfg),
                 "model": model.state_dict(), "optimizer": opt.state_dict(), "rng": _rng_state(),
-                "world_size": dist.world, "parameters": n_params, "torch_version": torch.__version__})
+                "world_size": dist.world, "parameters": n_params, "torch_version": str(torch.__version__)})
         if dist.world > 1:
             torch.distributed.barrier()
 

@@ -1,0 +1,51 @@
+"""DistributedDataParallel under torchrun: 2 CPU processes (gloo) train a few steps and end with the
+same weights on both ranks."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import torch
+
+from cslpose_cli.nn.run import read_checkpoint
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+
+SCRIPT = textwrap.dedent("""
+    import os, sys, torch
+    from cslpose_cli.config import load_train_config
+    from cslpose_cli.nn.train import train
+    cfg = load_train_config(sys.argv[1], sys.argv[3:])
+    (net,) = train(cfg)
+    torch.save(net.model.state_dict(), os.path.join(sys.argv[2], f"rank{os.environ['RANK']}.pt"))
+""")
+
+
+def test_two_cpu_processes_hold_identical_weights(tmp_path):
+    from _train_tiny import make_tiny_dataset
+
+    root = make_tiny_dataset(tmp_path / "ds", n_images=4)
+    script = tmp_path / "ddp_train.py"
+    script.write_text(SCRIPT)
+    out = tmp_path / "run"
+    sets = [f"data.dataset={root}", f"out={out}", "train.unit=steps", "train.pretrain=2", "train.finetune=1",
+            "train.batch_size=2", "data.workers=0", "train.log_every=1", "data.objects=[1]", "train.threads=1"]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+                           str(script), str(CONFIGS / "cpu.yaml"), str(tmp_path), *sets],
+                          capture_output=True, text=True, timeout=300, env=env)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    # The ranks load different samples (disjoint slices of every step), so equal weights mean that
+    # the gradients were averaged.
+    w0 = torch.load(tmp_path / "rank0.pt", weights_only=True)
+    w1 = torch.load(tmp_path / "rank1.pt", weights_only=True)
+    assert set(w0) == set(w1) and all(torch.equal(w0[k], w1[k]) for k in w0)
+    ckpt = read_checkpoint(out / "obj_000001" / "checkpoint.pt")
+    assert ckpt["world_size"] == 2 and ckpt["step"] == 3 and all(torch.equal(ckpt["model"][k], w0[k]) for k in w0)
+    lines = [json.loads(s) for s in (out / "obj_000001" / "metrics.jsonl").read_text().splitlines()]
+    assert [m["step"] for m in lines] == [1, 2, 3] and all(m["world_size"] == 2 for m in lines)

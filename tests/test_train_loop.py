@@ -1,0 +1,142 @@
+"""Training end to end on a tiny dataset the test makes: every preset, overfitting, exact resume, CLI."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+import torch
+
+from cslpose_cli.config import AugmentConfig, CropConfig, DataConfig, LossConfig, ModelConfig, load_train_config
+from cslpose_cli.errors import ConfigError
+from cslpose_cli.nn import data as D
+from cslpose_cli.nn.losses import SymmetryTable, compute_losses
+from cslpose_cli.nn.model import build_model
+from cslpose_cli.nn.run import load_run, read_checkpoint
+from cslpose_cli.nn.train import StopTraining, train
+
+torch.set_num_threads(2)
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+PRESETS = sorted(p.name for p in CONFIGS.glob("*.yaml"))
+FAST = ["train.unit=steps", "train.pretrain=1", "train.finetune=1", "train.batch_size=2", "data.workers=0",
+        "train.log_every=1"]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    from _train_tiny import make_tiny_dataset
+
+    return make_tiny_dataset(tmp_path_factory.mktemp("tiny") / "ds", n_images=6)
+
+
+def _cfg(preset: str, dataset: Path, out: Path, *extra: str):
+    return load_train_config(CONFIGS / preset, [f"data.dataset={dataset}", f"out={out}", *FAST, *extra])
+
+
+def _metrics(path: Path) -> list[dict]:
+    return [json.loads(line) for line in path.read_text().splitlines()]
+
+
+def test_presets_exist():
+    assert {"paper.yaml", "cpu.yaml", "cpu-plain.yaml", "cpu-pmos.yaml", "cpu-imos.yaml"} <= set(PRESETS)
+
+
+@pytest.mark.parametrize("preset", PRESETS)
+def test_every_preset_trains_two_steps(preset, dataset, tmp_path):
+    cfg = _cfg(preset, dataset, tmp_path / "run", "data.objects=[1, 4]")
+    (net1, net4) = train(cfg)
+    assert (net1.name, net4.name) == ("obj_000001", "obj_000004") and net1.finished and net1.step == 2
+    lines = _metrics(tmp_path / "run" / "obj_000001" / "metrics.jsonl")
+    assert [m["phase"] for m in lines] == [1, 2]
+    assert all(math.isfinite(m["loss"]) for m in lines) and "nll" in lines[1] and "nll" not in lines[0]
+    ckpt = read_checkpoint(tmp_path / "run" / "obj_000004" / "checkpoint.pt")
+    assert ckpt["finished"] and ckpt["step"] == 2 and ckpt["method"] == cfg.train.method
+    assert ckpt["symmetries"]["4"]["point"] == pytest.approx([10.0, 0.0, 0.0])  # the offset axis is kept
+    run = load_run(tmp_path / "run", require_finished=True)
+    net, k = run.network_for(4)
+    S = run.input_size
+    with torch.no_grad():
+        out = net.model(torch.zeros(1, 1, S, S), torch.tensor([k]))
+    assert out["seg"].shape == (1, 1, S // 2, S // 2) and run.output_size == S // 2
+    assert torch.equal(next(iter(net.model.state_dict().values())), next(iter(net4.model.state_dict().values())))
+
+
+def test_one_network_shared_by_all_objects(dataset, tmp_path):
+    cfg = _cfg("cpu-pmos.yaml", dataset, tmp_path / "run", "train.share_objects=true")
+    (net,) = train(cfg)
+    assert net.name == "shared" and net.obj_ids == [1, 2, 3, 4] and net.model.n_objects == 4
+    run = load_run(tmp_path / "run")
+    assert run.network_for(3)[1] == 2 and run.obj_ids == [1, 2, 3, 4]
+
+
+def test_a_fixed_tiny_batch_is_overfitted(dataset):
+    """60 Adam steps on 4 fixed crops (no augmentation): the phase-1 loss falls at least 10-fold."""
+    torch.manual_seed(0)
+    data = DataConfig(dataset=str(dataset), workers=0, objects=[1])
+    insts = D.index_instances(data, "csl")
+    specs = D.object_symmetries(data, insts)
+    ds = D.CropDataset(insts, [1], specs, "csl", data, CropConfig(input_size=32), AugmentConfig(enabled=False),
+                       seed=0, train=False)
+    batch = torch.utils.data.default_collate([ds[p] for p in range(4)])
+    model = build_model(ModelConfig(widths=[16, 16, 32, 32], dense_layers=[1, 1, 1, 1], growth=[8, 8, 8, 8],
+                                    decoder_widths=[32, 16, 16], decoder_layers=[1, 1, 1],
+                                    decoder_growth=[8, 8, 8], decoders="shared"), "csl", 1, [40.0])
+    opt = torch.optim.Adam(model.parameters(), lr=2e-3, amsgrad=True)
+    table = SymmetryTable.build([specs[1]], 36)
+    scale = torch.full((4,), 40.0)
+    losses = []
+    for _ in range(60):
+        parts = compute_losses(model(batch["image"], batch["obj_index"]), batch, "csl", 1, table, LossConfig(), scale)
+        opt.zero_grad()
+        parts["loss"].backward()
+        opt.step()
+        losses.append(parts["loss"].item())
+    assert losses[-1] < losses[0] / 10, (losses[0], losses[-1])
+
+
+def test_resume_after_an_interruption_gives_the_same_weights(dataset, tmp_path):
+    over = ["train.pretrain=2", "train.finetune=3", "train.checkpoint_every=2", "data.objects=[2]"]
+    full = train(_cfg("cpu.yaml", dataset, tmp_path / "a", *over))[0]
+
+    def kill_at_3(ev):
+        if ev["step"] == 3:
+            raise StopTraining
+
+    # The interrupted run also loads with a worker process: the sample stream must not depend on it.
+    cfg_b = _cfg("cpu.yaml", dataset, tmp_path / "b", *over, "data.workers=1")
+    with pytest.raises(StopTraining):
+        train(cfg_b, progress=kill_at_3)
+    assert read_checkpoint(tmp_path / "b" / "obj_000002" / "checkpoint.pt")["step"] == 2
+    with pytest.raises(ConfigError, match="--resume"):
+        train(cfg_b)
+    with pytest.raises(ConfigError, match="train.lr"):
+        train(_cfg("cpu.yaml", dataset, tmp_path / "b", *over, "train.lr=0.1"), resume=True)
+    resumed = train(cfg_b, resume=True)[0]
+    assert resumed.step == full.step == 5
+    a, b = full.model.state_dict(), resumed.model.state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    keys = ("step", "phase", "loss", "seg", "star", "dash", "nll")
+    ma = [{k: m.get(k) for k in keys} for m in _metrics(tmp_path / "a" / "obj_000002" / "metrics.jsonl")]
+    mb = [{k: m.get(k) for k in keys} for m in _metrics(tmp_path / "b" / "obj_000002" / "metrics.jsonl")]
+    assert ma == mb and [m["step"] for m in ma] == [1, 2, 3, 4, 5]
+    # A finished run resumes to nothing.
+    assert train(cfg_b, resume=True)[0].step == 5
+
+
+def test_cli_trains_and_reports_bad_configs_in_one_line(dataset, tmp_path, cli):
+    out = tmp_path / "run"
+    sets = [a for s in FAST + ["data.objects=[3]"] for a in ("--set", s)]
+    proc = cli("train", CONFIGS / "cpu-imos.yaml", "--dataset", dataset, "--out", out, *sets)
+    assert proc.returncode == 0, proc.stderr
+    assert "obj_000003" in proc.stdout and "done" in proc.stdout
+    assert load_train_config(out / "config.yaml").train.method == "imos"
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("train:\n  batch_sise: 4\n")
+    proc = cli("train", bad, "--dataset", dataset, "--out", tmp_path / "x")
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr
+    assert "unknown key 'train.batch_sise' (did you mean 'train.batch_size'?)" in proc.stderr
+    assert str(bad) in proc.stderr and not (tmp_path / "x").exists()
+    proc = cli("train", CONFIGS / "cpu.yaml", "--dataset", tmp_path / "nowhere", "--out", tmp_path / "y")
+    assert proc.returncode == 1 and "split folder not found" in proc.stderr
