@@ -125,3 +125,39 @@ def test_train_run_is_deterministic():
         np.testing.assert_array_equal(a1["pred_test"], a2["pred_test"])
     r3, _ = train_run("csl_image_mae", 8, cfg)  # another seed, another initialisation
     assert r3["final_train_loss"] != r1["final_train_loss"]
+
+
+# ------------------------------------------------------------------------------------ the command
+HEADER = "| output | loss | angle error (ours) | pixel error (ours) | angle error (paper) | pixel error (paper) |"
+
+
+def test_cli_quick_study_table_checks_and_resume(tmp_path):
+    out = tmp_path / "toy"
+    runner = CliRunner()
+    res = runner.invoke(app, ["toy", "--quick", "--out", str(out), "--jobs", "2"])
+    assert res.exit_code == 0, res.output
+    md = (out / "table1.md").read_text()
+    assert HEADER in md and md.count("\n| ") == 8  # header + 7 rows
+    doc = json.loads((out / "runs.json").read_text())
+    assert doc["schema"] == "cslpose.toy/1" and len(doc["runs"]) == 7 * 3 and len(doc["table"]) == 7
+    table = {t["row"]: t for t in doc["table"]}
+    for csl, mos in [("csl_vector_ae", "angle_mos_ae"), ("csl_vector_ae", "vector_mos_ae"),
+                     ("csl_image_mae", "po_pmos_mae"), ("csl_image_mae", "po_imos_mae")]:
+        assert table[csl]["angle_error"] < table[mos]["angle_error"], (csl, mos, table[csl], table[mos])
+    for t in doc["table"]:  # the reported run is the median by final training loss
+        losses_ = sorted(r["final_train_loss"] for r in doc["runs"] if r["row"] == t["row"])
+        med = next(r for r in doc["runs"] if r["row"] == t["row"] and r["seed"] == t["median_seed"])
+        assert med["final_train_loss"] == losses_[1]
+        assert (t["pixel_error"] is None) == (t["group"] == "pose")
+    for name in ["fig2.png", "fig2_inputs.png"] + [f"fig2_{k}.png" for k in table]:
+        assert (out / name).stat().st_size > 10_000
+    # rerun: every run is recorded, nothing is retrained, the same figures come out
+    res2 = runner.invoke(app, ["toy", "--quick", "--out", str(out), "--no-plots"])
+    assert res2.exit_code == 0 and "resuming: 21 runs" in res2.output and "0 to train" in res2.output
+    assert json.loads((out / "runs.json").read_text())["runs"] == doc["runs"]
+
+
+def test_cli_rejects_unknown_row(tmp_path):
+    res = CliRunner().invoke(app, ["toy", "--rows", "csl_vector_ae,bogus", "--out", str(tmp_path)])
+    assert res.exit_code == 1 and "bogus" in res.output and "Traceback" not in res.output
+    assert not (tmp_path / "runs.json").exists()

@@ -19,21 +19,19 @@ DEFAULT_OUT = Path("docs/results/toy")
 @handle_errors
 def toy_cmd(
     quick: bool = typer.Option(False, "--quick", help="Fewer runs and steps (same code path): a check in ~1-3 min."),
-    out: Optional[Path] = typer.Option(None, "--out", help="Output folder [default: docs/results/toy, with --quick docs/results/toy/quick]."),
-    runs: Optional[int] = typer.Option(None, "--runs", min=1, help="Seeds per row [default: 11, with --quick 3]."),
-    steps: Optional[int] = typer.Option(None, "--steps", min=1, help="Training steps per run for both groups [default: the study's per-group budget]."),
+    out: Optional[Path] = typer.Option(None, "--out", help="Output folder (default: docs/results/toy; with --quick: docs/results/toy/quick)."),
+    runs: Optional[int] = typer.Option(None, "--runs", min=1, help="Seeds per row (default: 11; with --quick: 3)."),
+    steps: Optional[int] = typer.Option(None, "--steps", min=1, help="Training steps per run for both groups (default: the study's per-group budget; see docs/toy.md)."),
     seed: int = typer.Option(0, "--seed", help="Run r of a row uses seed S + r."),
-    rows: Optional[List[str]] = typer.Option(None, "--rows", help="Rows to train (repeat or comma-separate) [default: all seven]."),
+    rows: Optional[List[str]] = typer.Option(None, "--rows", help="Rows to train (repeat or comma-separate) (default: all seven)."),
     jobs: int = typer.Option(2, "--jobs", min=1, help="Training processes (one torch thread each)."),
     plots: bool = typer.Option(True, "--plots/--no-plots", help="Write the Fig. 2-like PNGs."),
 ) -> None:
     """Train the seven output representations / losses of Table I and write the table and plots.
 
-    Each row is trained --runs times (seeds); the run with the median final training loss is
-    reported. Finished runs are recorded in OUT/runs.json and skipped when the command is rerun,
-    so an interrupted study resumes. Writes OUT/table1.md, OUT/runs.json, OUT/fig2*.png.
-    Rows: norm_angle_ae, angle_mos_ae, vector_mos_ae, csl_vector_ae, po_pmos_mae, po_imos_mae,
-    csl_image_mae.
+    Each row is trained --runs times (seeds); the run with the median final training loss is reported. Finished runs are recorded in OUT/runs.json and skipped when the command is rerun, so an interrupted study resumes. Writes OUT/table1.md, OUT/runs.json and OUT/fig2*.png.
+
+    Rows: norm_angle_ae, angle_mos_ae, vector_mos_ae, csl_vector_ae, po_pmos_mae, po_imos_mae, csl_image_mae.
     """
     from ..toy.study import ROW_BY_KEY, ToyStudy, study_config
 

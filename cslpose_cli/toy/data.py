@@ -40,7 +40,7 @@ class ToyScene:
     order: int = 6
     width: int = 64
     distance: float = 3.0
-    fill: float = 0.95
+    fill: float = 0.85
     supersample: int = 4
     ambient: float = 0.3
 

@@ -60,11 +60,12 @@ class StudyConfig:
     """Everything that determines the results (saved in runs.json; a change starts afresh)."""
 
     runs: int = 11  # seeds per row
-    steps_pose: int = 1000  # full-batch Adam steps per run, angle/vector rows (encoder-head CNN)
-    steps_image: int = 1000  # full-batch Adam steps per run, image rows (encoder/decoder)
+    steps_pose: int = 600  # full-batch Adam steps per run, angle/vector rows (encoder-head CNN)
+    steps_image: int = 800  # full-batch Adam steps per run, image rows (encoder/decoder)
     seed: int = 0  # run r of a row uses seed + r
-    lr: float = 2e-3  # Adam learning rate, cosine-decayed to 0 over the steps
-    widths: tuple[int, ...] = (8, 16, 32, 32)  # channels per encoder level (both networks)
+    lr: float = 5e-3  # Adam learning rate, cosine-decayed to 0 over the steps
+    widths_pose: tuple[int, ...] = (8, 16, 32, 32)  # channels per encoder level, encoder-head CNN
+    widths_image: tuple[int, ...] = (16, 32, 32, 32)  # channels per level, encoder/decoder (and its decoder)
     hidden: int = 128  # width of the encoder-head's fully connected layers
     activation: str = "selu"  # after every conv / hidden layer (as the authors' networks)
     scene: data.ToyScene = field(default_factory=data.ToyScene)
@@ -79,14 +80,15 @@ class StudyConfig:
             raise ConfigError("runs and steps must be >= 1")
         if self.activation not in ACTIVATIONS:
             raise ConfigError(f"unknown activation {self.activation!r} ({', '.join(ACTIVATIONS)})", entry="activation")
-        if self.scene.width % 2 ** (len(self.widths) - 1):
-            raise ConfigError("scene width must be divisible by 2**(levels - 1)", entry="widths")
+        for w in (self.widths_pose, self.widths_image):
+            if self.scene.width % 2 ** (len(w) - 1):
+                raise ConfigError("scene width must be divisible by 2**(levels - 1)", entry="widths")
 
     def result_dict(self) -> dict:
         """The settings that change a run's result (not runs/rows, which only select runs)."""
         d = dataclasses.asdict(self)
         d.pop("runs"), d.pop("rows")
-        d["widths"] = list(self.widths)
+        d["widths_pose"], d["widths_image"] = list(self.widths_pose), list(self.widths_image)
         return d
 
     def steps_for(self, row: Row) -> int:
@@ -96,7 +98,7 @@ class StudyConfig:
         return hashlib.sha1(json.dumps(self.result_dict(), sort_keys=True).encode()).hexdigest()[:12]
 
 
-QUICK = {"runs": 3, "steps_pose": 250, "steps_image": 250}
+QUICK = {"runs": 3, "steps_pose": 150, "steps_image": 200}  # --quick: same code path, ~1/4 the work
 
 
 def study_config(quick: bool = False, runs: int | None = None, steps: int | None = None, seed: int = 0,
@@ -147,9 +149,9 @@ def loss_fn(row: Row, order: int) -> Callable[[torch.Tensor, torch.Tensor], torc
 def make_model(row: Row, cfg: StudyConfig) -> torch.nn.Module:
     """The group's network for ``row`` (freshly initialised from torch's current RNG state)."""
     if row.group == "image":
-        return EncoderDecoder(2, cfg.widths, cfg.activation)
+        return EncoderDecoder(2, cfg.widths_image, cfg.activation)
     out_dim = 1 if row.key in ("norm_angle_ae", "angle_mos_ae") else 2
-    return EncoderHead(out_dim, cfg.scene.width, cfg.widths, cfg.hidden, cfg.activation)
+    return EncoderHead(out_dim, cfg.scene.width, cfg.widths_pose, cfg.hidden, cfg.activation)
 
 
 # ------------------------------------------------------------------------------ angle recovery
@@ -187,42 +189,50 @@ def lookup_table(row: Row, scene: data.ToyScene, step: float = math.pi / 1800) -
     return LookupTable(angles, images, period, per_pixel_min=pmos, order=scene.order)
 
 
-def _table_distances(pred: np.ndarray, table: LookupTable) -> np.ndarray:
-    """Sum over pixels of squared distances, ``(n, W, 2)`` x table -> ``(n, T)`` float64."""
-    if not table.per_pixel_min:
-        p = pred.reshape(len(pred), -1)
-        tab = table.images.reshape(len(table.images), -1)
-        return (p * p).sum(1)[:, None] + (tab * tab).sum(1)[None] - 2.0 * p @ tab.T
-    # min_k |R_k y - y_hat|^2 = |y|^2 + |y_hat|^2 - 2 max_k y_hat . R_k y, per pixel
-    p = torch.from_numpy(pred).permute(1, 0, 2)  # (W, n, 2)
-    best = None
-    for R in losses.rotations(table.order, torch.float64):
-        tab = torch.from_numpy(table.images) @ R.T  # rows R y, (T, W, 2)
-        dot = torch.bmm(p, tab.permute(1, 2, 0))  # (W, n, T)
-        best = dot if best is None else torch.maximum(best, dot)
-    sq = (p * p).sum(-1).sum(0)[:, None] + (torch.from_numpy(table.images) ** 2).sum((1, 2))[None]
-    return (sq - 2.0 * best.sum(0)).numpy()
+def _distances(pred: np.ndarray, cand: np.ndarray, per_pixel_min: bool, order: int) -> np.ndarray:
+    """Summed squared pixel distances of predictions ``(n, W, 2)`` to candidates ``(n or 1, C, W, 2)``: ``(n, C)``.
+
+    With ``per_pixel_min`` each pixel's distance is to the nearest symmetric equivalent of the
+    candidate's pixel (the candidates then hold unit object points, as p^O images do):
+    min_k |Rot(k theta) y - y_hat|^2 = 1 + |y_hat|^2 - 2 |y_hat| cos(d), d = their angle difference
+    reduced modulo theta into [-theta/2, theta/2].
+    """
+    if not per_pixel_min:
+        return ((pred[:, None] - cand) ** 2).sum((-1, -2))
+    theta = 2.0 * math.pi / order
+    phi = np.arctan2(cand[..., 1], cand[..., 0])  # (n|1, C, W)
+    psi = np.arctan2(pred[..., 1], pred[..., 0])[:, None]  # (n, 1, W)
+    r = np.linalg.norm(pred, axis=-1)[:, None]
+    d = np.mod(psi - phi + 0.5 * theta, theta) - 0.5 * theta
+    return (1.0 + r * r - 2.0 * r * np.cos(d)).sum(-1)
 
 
-def angles_from_images(pred: np.ndarray, table: LookupTable, chunk: int = 256) -> np.ndarray:
+def angles_from_images(pred: np.ndarray, table: LookupTable, coarse: int = 10, chunk: int = 128) -> np.ndarray:
     """Disc angle of each predicted image by comparison with the table, with interpolation.
 
-    pred: ``(N, W, 2)`` predicted images (the table's representation). The best table entry by the
+    pred: ``(N, W, 2)`` predicted images (the table's representation). Search: every ``coarse``-th
+    table entry first, then every entry within one coarse step of the best; the best entry by the
     summed squared pixel distance is refined by a parabola through it and its two neighbours
     (circularly). Returns ``(N,)`` float64 angles in rad within ``[0, period)``.
     """
     pred = np.asarray(pred, np.float64)
     T = len(table.angles)
     step = table.period / T
+    coarse = max(1, min(coarse, T // 4))
+    tab_coarse = table.images[::coarse][None]  # (1, Tc, W, 2)
+    offsets = np.arange(-coarse - 1, coarse + 2)  # fine candidates (+1 each side for the parabola)
     out = np.empty(len(pred))
     for s in range(0, len(pred), chunk):
-        d = _table_distances(pred[s:s + chunk], table)  # (n, T)
-        j = d.argmin(1)
-        rows = np.arange(len(d))
-        e_m, e_0, e_p = d[rows, (j - 1) % T], d[rows, j], d[rows, (j + 1) % T]
+        p = pred[s:s + chunk]
+        jc = _distances(p, tab_coarse, table.per_pixel_min, table.order).argmin(1) * coarse
+        idx = (jc[:, None] + offsets[None]) % T  # (n, C)
+        d = _distances(p, table.images[idx], table.per_pixel_min, table.order)
+        best = d[:, 1:-1].argmin(1) + 1
+        rows = np.arange(len(p))
+        e_m, e_0, e_p = d[rows, best - 1], d[rows, best], d[rows, best + 1]
         curv = e_m - 2.0 * e_0 + e_p
         off = np.where(curv > 0, 0.5 * (e_m - e_p) / np.where(curv > 0, curv, 1.0), 0.0)
-        out[s:s + chunk] = np.mod(table.angles[j] + np.clip(off, -0.5, 0.5) * step, table.period)
+        out[s:s + chunk] = np.mod(table.angles[idx[rows, best]] + np.clip(off, -0.5, 0.5) * step, table.period)
     return out
 
 
@@ -386,8 +396,8 @@ class ToyStudy:
                 self.discarded = len(runs)
         self.seeds = [cfg.seed + r for r in range(cfg.runs)]
         todo = [(k, s) for k in cfg.rows for s in self.seeds if (k, s) not in self.records]
-        # the slow image runs first, so that two workers finish together
-        self.todo = sorted(todo, key=lambda ks: ROW_BY_KEY[ks[0]].group != "image")
+        # seed by seed (an interrupted study has every row), the slow image runs first within a seed
+        self.todo = sorted(todo, key=lambda ks: (ks[1], ROW_BY_KEY[ks[0]].group != "image"))
 
     @property
     def pending(self) -> int:
