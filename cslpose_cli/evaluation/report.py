@@ -64,9 +64,9 @@ def write_errors_csv(path: Path, result: EvalResult, dataset: EvalDataset) -> in
             est = result.estimates[ei]
             for j, gi in enumerate(case.gt_ids):
                 w.writerow([t.scene_id, t.im_id, t.obj_id, est.line, f"{est.score:.6g}", i, int(gi),
-                            f"{infos[gi].visib_fract:.4f}", f"{errs.mssd[i, j]:.6g}", f"{norm['mssd'][i, j]:.6g}",
-                            f"{errs.mspd[i, j]:.6g}", f"{norm['mspd'][i, j]:.6g}",
-                            *(f"{v:.6g}" for v in errs.vsd[i, j])])
+                            f"{infos[gi].visib_fract:.4f}", f"{errs.mssd[i, j]:.10g}", f"{norm['mssd'][i, j]:.10g}",
+                            f"{errs.mspd[i, j]:.10g}", f"{norm['mspd'][i, j]:.10g}",
+                            *(f"{v:.10g}" for v in errs.vsd[i, j])])
                 rows += 1
     write_text_atomic(path, buf.getvalue())
     return rows
