@@ -17,10 +17,24 @@ def diameter(vertices: np.ndarray) -> float:
         v = v[ConvexHull(v).vertices]
     except (QhullError, ValueError):  # flat or degenerate: fall back to all vertices
         pass
-    if len(v) > 8000:  # bound the memory of the pairwise distances: blocks of rows
-        return float(max(np.sqrt(((v[i:i + 2000, None] - v[None]) ** 2).sum(-1)).max()
-                         for i in range(0, len(v), 2000)))
-    return float(pdist(v).max()) if len(v) > 1 else 0.0
+    if len(v) <= 2000:
+        return float(pdist(v).max()) if len(v) > 1 else 0.0
+    # Many hull vertices (smooth convex shapes): a lower bound from farthest-point hops, then only
+    # the points that can reach beyond it (|p - m| + max|q - m| >= bound), in blocks of rows with
+    # squared distances from one matrix product; the best pair of each block is measured again.
+    v = v - v.mean(axis=0)
+    i, best = 0, 0.0
+    for _ in range(4):
+        j = int(np.argmax(((v - v[i]) ** 2).sum(1)))
+        best, i = max(best, float(np.linalg.norm(v[j] - v[i]))), j
+    norm = np.linalg.norm(v, axis=1)
+    v = v[norm + norm.max() >= best * (1 - 1e-9)]
+    sq = (v ** 2).sum(1)
+    for s in range(0, len(v), 2000):
+        d2 = sq[s:s + 2000, None] + sq[None] - 2.0 * (v[s:s + 2000] @ v.T)
+        a, b = np.unravel_index(int(np.argmax(d2)), d2.shape)
+        best = max(best, float(np.linalg.norm(v[s + a] - v[b])))
+    return best
 
 
 def basic_model_info(vertices: np.ndarray) -> ModelInfo:
