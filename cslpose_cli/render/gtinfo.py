@@ -95,15 +95,15 @@ def _clip_window(window, width: int, height: int) -> tuple[int, int, int, int]:
     return max(x, 0), max(y, 0), min(x + w, width), min(y + h, height)
 
 
-def instance_gt(render: InstanceRender, dist_scene: np.ndarray, K: np.ndarray, delta: float = DEFAULT_DELTA
+def instance_gt(render: InstanceRender, scene_depth: np.ndarray, K: np.ndarray, delta: float = DEFAULT_DELTA
                 ) -> InstanceGt:
     """scene_gt_info entry and masks of one instance from its amodal render.
 
     render: the instance alone (window within the amodal region, see :func:`amodal_region`);
-    dist_scene: (H, W) float distance image of the scene (from the dataset's depth, or rendered).
-    Work is confined to the instance's window.
+    scene_depth: (H, W) depth of the scene, mm (from the dataset's depth image, or rendered).
+    Distances are computed in the instance's window only.
     """
-    H, W = dist_scene.shape
+    H, W = scene_depth.shape
     mask = np.zeros((H, W), bool)
     visib = np.zeros((H, W), bool)
     x0, y0, x1, y1 = _clip_window(render.window, W, H)
@@ -112,7 +112,7 @@ def instance_gt(render: InstanceRender, dist_scene: np.ndarray, K: np.ndarray, d
         rx, ry = render.window[:2]
         d = render.depth[y0 - ry:y1 - ry, x0 - rx:x1 - rx]
         dist_gt = depth_to_distance(d, K, (x0, y0))
-        ds = dist_scene[y0:y1, x0:x1]
+        ds = depth_to_distance(scene_depth[y0:y1, x0:x1], K, (x0, y0))
         mask[y0:y1, x0:x1] = dist_gt > 0
         visib[y0:y1, x0:x1] = visible_mask(ds, dist_gt, delta)
         px_valid = int(np.count_nonzero(ds[dist_gt > 0] > 0))
@@ -145,8 +145,7 @@ def scene_depth_from_renders(renders: Sequence[InstanceRender], width: int, heig
 def image_gt(renders: Sequence[InstanceRender], scene_depth: np.ndarray, K: np.ndarray,
              delta: float = DEFAULT_DELTA) -> list[InstanceGt]:
     """Masks and scene_gt_info entries of every instance of an image (scene_depth (H, W) mm)."""
-    dist_scene = depth_to_distance(scene_depth, K)
-    return [instance_gt(r, dist_scene, K, delta) for r in renders]
+    return [instance_gt(r, scene_depth, K, delta) for r in renders]
 
 
 def image_targets(scene_id: int, im_id: int, poses: Sequence[GtPose], infos: Sequence[GtInfo],

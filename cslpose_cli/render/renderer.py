@@ -484,10 +484,15 @@ class Renderer:
         nearest = np.full((H, W), np.inf, np.float32)
         index = np.full((H, W), -1, np.int32)
         for k, ir in enumerate(renders):
-            d = ir.in_image(W, H)
-            closer = (d > 0) & (d < nearest)
-            nearest[closer] = d[closer]
-            index[closer] = k
+            x, y, w, h = ir.window
+            x0, y0, x1, y1 = max(x, 0), max(y, 0), min(x + w, W), min(y + h, H)
+            if x1 <= x0 or y1 <= y0:
+                continue
+            d = ir.depth[y0 - y:y1 - y, x0 - x:x1 - x]
+            nw, iw = nearest[y0:y1, x0:x1], index[y0:y1, x0:x1]  # views
+            closer = (d > 0) & (d < nw)
+            nw[closer] = d[closer]
+            iw[closer] = k
         gray = None
         if shade or clutter:
             depth, gray = self._render(K, [*instances, *clutter], shade=shade, light=light)

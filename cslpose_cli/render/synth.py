@@ -249,7 +249,7 @@ def render_image(job: tuple[int, int, bool]) -> tuple[int, int]:
         r.set_albedo(("clutter", i), float(rng.uniform(0.15, 0.95)))
     background = procedural_background(rng, W, H)
     sigma = float(rng.uniform(*cfg.noise_sigma))
-    noise = rng.normal(0.0, sigma, size=(H, W)) if sigma > 0 else 0.0
+    noise = sigma * rng.standard_normal((H, W), dtype=np.float32) if sigma > 0 else 0.0
 
     insts = [Instance(o, R, t) for o, R, t in objects]
     scene = r.render_scene(K, insts, clutter=[Instance(("clutter", s), R, t) for s, R, t in clutter], shade=True,
