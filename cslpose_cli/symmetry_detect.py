@@ -620,23 +620,38 @@ def mesh_warnings(vertices: np.ndarray, faces: np.ndarray, surf: Surface, diamet
     return out
 
 
-def analyse_mesh(vertices: np.ndarray, faces: np.ndarray, tolerance: float | None = None, *,
-                 seed: int = 0) -> tuple[ModelInfo, Detection]:
-    """models_info entry (diameter, extents, symmetries) and the detection report of one mesh.
-
-    vertices (V, 3) mm, faces (F, 3) int; tolerance in mm (None: DEFAULT_TOLERANCE_REL x diameter).
-    """
+def _analyse(vertices: np.ndarray, faces: np.ndarray, tolerance: float | None, seed: int):
     V = np.asarray(vertices, dtype=np.float64)
     F = np.asarray(faces)
     if F.ndim != 2 or F.shape[1] != 3 or len(F) == 0:
         raise GeometryError("the mesh has no triangle faces (a point cloud cannot be analysed)")
+    if F.min() < 0 or F.max() >= len(V):
+        raise GeometryError("the mesh's faces index vertices that do not exist")
     info = basic_model_info(V)
     surf = Surface(V, F, seed=seed)
     warnings = mesh_warnings(V, F, surf, info.diameter)
     tol = DEFAULT_TOLERANCE_REL * info.diameter if tolerance is None else float(tolerance)
     det = detect_symmetries(surf, tol)
     det.warnings[:0] = warnings
-    return det.apply_to(info), det
+    return det.apply_to(info), det, surf
+
+
+def analyse_mesh(vertices: np.ndarray, faces: np.ndarray, tolerance: float | None = None, *,
+                 seed: int = 0) -> tuple[ModelInfo, Detection]:
+    """models_info entry (diameter, extents, symmetries) and the detection report of one mesh.
+
+    vertices (V, 3) mm, faces (F, 3) int; tolerance in mm (None: DEFAULT_TOLERANCE_REL x diameter).
+    Raises GeometryError for meshes that cannot be analysed (no faces, all degenerate, in metres).
+    """
+    info, det, _ = _analyse(vertices, faces, tolerance, seed)
+    return info, det
+
+
+def check_mesh(vertices: np.ndarray, faces: np.ndarray, listed: ModelInfo, tolerance: float | None = None, *,
+               seed: int = 0) -> tuple[ModelInfo, Detection, list["CheckProblem"]]:
+    """:func:`analyse_mesh` plus :func:`check_model_info` of the ``listed`` entry against the mesh."""
+    info, det, surf = _analyse(vertices, faces, tolerance, seed)
+    return info, det, check_model_info(surf, listed, info, det)
 
 
 @dataclass(frozen=True)

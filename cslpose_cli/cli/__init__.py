@@ -41,8 +41,11 @@ from . import toy as _toy  # noqa: E402,F401
 from . import train as _train  # noqa: E402,F401
 from .models import models_app  # noqa: E402
 app.add_typer(models_app, name="models")
+from . import models_info as _models_info  # noqa: E402,F401
 from . import render_gt as _render_gt  # noqa: E402,F401
 from . import encode as _encode  # noqa: E402,F401
+from . import infer as _infer  # noqa: E402,F401
+from . import export as _export  # noqa: E402,F401
 
 
 def main() -> None:
