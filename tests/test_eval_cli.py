@@ -134,6 +134,7 @@ def test_duplicates_missing_and_false_positives(data, tmp_path):
     extra = [_est(a, 1, score=0.1), _est(gts[0][1], 1, score=0.99), _est(gts[2][1], 2, score=1.0)]
     fp = _score(root, ests + [_est(a, 1, score=0.9), _est(b, 1, score=0.8)] + extra, tmp_path)
     assert fp["bop19_average_recall"] == 1.0
+    assert fp["num_estimates_without_target"] == 3 and fp["num_estimates_scored"] == fp["num_instances"]
     # missing estimates are misses: drop image 0 (3 of the 8 instances)
     missing = _score(root, [e for e in _exact(gts) if e.im_id != 0], tmp_path)
     assert missing["bop19_average_recall_mssd"] == pytest.approx(5 / 8)

@@ -87,6 +87,9 @@ def eval_cmd(
             plot_recalls(paths["plot"], result.scores, title=path.name)
             written.append(paths["plot"])
         s = result.scores
+        if s["num_estimates_without_target"]:
+            warn(f"{path}: {s['num_estimates_without_target']} of {s['num_estimates']} estimates name an image and "
+                 "object with no target (ignored, as the BOP toolkit does)")
         console.print(_scores_table(f"{path.name}: {s['num_estimates_scored']} of {s['num_estimates']} estimates "
                                     f"scored, {s['num_targets']} targets", s))
         for p in written:

@@ -155,12 +155,15 @@ def evaluate(results_path: str | Path, dataset: EvalDataset, config: EvalConfig 
     scores = summarise(counts, dataset.infos)
     scores["bop19_average_time_per_image"] = average_time_per_image(estimates)
     scored = sum(len(c.est_idx) for c in cases)
+    keys = {(t.scene_id, t.im_id, t.obj_id) for t in dataset.targets}
+    untargeted = sum((e.scene_id, e.im_id, e.obj_id) not in keys for e in estimates)
     scores = {**{k: scores[k] for k in ("bop19_average_recall", "bop19_average_recall_vsd",
                                          "bop19_average_recall_mssd", "bop19_average_recall_mspd",
                                          "bop19_average_time_per_image")},
               "results_file": str(results_path), "dataset": str(dataset.root), "split": dataset.split,
               "models_dir": str(dataset.models_dir), "targets_source": dataset.targets_source,
               "num_estimates": len(estimates), "num_estimates_scored": scored,
+              "num_estimates_without_target": untargeted,
               "num_targets": len(cases), "num_instances": int(counts.n_valid.sum()),
               "vsd_delta": float(config.vsd_delta), "max_sym_disc_step": 0.01,
               **{k: v for k, v in scores.items() if not k.startswith("bop19_")},
