@@ -52,6 +52,33 @@ def test_greedy_is_greedy_not_optimal():
     assert greedy_match(errors, np.array([0.5]))[0].tolist() == [0, -1]
 
 
+def _naive_match(errors: np.ndarray, valid: list[bool], th: float) -> list[int]:
+    """The toolkit's rule, one threshold at a time: for each estimate (in order) the first valid,
+    unmatched GT whose error is below the best so far (starting at the threshold)."""
+    taken, out = set(), []
+    for e in range(errors.shape[0]):
+        best, best_err = -1, th
+        for g in range(errors.shape[1]):
+            if valid[g] and g not in taken and errors[e, g] < best_err:
+                best, best_err = g, errors[e, g]
+        if best >= 0:
+            taken.add(best)
+        out.append(best)
+    return out
+
+
+def test_greedy_match_equals_the_naive_rule():
+    rng = np.random.default_rng(0)
+    th = np.array([0.05, 0.1, 0.2, 0.3, 0.5])
+    for _ in range(300):
+        E, G = rng.integers(0, 5), rng.integers(1, 5)
+        errors = np.round(rng.uniform(0, 0.6, size=(E, G)), 1)  # coarse values: many ties
+        errors[rng.random((E, G)) < 0.1] = np.inf
+        fast = greedy_match(np.repeat(errors[..., None], len(th), axis=2), th)
+        for k, t in enumerate(th):
+            assert fast[k].tolist() == _naive_match(errors, [True] * G, t)
+
+
 def _models():
     cont = bop.ModelInfo(100.0, np.zeros(3), np.ones(3), [], [(np.array([0, 0, 1.0]), np.zeros(3))])
     R = np.diag([-1.0, -1.0, 1.0])

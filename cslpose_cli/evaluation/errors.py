@@ -133,7 +133,8 @@ def mssd(geom: ObjectGeometry, R_e: np.ndarray, t_e: np.ndarray, R_g: np.ndarray
 def _project(X: np.ndarray, K: np.ndarray) -> np.ndarray:
     """(..., 3) camera points -> (..., 2) pixels, as ``K X / Z`` (the toolkit's project_pts)."""
     Z = X[..., 2:3]
-    return (X @ K[:2].T) / Z
+    with np.errstate(divide="ignore", invalid="ignore"):  # points on the camera plane: inf, as the toolkit
+        return (X @ K[:2].T) / Z
 
 
 def mspd(geom: ObjectGeometry, K: np.ndarray, R_e: np.ndarray, t_e: np.ndarray, R_g: np.ndarray, t_g: np.ndarray) -> float:
