@@ -166,10 +166,15 @@ def test_computed_targets_and_models_fallback(data, tmp_path):
     shutil.copytree(root, copy)
     (copy / "test_targets_bop19.json").unlink()
     shutil.rmtree(copy / "models_eval")
+    (copy / "camera.json").unlink()  # as T-LESS or YCB-V: the image size comes from the images
     ds = load_dataset(copy, "test")
     assert ds.targets_source == "computed" and ds.models_dir.name == "models"
     assert any("targets computed" in n for n in ds.notices) and any("models_eval" in n for n in ds.notices)
     assert set(ds.targets) == set(bop.read_targets(root / "test_targets_bop19.json"))
+    assert ds.image_width_height(1, 2) == (320, 240)
+    path = tmp_path / "m_x-test.csv"
+    bop.write_results(path, _exact(gts))
+    assert evaluate(path, ds, EvalConfig(workers=1)).scores["bop19_average_recall"] == 1.0
 
 
 def test_cli_outputs(data, tmp_path, cli):

@@ -53,7 +53,10 @@ class EvalDataset:
         return bop.model_path(self.models_dir, obj_id)
 
     def depth_path(self, scene_id: int, im_id: int) -> Path:
-        return bop.image_path(self.root, self.split, scene_id, im_id, "depth")
+        """The test depth image: depth/{im_id:06d}.png, or .tif where only that exists (ITODD)."""
+        png = bop.image_path(self.root, self.split, scene_id, im_id, "depth")
+        tif = png.with_suffix(".tif")
+        return tif if not png.exists() and tif.exists() else png
 
     def image_width_height(self, scene_id: int, im_id: int) -> tuple[int, int]:
         """(width, height) px of an image: camera.json, else the image file's size."""
@@ -61,15 +64,17 @@ class EvalDataset:
             return self.image_size
         key = (scene_id, im_id)
         if key not in self._sizes:
-            import cv2
+            from PIL import Image  # reads the header only (pillow comes with matplotlib)
 
-            for kind in ("depth", "rgb", "gray"):
-                path = bop.image_path(self.root, self.split, scene_id, im_id, kind)
+            paths = [self.depth_path(scene_id, im_id)] + [bop.image_path(self.root, self.split, scene_id, im_id, kind)
+                                                          for kind in ("rgb", "gray")]
+            for path in paths:
                 if path.is_file():
-                    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-                    if img is None:
-                        raise FormatError("cannot decode image", path=path)
-                    self._sizes[key] = (int(img.shape[1]), int(img.shape[0]))
+                    try:
+                        with Image.open(path) as img:
+                            self._sizes[key] = (int(img.size[0]), int(img.size[1]))
+                    except OSError as err:
+                        raise FormatError(f"cannot read the image size ({err})", path=path) from None
                     break
             else:
                 raise FormatError(f"no camera.json and no depth/rgb image for scene {scene_id}, image {im_id} to "

@@ -27,8 +27,8 @@ Progress = Callable[[str, int, int], None]
 
 @dataclass
 class EvalConfig:
-    """Scoring settings. vsd_delta: visibility tolerance (mm); workers: VSD render processes
-    (<= 1: in this process)."""
+    """Scoring settings. vsd_delta: VSD visibility tolerance (mm); workers: processes computing the
+    errors, one image per task (<= 1: in this process)."""
 
     vsd_delta: float = VSD_DELTA
     workers: int = field(default_factory=default_workers)
