@@ -148,3 +148,28 @@ def test_bad_K_and_unknown_model(renderer):
         renderer.render_depth(1, np.eye(4), np.eye(3), np.array([0, 0, 400.0]))
     with pytest.raises(GeometryError, match="no model 99"):
         renderer.render_depth(99, K0, np.eye(3), np.array([0, 0, 400.0]))
+
+
+def test_osmesa_backend_renders_the_same(renderer, tmp_path):
+    """The fallback backend (OSMesa, chosen by PYOPENGL_PLATFORM) gives the same depth as EGL."""
+    import os
+    import subprocess
+    import sys
+
+    R = Rotation.from_euler("xyz", POSES[1][0], degrees=True).as_matrix()
+    t = np.array(POSES[1][1])
+    out = tmp_path / "osmesa.npy"
+    code = ("import numpy as np, trimesh, sys\n"
+            "from cslpose_cli.render.renderer import Renderer\n"
+            f"r = Renderer({W}, {H}); r.add_model(1, trimesh.creation.box(extents={list(2 * HALF)}))\n"
+            f"d = r.render_depth(1, np.array({K0.tolist()}), np.array({R.tolist()}), np.array({t.tolist()}))\n"
+            f"np.save({str(out)!r}, d); print(r.backend)\n")
+    env = {k: v for k, v in os.environ.items() if k not in ("PYOPENGL_PLATFORM", "EGL_PLATFORM")}
+    env["PYOPENGL_PLATFORM"] = "osmesa"
+    proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.strip() == "osmesa"
+    d_osmesa = np.load(out)
+    d_egl = renderer.render_depth(1, K0, R, t)
+    assert np.array_equal(d_osmesa > 0, d_egl > 0)
+    assert np.abs(d_osmesa - d_egl).max() < 0.01

@@ -25,8 +25,9 @@ def encode_cmd(
 ) -> None:
     """Encode star and dash maps for every GT instance: SPLIT/SCENE/csl/{im}_{gt}.npz.
 
-    Star maps are invariant to the object's symmetry (check the pictures: symmetric twins look the
-    same); dash maps are the object points rotated into each pixel's viewing-ray frame.
+    Star maps are invariant to the symmetry (check with --show: symmetric twins look the same).
+
+    Dash maps are the object points rotated into each pixel's viewing-ray frame.
     """
     from ..encode import plan_encode, run_encode, write_pictures
     from ..render.jobs import default_workers

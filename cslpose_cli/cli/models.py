@@ -35,8 +35,9 @@ def builtin_cmd(
 ) -> None:
     """Write the built-in CAD set: six procedural parts (mm) spanning T-LESS's symmetry classes.
 
-    Writes OUT/models/ and OUT/models_eval/ (obj_000001.ply ... and models_info.json with BOP
-    symmetry annotations). Then e.g. `cslpose render-gt OUT/models --out OUT`.
+    Writes OUT/models/ and OUT/models_eval/ (PLYs and models_info.json with BOP symmetry annotations).
+
+    Next: cslpose render-gt OUT/models --out OUT
     """
     from ..render.builtin import builtin_object, builtin_objects, write_builtin
 

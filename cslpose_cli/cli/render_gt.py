@@ -70,17 +70,13 @@ def render_gt_cmd(
 ) -> None:
     """Render BOP ground truth: synthesise a training split, or complete an existing dataset.
 
-    Synthesis (MODELS_DIR --out DATASET): random objects at random poses, occlusion, clutter,
-    procedural backgrounds, random light, grey shading; writes rgb/, depth/, mask/, mask_visib/,
-    obj_coords/, scene_camera/gt/gt_info JSON. Deterministic per --seed; rerun to resume.
+    Synthesis, MODELS_DIR --out DATASET: random objects and poses, occlusion, clutter, backgrounds, light, grey shading.
 
-    Dataset (--dataset DATASET --split SPLIT): computes whichever of mask/, mask_visib/,
-    scene_gt_info.json, obj_coords/ and test_targets_bop19.json are missing, by the BOP toolkit's
-    rules. Existing BOP files are never replaced without --overwrite.
+    It writes rgb/, depth/, mask/, mask_visib/, obj_coords/ and the scene JSON files; same --seed, same files; rerun to resume.
 
-    Object coordinates are always exact in OpenCV's pixel convention. --pixel-convention applies to
-    the BOP files only; the default 'opencv' keeps masks consistent with the object coordinates and
-    with exact ray casting; 'bop' reproduces the toolkit's files on the same data.
+    Dataset, --dataset DATASET --split SPLIT: writes the missing masks, scene_gt_info, obj_coords, test targets (BOP rules).
+
+    Object coordinates are exact in OpenCV's convention; --pixel-convention (opencv or bop) applies to the BOP files.
     """
     from ..render import jobs
 

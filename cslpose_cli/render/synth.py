@@ -86,6 +86,8 @@ class SynthConfig:
             raise ConfigError("distance must be >= 50 mm", entry="distance")
         if c.pixel_convention not in PIXEL_CONVENTIONS:
             raise ConfigError(f"pixel_convention must be one of {PIXEL_CONVENTIONS}", entry="--pixel-convention")
+        if 1.25 * c.distance[1] + 200 > 65535 * c.depth_scale:  # keep far clutter inside the uint16 depth range
+            c.depth_scale = float(np.ceil((1.25 * c.distance[1] + 200) / 65535 * 10) / 10)
         if c.image_ext not in ("jpg", "png"):
             raise ConfigError("image_ext must be jpg or png")
         return c
