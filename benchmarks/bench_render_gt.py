@@ -24,6 +24,12 @@ import time
 from pathlib import Path
 
 
+def _cpu() -> float:
+    """CPU seconds (user + system) of this process and its finished workers (incl. llvmpipe threads)."""
+    a, b = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return a.ru_utime + a.ru_stime + b.ru_utime + b.ru_stime
+
+
 def _phase_synth(root: Path, images: int, workers: int) -> dict:
     from cslpose_cli.render.builtin import write_builtin
     from cslpose_cli.render.synth import SynthConfig, plan_synthesis, run_synthesis
@@ -33,10 +39,10 @@ def _phase_synth(root: Path, images: int, workers: int) -> dict:
     warm = plan_synthesis(root / "models", root / "warm", SynthConfig(n_images=4, **cfg))
     list(run_synthesis(warm, workers=1))
     plan = plan_synthesis(root / "models", root, SynthConfig(n_images=images, **cfg))
-    t0 = time.perf_counter()
+    c0, t0 = _cpu(), time.perf_counter()
     list(run_synthesis(plan, workers=workers))
     dt = time.perf_counter() - t0
-    return {"images": len(plan.jobs), "seconds": dt}
+    return {"images": len(plan.jobs), "seconds": dt, "cpu_seconds": _cpu() - c0}
 
 
 def _phase_dataset(root: Path, workers: int) -> dict:
@@ -51,10 +57,10 @@ def _phase_dataset(root: Path, workers: int) -> dict:
             (d / "scene_gt_info.json").unlink()
     list(run_dataset(plan_dataset(root / "warm", "train_synth"), workers=1))  # warm-up
     plan = plan_dataset(root, "train_synth")
-    t0 = time.perf_counter()
+    c0, t0 = _cpu(), time.perf_counter()
     list(run_dataset(plan, workers=workers))
     dt = time.perf_counter() - t0
-    return {"images": len(plan.jobs), "seconds": dt}
+    return {"images": len(plan.jobs), "seconds": dt, "cpu_seconds": _cpu() - c0}
 
 
 def _run_phase(args: argparse.Namespace) -> None:
@@ -95,14 +101,19 @@ def main() -> None:
         f"{load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f} (1 / 5 / 15 min; the machine was shared).",
         "Images 720 x 540, 5 objects each (built-in set), 1-4 clutter shapes; all outputs written.",
         "",
-        "| mode | images | workers | images/s | peak RSS per worker (MB) |",
-        "|---|---|---|---|---|",
+        "images/s is wall-clock on the shared machine; CPU s/image counts only this job's processes, so",
+        "`cores / (CPU s/image)` estimates the rate on otherwise idle cores.",
+        "",
+        "| mode | images | workers | images/s (wall) | CPU s / image | est. images/s on idle cores | peak RSS per worker (MB) |",
+        "|---|---|---|---|---|---|---|",
     ]
     for phase, name in (("synth", "synthesis (rgb, depth, masks, obj_coords, JSON)"),
                         ("dataset", "--dataset (masks, scene_gt_info, obj_coords from depth/)")):
         r = results[phase]
         rss = r["peak_rss_worker_mb"] if args.workers > 1 else r["peak_rss_main_mb"]
-        lines.append(f"| {name} | {r['images']} | {args.workers} | {r['images'] / r['seconds']:.2f} | {rss:.0f} |")
+        cpu = r["cpu_seconds"] / r["images"]
+        lines.append(f"| {name} | {r['images']} | {args.workers} | {r['images'] / r['seconds']:.2f} | {cpu:.3f} | "
+                     f"{args.workers / cpu:.1f} | {rss:.0f} |")
     text = "\n".join(lines) + "\n"
     print(text)
     if args.out:

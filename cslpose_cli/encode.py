@@ -189,7 +189,7 @@ def write_pictures(dataset: str | Path, split: str, count: int, models_dir: str 
     out: list[Path] = []
     for scene_id in bop.scene_ids(dataset, split):
         folder = bop.scene_dir(dataset, split, scene_id) / "csl"
-        for p in sorted(folder.glob("*.npz")) if folder.is_dir() else []:
+        for p in sorted(folder.glob("[0-9]*_[0-9]*.npz")) if folder.is_dir() else []:  # not temporary files
             if len(out) >= count:
                 return out
             im_id, gt_id = (int(v) for v in p.stem.split("_"))
