@@ -164,8 +164,9 @@ def test_dataset_mode_matches_exact_answers(tmp_path):
 
 def test_bop_pixel_convention_reproduces_the_toolkit_offset(tmp_path):
     root = make_dataset(tmp_path / "ds")
+    (root / "camera.json").rename(root / "camera_sensor.json")  # like T-LESS: pass the camera file
     r = runner.invoke(app, ["render-gt", "--dataset", str(root), "--split", "test", "-j", "1", "--no-obj-coords",
-                            "--pixel-convention", "bop"])
+                            "--pixel-convention", "bop", "--camera", str(root / "camera_sensor.json")])
     assert r.exit_code == 0, r.output
     check_agreement(root, expected_shift=0.5)  # the toolkit's pixel (i, j) samples (j + 0.5, i + 0.5)
     assert not (bop.scene_dir(root, "test", 1) / "obj_coords").exists()
@@ -184,6 +185,7 @@ def test_existing_bop_files_are_kept_unless_overwrite(tmp_path):
     assert bop.mask_path(root, "test", 1, 0, 1).exists()  # the missing ones were made
     # test targets come from the (user's) scene_gt_info
     assert all(t.inst_count >= 1 for t in bop.read_targets(root / "test_targets_bop19.json"))
+    (root / "camera.json").unlink()  # the image size then comes from the images
     r = runner.invoke(app, ["render-gt", "--dataset", str(root), "--split", "test", "-j", "1", "--overwrite"])
     assert r.exit_code == 0, r.output
     check_agreement(root, expected_shift=0.0)
@@ -322,6 +324,6 @@ def test_bad_dataset_input(tmp_path):
     bop.write_scene_camera(sdir / "scene_camera.json", {i: bop.SceneCamera(K, 0.1) for i in SCENE})
     bop.write_image(sdir / "rgb" / "000000.png", np.zeros((H + 2, W, 3), np.uint8))
     _one_line_error(runner.invoke(app, ["render-gt", "--dataset", str(root), "--split", "test", "-j", "1"]),
-                    "000000.png", "camera.json says 128 x 96")
+                    "000000.png", "the camera says 128 x 96")
     assert not (sdir / "mask").exists() or not any((sdir / "mask").iterdir())
     assert not (sdir / "scene_gt_info.json").exists()

@@ -54,6 +54,8 @@ def render_gt_cmd(
     seed: int = typer.Option(0, "--seed", help="Synthesis: random seed (the output is a function of it)."),
     models: Optional[Path] = typer.Option(None, "--models", help="--dataset mode: models folder (default "
                                           "DATASET/models; for T-LESS's toolkit figures use models_cad)."),
+    camera: Optional[Path] = typer.Option(None, "--camera", help="--dataset mode: camera file with the image size "
+                                          "(default DATASET/camera.json, else the first image's size)."),
     obj_coords: bool = typer.Option(True, "--obj-coords/--no-obj-coords", help="Write object-coordinate maps."),
     targets: Optional[bool] = typer.Option(None, "--targets/--no-targets", help="--dataset mode: write "
                                            "test_targets_bop19.json (default: for test* splits, when missing)."),
@@ -91,7 +93,8 @@ def render_gt_cmd(
         from ..render.dataset_gt import TARGETS_NAME, plan_dataset, run_dataset
 
         plan = plan_dataset(dataset, split, models_dir=models, delta=delta, pixel_convention=pixel_convention,
-                            obj_coords=obj_coords, targets=targets, overwrite=overwrite, shard=shard_kn)
+                            obj_coords=obj_coords, targets=targets, overwrite=overwrite, shard=shard_kn,
+                            camera=camera)
         n = len(plan.jobs)
         for _ in track(run_dataset(plan, n_workers), f"completing {dataset / split}", total=n):
             pass

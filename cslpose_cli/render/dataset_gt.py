@@ -54,21 +54,34 @@ class DatasetPlan:
     skipped_images: int = 0
 
 
-def _image_size(dataset: Path) -> tuple[int, int]:
-    cam = bop.read_camera(dataset / "camera.json")
-    return cam.width, cam.height
+def _image_size(dataset: Path, split: str, camera: Path | None) -> tuple[int, int]:
+    """Image size from --camera, else DATASET/camera.json, else the split's first image."""
+    path = camera if camera is not None else dataset / "camera.json"
+    if camera is not None or path.exists():
+        cam = bop.read_camera(path)
+        return cam.width, cam.height
+    for scene_id in bop.scene_ids(dataset, split):
+        for kind in ("rgb", "gray", "depth"):
+            folder = bop.scene_dir(dataset, split, scene_id) / kind
+            files = sorted(folder.glob("[0-9]*.*")) if folder.is_dir() else []
+            if files:
+                h, w = bop.read_image(files[0]).shape[:2] if kind != "depth" else bop.read_depth(files[0], 1.0).shape
+                return w, h
+    raise FormatError("no camera.json and no images to take the image size from; pass --camera "
+                      "(e.g. DATASET/camera_primesense.json for T-LESS)", path=dataset / "camera.json")
 
 
 def plan_dataset(dataset: str | Path, split: str, *, models_dir: str | Path | None = None,
                  delta: float = gtinfo.DEFAULT_DELTA, pixel_convention: str = "opencv", obj_coords: bool = True,
-                 targets: bool | None = None, overwrite: bool = False, shard: tuple[int, int] = (1, 1)) -> DatasetPlan:
+                 targets: bool | None = None, overwrite: bool = False, shard: tuple[int, int] = (1, 1),
+                 camera: str | Path | None = None) -> DatasetPlan:
     """Find what is missing. ``targets``: write test_targets_bop19.json (default: when the split's
     name starts with "test" and the file is missing)."""
     dataset = Path(dataset)
     if pixel_convention not in PIXEL_CONVENTIONS:
         raise FormatError(f"pixel convention must be one of {PIXEL_CONVENTIONS}", entry="--pixel-convention")
     models_dir = Path(models_dir) if models_dir is not None else dataset / "models"
-    width, height = _image_size(dataset)
+    width, height = _image_size(dataset, split, Path(camera) if camera is not None else None)
     all_scenes = bop.scene_ids(dataset, split)
     if not all_scenes:
         raise FormatError("no scene folders (000000, 000001, ...) in the split", path=dataset / split)
@@ -148,7 +161,7 @@ def _check_image_size(scene_id: int, im_id: int) -> None:
         if p.exists():
             img = bop.read_image(p)
             if img.shape[:2] != (_STATE["height"], _STATE["width"]):
-                raise FormatError(f"image is {img.shape[1]} x {img.shape[0]} but camera.json says "
+                raise FormatError(f"image is {img.shape[1]} x {img.shape[0]} but the camera says "
                                   f"{_STATE['width']} x {_STATE['height']}", path=p)
             return
 
@@ -173,7 +186,7 @@ def complete_image(job: ImageJob) -> tuple[int, int]:
     if depth_path.exists():
         scene_depth = bop.read_depth(depth_path, cam.depth_scale)
         if scene_depth.shape != (H, W):
-            raise FormatError(f"depth image is {scene_depth.shape[1]} x {scene_depth.shape[0]} but camera.json says "
+            raise FormatError(f"depth image is {scene_depth.shape[1]} x {scene_depth.shape[0]} but the camera says "
                               f"{W} x {H}", path=depth_path)
     else:
         scene_depth = gtinfo.scene_depth_from_renders(renders, W, H)
