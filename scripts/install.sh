@@ -4,7 +4,7 @@
 #   2. a virtual environment in $VENV (default .venv);
 #   3. torch: an already-installed torch is kept (a GPU user's build); otherwise torch==2.13.0
 #      (a CPU wheel on these machines; an unpinned torch would pull a multi-GB CUDA build);
-#   4. the package itself, editable, with the dev extras;
+#   4. the package itself, editable, with the dev and onnx extras;
 #   5. PyOpenGL >= 3.1.7 (OSMesa needs it; pyrender pins 3.1.0, so pip only takes it as a second step).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -42,7 +42,7 @@ if ! "$VENV/bin/python" -c "import torch" >/dev/null 2>&1; then
   $PIP install -q "torch==2.13.0"
 fi
 echo "[install] cslpose and its dependencies"
-$PIP install -q -e ".[dev]"
+$PIP install -q -e ".[dev,onnx]"
 if ! "$VENV/bin/python" -c "import OpenGL, sys; v = tuple(int(x) for x in OpenGL.__version__.split('.')[:3]); sys.exit(v < (3, 1, 7))"; then
   $PIP install -q "PyOpenGL>=3.1.7" 2>&1 | grep -v "dependency conflicts\|pyrender\|requires pyopengl" || true
 fi

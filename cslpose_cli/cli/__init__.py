@@ -44,6 +44,9 @@ app.add_typer(models_app, name="models")
 from . import models_info as _models_info  # noqa: E402,F401
 from . import render_gt as _render_gt  # noqa: E402,F401
 from . import encode as _encode  # noqa: E402,F401
+from . import infer as _infer  # noqa: E402,F401
+from . import export as _export  # noqa: E402,F401
+from . import gt_detections as _gt_detections  # noqa: E402,F401
 
 
 def main() -> None:

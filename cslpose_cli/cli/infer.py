@@ -1,0 +1,197 @@
+"""``cslpose infer``: detections -> poses, for one image or a whole BOP split."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import typer
+
+from .. import bop
+from ..errors import FormatError
+from . import app
+from ._common import console, handle_errors, track, warn
+
+
+@app.command("infer")
+@handle_errors
+def infer_cmd(
+    image: Optional[Path] = typer.Argument(None, help="One image (with --detections and --camera or --K). "
+                                                      "Leave out with --dataset."),
+    detections: Optional[Path] = typer.Option(None, "--detections", help="Detections JSON in the BOP default "
+                                              "form [{scene_id, image_id, category_id, score, bbox, time}]."),
+    model: Optional[Path] = typer.Option(None, "--model", help="A `cslpose train` run folder."),
+    onnx: Optional[Path] = typer.Option(None, "--onnx", help="An `cslpose export` ONNX model instead of --model "
+                                        "(needs onnxruntime: pip install 'cslpose[onnx]')."),
+    camera: Optional[Path] = typer.Option(None, "--camera", help="camera.json (BOP form) of the single image."),
+    K_text: Optional[str] = typer.Option(None, "--K", help="Intrinsics fx,fy,cx,cy of the single image."),
+    depth: Optional[Path] = typer.Option(None, "--depth", help="Depth PNG of the single image (enables depth fusion)."),
+    depth_scale: float = typer.Option(1.0, "--depth-scale", help="mm per depth PNG unit (single image)."),
+    dataset: Optional[Path] = typer.Option(None, "--dataset", help="A BOP dataset folder: process a whole split."),
+    split: str = typer.Option("test", "--split", help="Split of --dataset."),
+    targets: Optional[Path] = typer.Option(None, "--targets", help="Only detections of these targets "
+                                           "(e.g. DATASET/test_targets_bop19.json)."),
+    use_depth: bool = typer.Option(False, "--use-depth", help="Split mode: fuse the split's depth images (RGB-D)."),
+    from_maps: Optional[Path] = typer.Option(None, "--from-maps", help="Skip the network: decode the star/dash "
+                                             "NPZ maps under this folder ([SPLIT/]SCENE/csl/*.npz)."),
+    out: Path = typer.Option(Path("cslpose-out"), "--out", help="Output folder."),
+    name: str = typer.Option("csl", "--name", help="Method name in the results file name (no '_')."),
+    shard: Optional[str] = typer.Option(None, "--shard", help="K/N: process every N-th image of the split, starting "
+                                        "at the K-th (1-based), for array jobs; see docs/formats.md to merge."),
+    save_maps: bool = typer.Option(False, "--save-maps", help="Also write the predicted maps (encode NPZ schema)."),
+    vis: bool = typer.Option(False, "--vis", help="Write overlays: model contours at the estimated poses."),
+    models: Optional[Path] = typer.Option(None, "--models", help="Models folder for --vis (default DATASET/models)."),
+    seg_threshold: float = typer.Option(0.75, "--seg-threshold", min=0.0, max=1.0,
+                                        help="Segmentation probability for a pixel to count."),
+    score_mode: str = typer.Option("det", "--score", help="det: the detection score; det*conf: times the pose "
+                                   "confidence (RANSAC inlier fraction)."),
+    no_uncertainty: bool = typer.Option(False, "--no-uncertainty", help="Unweighted refinement (ignore Omega)."),
+    device: Optional[str] = typer.Option(None, "--device", help="torch device (default: cuda when present, else cpu)."),
+) -> None:
+    """Estimate 6-DoF poses from detections: crop, network, destar, RANSAC + weighted PnP (+ depth).
+
+    [bold]One image:[/] cslpose infer img.png --detections dets.json --K fx,fy,cx,cy --model RUN
+
+    [bold]A split:[/] cslpose infer --dataset DATA --split test --detections dets.json --model RUN
+
+    [bold]Given maps:[/] cslpose infer --dataset DATA --split test --from-maps DATA
+
+    Writes OUT/NAME_DATASET-SPLIT.csv (BOP results: the detection score, the time per image),
+    OUT/NAME_DATASET-SPLIT.poses.json (every pose with its 6 x 6 covariance, and every skipped
+    detection with its reason), and on request predicted maps and overlay PNGs.
+    """
+    from .. import infer as core
+    from ..render.jobs import parse_shard
+
+    if "_" in name:
+        raise FormatError(f"--name must not contain '_' (BOP results are METHOD_DATASET-SPLIT.csv), got {name!r}")
+    if score_mode not in ("det", "det*conf"):
+        raise FormatError(f"--score must be det or det*conf, got {score_mode!r}")
+    cfg = core.InferConfig(seg_threshold=seg_threshold, score_mode=score_mode, use_uncertainty=not no_uncertainty)
+    shard_kn = parse_shard(shard) if shard else None
+
+    if from_maps is not None:
+        if dataset is None:
+            raise FormatError("--from-maps needs --dataset (for the cameras)")
+        jobs_iter = core.infer_from_maps(from_maps, dataset, split, cfg, use_depth=use_depth, shard=shard_kn)
+        ests, skips = core.collect(track(jobs_iter, "decoding maps"))
+        stem = core.results_name(dataset, split, name)[:-4]
+    else:
+        if detections is None:
+            raise FormatError("--detections is required (BOP default-detection JSON)")
+        dets = bop.read_detections(detections)
+        if dataset is not None:
+            tg = bop.read_targets(targets) if targets is not None else None
+            jobs = core.split_jobs(dataset, split, dets, use_depth=use_depth, targets=tg, shard=shard_kn)
+            stem = core.results_name(dataset, split, name)[:-4]
+        elif image is not None:
+            if (camera is None) == (K_text is None):
+                raise FormatError("give exactly one of --camera K.json or --K fx,fy,cx,cy for a single image")
+            K = bop.read_camera(camera).K if camera is not None else bop.parse_intrinsics(K_text)
+            jobs = [core.ImageJob(0, 0, image, core.check_camera(K, str(camera or "--K")), depth, depth_scale,
+                                  list(enumerate(dets)))]
+            stem = f"{name}_{image.stem.replace('_', '-')}-image"
+        else:
+            raise FormatError("give an IMAGE or --dataset DATASET (see cslpose infer --help)")
+        predictor = core.NetworkPredictor(model, onnx=onnx, device=device)  # after the cheap checks
+        maps_writer = _maps_writer(out / "maps" / split, predictor) if save_maps else None
+        ests, skips = core.collect(core.infer_image(job, predictor, cfg, save_maps=maps_writer(job) if maps_writer
+                                                    else None)
+                                   for job in track(jobs, "inferring", total=len(jobs)))
+    if shard_kn is not None:
+        stem += f"_shard{shard_kn[0]}of{shard_kn[1]}"
+    out.mkdir(parents=True, exist_ok=True)
+    ests.sort(key=lambda e: (e.scene_id, e.im_id, e.obj_id, -e.score))
+    csv_path = out / f"{stem}.csv"
+    bop.write_results(csv_path, [bop.PoseEstimate(e.scene_id, e.im_id, e.obj_id, e.score, e.R, e.t, e.time)
+                                 for e in ests])
+    from ..fileio import write_text_atomic
+
+    write_text_atomic(out / f"{stem}.poses.json", json.dumps(
+        {"schema": "cslpose.poses/1", "estimates": [e.as_dict() for e in ests],
+         "skipped": [s.as_dict() for s in skips]}, indent=1))
+    if vis:
+        if dataset is not None:
+            cams: dict[int, dict] = {}
+
+            def camera_of(scene_id: int, im_id: int) -> np.ndarray:
+                if scene_id not in cams:
+                    cams[scene_id] = bop.read_scene_camera(bop.scene_dir(dataset, split, scene_id) / "scene_camera.json")
+                return cams[scene_id][im_id].K
+
+            def image_of(scene_id: int, im_id: int) -> Path:
+                p = bop.image_path(dataset, split, scene_id, im_id, "rgb")
+                return p if p.exists() else bop.image_path(dataset, split, scene_id, im_id, "gray")
+
+            _write_overlays(out / "vis", ests, models or dataset / "models", image_of, camera_of)
+        elif models is None:
+            warn("--vis needs --models DIR for a single image; no overlays written")
+        else:
+            _write_overlays(out / "vis", ests, models, lambda s, i: image, lambda s, i: jobs[0].K)
+    for s in skips[:10]:
+        warn(f"skipped scene {s.scene_id} image {s.im_id} detection {s.det_index} (obj {s.obj_id}): {s.reason}")
+    if len(skips) > 10:
+        warn(f"... and {len(skips) - 10} more skipped detections (see {stem}.poses.json)")
+    times = [e.timings for e in ests]
+    mean_ms = {k: 1e3 * float(np.mean([t[k] for t in times if k in t])) for k in ("crop", "network", "destar", "pnp")
+               if any(k in t for t in times)}
+    console.print(f"{len(ests)} poses, {len(skips)} skipped -> {csv_path}")
+    if mean_ms:
+        console.print("mean per detection: " + ", ".join(f"{k} {v:.1f} ms" for k, v in mean_ms.items()))
+
+
+def _maps_writer(root: Path, predictor):
+    """A per-image callback writing each detection's predicted maps in the encode NPZ schema
+    (bbox = the output grid's box in image pixels, rounded; maps at the output resolution)."""
+    from .. import maps
+
+    def for_job(job):
+        def write(k: int, det: bop.Detection, out: dict, uv: np.ndarray) -> None:
+            if "star" not in out:
+                return
+            x0, y0 = int(round(uv[0, 0, 0])), int(round(uv[0, 0, 1]))
+            n = uv.shape[0]
+            mask = out["seg"][0] > 0.5
+            m = maps.EncodedMaps(det.obj_id, np.array([x0, y0, n, n]), mask, np.moveaxis(out["star"], 0, -1),
+                                 np.moveaxis(out["dash"], 0, -1), predictor.symmetry(det.obj_id))
+            path = root / f"{job.scene_id:06d}" / "csl" / f"{job.im_id:06d}_{k:06d}.npz"
+            maps.write_encoded(path, m)
+        return write
+    return for_job
+
+
+def _write_overlays(folder: Path, ests, models: Path, image_of, camera_of) -> None:
+    """One PNG per image: the image with the model's silhouette contour at each estimated pose.
+
+    image_of(scene_id, im_id) -> image path; camera_of(scene_id, im_id) -> K (3, 3).
+    """
+    from ..render.jobs import load_models
+    from ..render.renderer import Renderer
+    from ..vis import color_of, draw_masks
+
+    loaded = load_models(models)
+    by_image: dict[tuple[int, int], list] = {}
+    for e in ests:
+        by_image.setdefault((e.scene_id, e.im_id), []).append(e)
+    renderer = None
+    try:
+        for (scene_id, im_id), group in track(sorted(by_image.items()), "overlays"):
+            img = bop.read_image(image_of(scene_id, im_id))
+            H, W = img.shape[:2]
+            if renderer is None or (renderer.width, renderer.height) != (W, H):
+                if renderer is not None:
+                    renderer.close()
+                renderer = Renderer(W, H)
+                for obj_id, m in loaded.items():
+                    renderer.add_model(obj_id, m.mesh)
+            K = camera_of(scene_id, im_id)
+            shown = [e for e in group if e.obj_id in loaded]
+            masks = [renderer.render_depth(e.obj_id, K, e.R, e.t) > 0 for e in shown]
+            labels = [f"obj {e.obj_id} {e.score:.2f}" for e in shown]
+            overlay = draw_masks(img, masks, labels, [color_of(e.obj_id) for e in shown], fill=0.15)
+            bop.write_image(folder / f"{scene_id:06d}_{im_id:06d}.png", overlay)
+    finally:
+        if renderer is not None:
+            renderer.close()

@@ -1,0 +1,439 @@
+"""Detections -> 6-DoF poses: crop, network, destar, RANSAC + uncertainty-weighted PnP (+ depth).
+
+Pipeline per detection (frames and units as in ``geometry``; pixels of the ORIGINAL image):
+
+1. a square crop of side max(w, h) of the detection box, centred on it, resampled to the network
+   input (``nn.data`` crop convention: the outputs lie on the same square at half resolution);
+2. the network, batched over the detections of an image; segmentation > ``seg_threshold``;
+3. csl: destar (star + dash -> object points consistent up to one symmetry); baselines: the
+   predicted object coordinates as they are;
+4. OpenCV RANSAC PnP for the initial pose and the outliers, then Levenberg-Marquardt on SE(3)
+   minimising sum d^T Omega d (Omega from the network's pixel-uncertainty head), plus depth
+   residuals weighted by the depth-uncertainty head when a depth image is given (the paper's depth
+   fusion, no ICP); the 6 x 6 covariance is the inverse of the final Hessian.
+
+Too few points or a failed solve skips the detection with a recorded reason; one bad detection
+never stops a split. ``decode_instance`` (steps 3-4) is shared with ``--from-maps``, which decodes
+given star/dash maps (e.g. those ``encode`` wrote from ground truth) without a network.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterable, Iterator
+
+import numpy as np
+
+from . import bop, maps
+from .errors import CslposeError, FormatError, GeometryError
+from .geometry import destar, refine_pose, solve_pnp_ransac
+from .geometry.camera import check_K
+from .geometry.symmetry import SymmetrySpec
+
+
+@dataclass
+class InferConfig:
+    """Options of the decoding (``cslpose infer`` flags).
+
+    seg_threshold: segmentation probability above which an output pixel is used (paper: 0.75);
+    min_points: fewest valid pixels to attempt a pose; ransac_px: RANSAC reprojection threshold in
+    original-image pixels (raised to 2 output pixels for large crops); use_uncertainty: weight the
+    refinement with the predicted Omega (else identity); depth_sigma_mm: depth noise assumed when the
+    network gives no depth uncertainty (from-maps); score_mode: "det" (the detection score) or
+    "det*conf" (times the pose confidence = RANSAC inlier fraction); batch_size: crops per forward.
+    """
+
+    seg_threshold: float = 0.75
+    min_points: int = 12
+    ransac_px: float = 3.0
+    use_uncertainty: bool = True
+    depth_sigma_mm: float = 5.0
+    score_mode: str = "det"
+    batch_size: int = 8
+
+
+@dataclass
+class Estimate:
+    """One pose: R (3, 3), t (3,) mm, cov (6, 6) of (omega rad, v mm) in the camera frame."""
+
+    scene_id: int
+    im_id: int
+    obj_id: int
+    det_index: int
+    score: float
+    R: np.ndarray
+    t: np.ndarray
+    cov: np.ndarray
+    n_points: int
+    n_inliers: int
+    time: float = -1.0
+    timings: dict = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        return {"scene_id": self.scene_id, "im_id": self.im_id, "obj_id": self.obj_id, "det_index": self.det_index,
+                "score": float(self.score), "R": [float(x) for x in self.R.ravel()],
+                "t": [float(x) for x in self.t], "cov": [[float(x) for x in row] for row in self.cov],
+                "n_points": self.n_points, "n_inliers": self.n_inliers, "time": float(self.time),
+                "timings_ms": {k: round(1e3 * v, 3) for k, v in self.timings.items()}}
+
+
+@dataclass
+class Skip:
+    """A detection without a pose, and why."""
+
+    scene_id: int
+    im_id: int
+    obj_id: int
+    det_index: int
+    reason: str
+
+    def as_dict(self) -> dict:
+        return {"scene_id": self.scene_id, "im_id": self.im_id, "obj_id": self.obj_id, "det_index": self.det_index,
+                "reason": self.reason}
+
+
+def decode_instance(coords: np.ndarray, dash: np.ndarray | None, mask: np.ndarray, uv: np.ndarray, K: np.ndarray,
+                    spec: SymmetrySpec, cfg: InferConfig, *, info: np.ndarray | None = None,
+                    depth: np.ndarray | None = None, depth_info: np.ndarray | None = None,
+                    pixel_size: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, int, dict]:
+    """Maps of one instance -> pose.
+
+    coords (..., 3) mm: star (csl, with ``dash``) or object coordinates (baselines, ``dash=None``);
+    mask (...) bool; uv (..., 2) px of the original image; K (3, 3); info (..., 2, 2) 1/px^2;
+    depth (...) mm z-depth at each pixel (0 = none); depth_info (...) 1/mm^2; pixel_size: original
+    pixels per map pixel (widens the RANSAC threshold for coarse maps).
+    Returns (R (3, 3), t (3,), cov (6, 6), n_points, n_inliers, timings s). Raises GeometryError.
+    """
+    t0 = time.perf_counter()
+    mask = np.asarray(mask, dtype=bool) & np.all(np.isfinite(coords), -1)
+    n_points = int(mask.sum())
+    if n_points < cfg.min_points:
+        raise GeometryError(f"only {n_points} valid pixels (need >= {cfg.min_points})")
+    if dash is not None:
+        res = destar(coords, dash, mask, uv, K, spec)
+        points, valid = res.points[res.valid], res.valid
+    else:
+        points, valid = np.asarray(coords, dtype=np.float64)[mask], mask
+    t1 = time.perf_counter()
+    q = np.asarray(uv, dtype=np.float64)[valid]
+    spread = np.linalg.svd(q - q.mean(0), compute_uv=False) / np.sqrt(len(q))
+    if spread[-1] < 1.0:
+        raise GeometryError(f"the {len(q)} valid pixels lie on a line (spread {spread[-1]:.2f} px): no pose")
+    pnp = solve_pnp_ransac(points, q, K, reproj_px=max(cfg.ransac_px, 2.0 * pixel_size))
+    inl = pnp.inliers
+    if inl.sum() < cfg.min_points // 2:
+        raise GeometryError(f"only {int(inl.sum())} RANSAC inliers of {n_points} points")
+    Om = None
+    if info is not None and cfg.use_uncertainty:
+        Om = np.asarray(info, dtype=np.float64)[valid][inl]
+    d = di = None
+    if depth is not None:
+        d = np.asarray(depth, dtype=np.float64)[valid][inl]
+        di = (np.full(len(d), 1.0 / cfg.depth_sigma_mm**2) if depth_info is None or not cfg.use_uncertainty
+              else np.asarray(depth_info, dtype=np.float64)[valid][inl])
+        # Gate depth outliers (occluders, holes) against the RGB pose before fusing.
+        z = (points[inl] @ pnp.R_m2c.T + pnp.t_m2c)[:, 2]
+        gate = np.abs(z - d) > max(3 * cfg.depth_sigma_mm, 0.05 * float(np.median(z)))
+        d = np.where(gate, 0.0, d)
+    ref = refine_pose(points[inl], q[inl], K, pnp.R_m2c, pnp.t_m2c, info=Om, depth=d, depth_info=di)
+    t2 = time.perf_counter()
+    return ref.R_m2c, ref.t_m2c, ref.cov, n_points, int(inl.sum()), {"destar": t1 - t0, "pnp": t2 - t1}
+
+
+def sample_depth(depth: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Depth image (H, W) mm at pixel positions uv (..., 2) by nearest neighbour (0 outside)."""
+    H, W = depth.shape
+    j = np.rint(uv[..., 0]).astype(np.int64)
+    i = np.rint(uv[..., 1]).astype(np.int64)
+    inside = (i >= 0) & (i < H) & (j >= 0) & (j < W)
+    return np.where(inside, depth[np.clip(i, 0, H - 1), np.clip(j, 0, W - 1)], 0.0)
+
+
+def check_detection(det: bop.Detection, width: int, height: int) -> str | None:
+    """A reason to skip a detection whose box is unusable, else None."""
+    x, y, w, h = det.bbox
+    if not (np.isfinite([x, y, w, h]).all() and w > 0 and h > 0):
+        return f"box {list(det.bbox)} has zero area"
+    if x >= width or y >= height or x + w <= 0 or y + h <= 0:
+        return f"box {list(det.bbox)} lies outside the {width} x {height} image"
+    return None
+
+
+# ------------------------------------------------------------------------------------------------
+# Network inference
+
+
+@dataclass
+class _Net:
+    """One network: the objects it serves and a forward function on numpy crops."""
+
+    name: str
+    obj_ids: list[int]
+    symmetries: dict[int, SymmetrySpec]
+    forward: Callable[[np.ndarray, np.ndarray], dict[str, np.ndarray]]
+
+
+class NetworkPredictor:
+    """Runs a trained run's networks on detection crops: torch from a run folder (``run_dir``), or
+    ONNX Runtime from an ``export_onnx`` output (``onnx``, which needs no run folder)."""
+
+    def __init__(self, run_dir: str | Path | None = None, *, onnx: str | Path | None = None, device: str | None = None):
+        if onnx is not None:
+            from .export import load_onnx
+
+            loaded = load_onnx(onnx)
+            self.method, self.input_size, self.output_size = (loaded[0].method, loaded[0].input_size,
+                                                              loaded[0].output_size)
+            self.nets = [_Net(n.name, n.obj_ids, n.symmetries, n) for n in loaded]
+            return
+        if run_dir is None:
+            raise FormatError("give a trained run (--model RUN_DIR) or an exported network (--onnx FILE)")
+        import torch
+
+        from .nn.run import load_run
+
+        device = device or ("cuda" if torch.cuda.is_available() else "cpu")
+        run = load_run(run_dir, device)
+        self.method, self.input_size, self.output_size = run.method, run.input_size, run.output_size
+
+        def torch_forward(model):
+            def forward(crops: np.ndarray, obj_index: np.ndarray) -> dict[str, np.ndarray]:
+                with torch.no_grad():
+                    res = model(torch.from_numpy(np.ascontiguousarray(crops, dtype=np.float32)).to(device),
+                                torch.from_numpy(obj_index).to(device))
+                return {h: v.float().cpu().numpy() for h, v in res.items()}
+            return forward
+
+        self.nets = [_Net(n.name, n.obj_ids, n.symmetries, torch_forward(n.model)) for n in run.networks]
+
+    @property
+    def obj_ids(self) -> list[int]:
+        return sorted(o for n in self.nets for o in n.obj_ids)
+
+    def _net(self, obj_id: int) -> _Net:
+        for n in self.nets:
+            if obj_id in n.obj_ids:
+                return n
+        raise FormatError(f"object {obj_id} has no network (objects: {self.obj_ids})")
+
+    def symmetry(self, obj_id: int) -> SymmetrySpec:
+        return self._net(obj_id).symmetries[obj_id]
+
+    def predict(self, crops: np.ndarray, obj_ids: list[int]) -> list[dict[str, np.ndarray]]:
+        """crops (B, 1, S, S) float32 normalised -> per crop {head: (C, S/2, S/2) float32}; ``seg`` is
+        returned as a probability (sigmoid of the logit)."""
+        out: list[dict | None] = [None] * len(obj_ids)
+        by_net: dict[str, list[int]] = {}
+        for k, o in enumerate(obj_ids):
+            by_net.setdefault(self._net(o).name, []).append(k)
+        for name, idx in by_net.items():
+            net = next(n for n in self.nets if n.name == name)
+            obj_index = np.array([net.obj_ids.index(obj_ids[k]) for k in idx], dtype=np.int64)
+            heads = net.forward(crops[idx], obj_index)
+            for j, k in enumerate(idx):
+                item = {h: v[j] for h, v in heads.items()}
+                item["seg"] = 1.0 / (1.0 + np.exp(-item["seg"]))
+                out[k] = item
+        return out  # type: ignore[return-value]
+
+
+def crop_detection(gray: np.ndarray, det: bop.Detection, input_size: int, output_size: int):
+    """The network input of a detection and the original-image pixels of its outputs.
+
+    gray (H, W) uint8 -> (input (1, S, S) float32, uv (S/2, S/2, 2) px, pixel size of an output pixel).
+    """
+    from .nn.data import box_center_side, crop_image, crop_uv, normalise
+
+    center, side = box_center_side(tuple(det.bbox))  # type: ignore[arg-type]
+    crop = normalise(crop_image(gray, center, side, input_size))
+    return crop, crop_uv(center, side, output_size), side / output_size
+
+
+@dataclass
+class ImageJob:
+    """One image to process: its detections (with their indices in the detections file)."""
+
+    scene_id: int
+    im_id: int
+    image_path: Path
+    K: np.ndarray
+    depth_path: Path | None
+    depth_scale: float
+    detections: list[tuple[int, bop.Detection]]
+
+
+def infer_image(job: ImageJob, predictor: NetworkPredictor, cfg: InferConfig, *,
+                save_maps: Callable[[int, bop.Detection, dict, np.ndarray], None] | None = None
+                ) -> tuple[list[Estimate], list[Skip]]:
+    """All detections of one image -> estimates and skips. The per-image time (written into every
+    estimate) is the wall time of this call plus the detector's own time when the detections
+    carry one."""
+    t_start = time.perf_counter()
+    gray = bop.read_image(job.image_path, gray=True)
+    H, W = gray.shape
+    depth = bop.read_depth(job.depth_path, job.depth_scale) if job.depth_path is not None else None
+    if depth is not None and depth.shape != (H, W):
+        raise FormatError(f"depth is {depth.shape[1]} x {depth.shape[0]} but the image is {W} x {H}",
+                          path=job.depth_path)
+    estimates, skips = [], []
+    usable = []
+    for k, det in job.detections:
+        reason = check_detection(det, W, H)
+        if reason is None and det.obj_id not in predictor.obj_ids:
+            reason = f"object {det.obj_id} has no network (objects: {predictor.obj_ids})"
+        if reason:
+            skips.append(Skip(job.scene_id, job.im_id, det.obj_id, k, reason))
+        else:
+            usable.append((k, det))
+    for b in range(0, len(usable), cfg.batch_size):
+        batch = usable[b:b + cfg.batch_size]
+        t0 = time.perf_counter()
+        crops = [crop_detection(gray, det, predictor.input_size, predictor.output_size) for _, det in batch]
+        t1 = time.perf_counter()
+        outs = predictor.predict(np.stack([c[0] for c in crops]), [det.obj_id for _, det in batch])
+        t2 = time.perf_counter()
+        for (k, det), (_, uv, a), out in zip(batch, crops, outs):
+            spec = predictor.symmetry(det.obj_id)
+            mask = out["seg"][0] > cfg.seg_threshold
+            coords = np.moveaxis(out["star" if "star" in out else "xyz"], 0, -1)
+            dash = np.moveaxis(out["dash"], 0, -1) if "dash" in out else None
+            Wm = np.moveaxis(out["w"], 0, -1).reshape(*mask.shape, 2, 2)
+            info = np.einsum("...ki,...kj->...ij", Wm, Wm) + 1e-6 * np.eye(2)
+            d = sample_depth(depth, uv) if depth is not None else None
+            dinfo = out["depth_w"][0] ** 2 + 1e-6 if "depth_w" in out else None
+            if save_maps is not None:
+                save_maps(k, det, out, uv)
+            try:
+                R, t, cov, n, n_inl, tm = decode_instance(coords, dash, mask, uv, job.K, spec, cfg, info=info,
+                                                          depth=d, depth_info=dinfo, pixel_size=a)
+            except GeometryError as err:
+                skips.append(Skip(job.scene_id, job.im_id, det.obj_id, k, str(err)))
+                continue
+            score = det.score * (n_inl / max(n, 1) if cfg.score_mode == "det*conf" else 1.0)
+            tm = {"crop": (t1 - t0) / len(batch), "network": (t2 - t1) / len(batch), **tm}
+            estimates.append(Estimate(job.scene_id, job.im_id, det.obj_id, k, score, R, t, cov, n, n_inl,
+                                      timings=tm))
+    elapsed = time.perf_counter() - t_start
+    det_times = [det.time for _, det in job.detections if det.time >= 0]
+    total = elapsed + (max(det_times) if det_times else 0.0)
+    for e in estimates:
+        e.time = total
+    return estimates, skips
+
+
+# ------------------------------------------------------------------------------------------------
+# Jobs from a dataset split or one image
+
+
+def split_jobs(dataset: Path, split: str, detections: list[bop.Detection], *, use_depth: bool,
+               targets: list[bop.Target] | None = None, shard: tuple[int, int] | None = None) -> list[ImageJob]:
+    """One job per image of the split that has detections (optionally only target objects), sorted
+    by (scene, image); with ``shard`` = (K, N) every N-th image starting at the K-th."""
+    by_image: dict[tuple[int, int], list[tuple[int, bop.Detection]]] = {}
+    wanted = None if targets is None else {(t.scene_id, t.im_id, t.obj_id) for t in targets}
+    for k, det in enumerate(detections):
+        if wanted is not None and (det.scene_id, det.im_id, det.obj_id) not in wanted:
+            continue
+        by_image.setdefault((det.scene_id, det.im_id), []).append((k, det))
+    keys = sorted(by_image)
+    if shard is not None:
+        keys = keys[shard[0] - 1::shard[1]]
+    cams: dict[int, dict[int, bop.SceneCamera]] = {}
+    jobs = []
+    for scene_id, im_id in keys:
+        if scene_id not in cams:
+            cams[scene_id] = bop.read_scene_camera(bop.scene_dir(dataset, split, scene_id) / "scene_camera.json")
+        cam = cams[scene_id].get(im_id)
+        if cam is None:
+            raise FormatError(f"no camera for image {im_id} (detections name it)",
+                              path=bop.scene_dir(dataset, split, scene_id) / "scene_camera.json")
+        img = bop.image_path(dataset, split, scene_id, im_id, "rgb")
+        if not img.exists():
+            gray = bop.image_path(dataset, split, scene_id, im_id, "gray")
+            img = gray if gray.exists() else img
+        depth = bop.image_path(dataset, split, scene_id, im_id, "depth") if use_depth else None
+        jobs.append(ImageJob(scene_id, im_id, img, cam.K, depth, cam.depth_scale, by_image[(scene_id, im_id)]))
+    return jobs
+
+
+# ------------------------------------------------------------------------------------------------
+# Decoding given maps (no network)
+
+
+def find_map_files(maps_dir: Path, split: str | None = None) -> list[tuple[int, Path]]:
+    """Encoded NPZ maps under ``maps_dir``: ``[SPLIT/]SCENE/csl/{im}_{k}.npz`` -> [(scene_id, path)]."""
+    roots = [maps_dir / split] if split and (maps_dir / split).is_dir() else [maps_dir]
+    out = []
+    for root in roots:
+        for p in sorted(root.glob("[0-9][0-9][0-9][0-9][0-9][0-9]/csl/*.npz")):
+            out.append((int(p.parent.parent.name), p))
+    if not out:
+        raise FormatError("no encoded maps here (expected [SPLIT/]SCENE/csl/IM_K.npz, as `cslpose encode` writes)",
+                      path=maps_dir)
+    return out
+
+
+def infer_from_maps(maps_dir: Path, dataset: Path, split: str, cfg: InferConfig, *, use_depth: bool = False,
+                    shard: tuple[int, int] | None = None) -> Iterator[tuple[list[Estimate], list[Skip]]]:
+    """Decode every encoded NPZ under ``maps_dir`` (one estimate each, score 1), image by image.
+
+    Cameras (and depth with ``use_depth``) come from ``dataset/split``. Yields per image
+    (estimates, skips); the per-image time is the decoding time.
+    """
+    files = find_map_files(maps_dir, split)
+    by_image: dict[tuple[int, int], list[tuple[int, Path]]] = {}
+    for scene_id, p in files:
+        im_str, k_str = p.stem.split("_")
+        by_image.setdefault((scene_id, int(im_str)), []).append((int(k_str), p))
+    keys = sorted(by_image)
+    if shard is not None:
+        keys = keys[shard[0] - 1::shard[1]]
+    cams: dict[int, dict[int, bop.SceneCamera]] = {}
+    for scene_id, im_id in keys:
+        if scene_id not in cams:
+            cams[scene_id] = bop.read_scene_camera(bop.scene_dir(dataset, split, scene_id) / "scene_camera.json")
+        cam = cams[scene_id][im_id]
+        t0 = time.perf_counter()
+        depth = None
+        if use_depth:
+            depth = bop.read_depth(bop.image_path(dataset, split, scene_id, im_id, "depth"), cam.depth_scale)
+        ests, skips = [], []
+        for k, p in sorted(by_image[(scene_id, im_id)]):
+            m = maps.read_encoded(p)
+            from .geometry.camera import pixel_grid
+
+            uv = pixel_grid(tuple(int(v) for v in m.bbox))
+            d = sample_depth(depth, uv) if depth is not None else None
+            try:
+                R, t, cov, n, n_inl, tm = decode_instance(m.star, m.dash, m.mask, uv, cam.K, m.sym, cfg, depth=d)
+            except GeometryError as err:
+                skips.append(Skip(scene_id, im_id, m.obj_id, k, str(err)))
+                continue
+            ests.append(Estimate(scene_id, im_id, m.obj_id, k, 1.0, R, t, cov, n, n_inl, timings=tm))
+        elapsed = time.perf_counter() - t0
+        for e in ests:
+            e.time = elapsed
+        yield ests, skips
+
+
+def results_name(dataset: Path, split: str, method: str = "csl") -> str:
+    """BOP results file name ``METHOD_DATASET-SPLIT.csv`` (no '_' allowed in METHOD)."""
+    return f"{method}_{Path(dataset).resolve().name.replace('_', '-')}-{split}.csv"
+
+
+def check_camera(K: np.ndarray, source: str) -> np.ndarray:
+    try:
+        return check_K(K)
+    except CslposeError as err:
+        raise FormatError(str(err), path=source) from None
+
+
+def collect(results: Iterable[tuple[list[Estimate], list[Skip]]]) -> tuple[list[Estimate], list[Skip]]:
+    ests: list[Estimate] = []
+    skips: list[Skip] = []
+    for e, s in results:
+        ests += e
+        skips += s
+    return ests, skips
