@@ -1,7 +1,8 @@
 """Speed, memory and agreement of ``cslpose eval`` with the BOP toolkit, on one synthetic file.
 
 Makes a synthetic BOP dataset (named "lm" so that the toolkit's hard-coded dataset tables accept
-it: 15 objects, 640 x 480 images), a results CSV of >= 1,000 estimates, scores it with
+it: 15 objects, 640 x 480 images; or, with ``--as tless``, 30 objects, 720 x 540 images in split
+test_primesense, which exercises MSPD's 640 / width), a results CSV of >= 1,000 estimates, scores it with
 ``cslpose eval`` and, with ``--toolkit DIR --toolkit-python PY``, with the toolkit's
 ``scripts/eval_bop19_pose.py`` (a checkout kept outside this repository, in its own venv). Prints
 wall time and peak memory (summed RSS of the process tree, sampled at 10 Hz) of both, the speed-up,
@@ -9,7 +10,7 @@ and the differences of every AR figure and every per-threshold recall. Writes th
 to ``--report`` (default docs/eval_benchmark.json).
 
     .venv/bin/python benchmarks/bench_eval.py --images 150 \
-        --toolkit /tmp/bop_toolkit --toolkit-python /tmp/boptk_venv/bin/python
+        --toolkit /tmp/eval_bop_toolkit --toolkit-python /tmp/boptk_venv/bin/python
 """
 
 from __future__ import annotations
@@ -167,6 +168,9 @@ def main() -> None:
     ap.add_argument("--toolkit-python", type=Path, help="python of the toolkit's venv")
     ap.add_argument("--toolkit-workers", type=int, default=None, help="the toolkit's num_workers (default --workers)")
     ap.add_argument("--report", type=Path, default=Path(__file__).resolve().parents[1] / "docs" / "eval_benchmark.json")
+    ap.add_argument("--as", dest="as_dataset", choices=("lm", "tless"), default="lm",
+                    help="which of the toolkit's dataset tables the synthetic set poses as")
+    ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--keep", action="store_true", help="reuse an existing dataset in --work")
     ap.add_argument("--reuse-toolkit", action="store_true", help="reuse the toolkit's outputs of an earlier run "
                     "(agreement only; its timing is taken from the earlier report)")
@@ -176,15 +180,19 @@ def main() -> None:
     from cslpose_cli.evaluation.synthetic import SyntheticSpec, make_dataset, make_results
 
     work = args.work
-    root = work / "datasets" / "lm"
+    name = args.as_dataset
+    obj_count, (width, height), split, focal = {"lm": (15, (640, 480), "test", 572.0),
+                                                 "tless": (30, (720, 540), "test_primesense", 1076.0)}[name]
+    root = work / "datasets" / name
     res_dir = work / "results"
-    csv = res_dir / "csl_lm-test.csv"
+    csv = res_dir / f"csl_{name}-test.csv"
     if not (args.keep and csv.exists()):
         shutil.rmtree(work, ignore_errors=True)
         t0 = time.perf_counter()
-        make_dataset(root, SyntheticSpec(scenes=1, images=args.images, instances=args.instances, width=640,
-                                         height=480, focal=572.0, subdivide_to=args.vertices, objects=15, seed=0))
-        ests = make_results(root, csv, seed=1)
+        make_dataset(root, SyntheticSpec(scenes=1, images=args.images, instances=args.instances, width=width,
+                                         height=height, focal=focal, subdivide_to=args.vertices, objects=obj_count,
+                                         seed=args.seed), split=split)
+        ests = make_results(root, csv, split=split, seed=args.seed + 1)
         print(f"dataset: {args.images} images x {args.instances} instances, {len(ests)} estimates "
               f"({time.perf_counter() - t0:.1f} s to make)")
     n_est = len(bop.read_results(csv))
@@ -192,11 +200,12 @@ def main() -> None:
 
     ours_out = work / "ours"
     entry = "from cslpose_cli.cli import app; import cslpose_cli.cli.eval; app()"  # = the cslpose script
-    cmd = [sys.executable, "-c", entry, "eval", str(csv), "--dataset", str(root), "--split", "test", "--out", str(ours_out),
+    cmd = [sys.executable, "-c", entry, "eval", str(csv), "--dataset", str(root), "--split", split, "--out", str(ours_out),
            "-j", str(args.workers), "--errors-csv"]
     wall, rss = _run(cmd, log=work / "ours.log")
-    ours = json.loads((ours_out / "csl_lm-test_scores_bop19.json").read_text())
-    report = {"machine": "shared 2-core CPU box (other jobs running)", "estimates": n_est,
+    ours = json.loads((ours_out / f"{csv.stem}_scores_bop19.json").read_text())
+    report = {"machine": "shared 2-core CPU box (other jobs running)", "as_dataset": name,
+              "image_size": [width, height], "estimates": n_est,
               "images": args.images, "model_vertices": verts, "workers": args.workers,
               "ours": {"wall_s": round(wall, 2), "peak_rss_mib": round(rss, 1),
                        "AR": ours["bop19_average_recall"], "AR_VSD": ours["bop19_average_recall_vsd"],
@@ -222,12 +231,12 @@ def main() -> None:
             shutil.rmtree(tk_eval, ignore_errors=True)
             twall, trss = _run(cmd, env=env, log=work / "toolkit.log")
             (work / "toolkit_timing.json").write_text(json.dumps([twall, trss]))
-        tk = toolkit_scores(tk_eval / "csl_lm-test")
+        tk = toolkit_scores(tk_eval / csv.stem)
         cmp = compare(ours, tk)
         report["toolkit"] = {"wall_s": round(twall, 2), "peak_rss_mib": round(trss, 1), "num_workers": tk_workers,
                              **{k: tk["final"][k] for k in tk["final"]}}
         report["speedup"] = round(twall / wall, 1)
-        cmp["per_pair_errors"] = compare_pairs(csv, ours_out / "csl_lm-test_errors.csv", tk_eval / "csl_lm-test")
+        cmp["per_pair_errors"] = compare_pairs(csv, ours_out / f"{csv.stem}_errors.csv", tk_eval / csv.stem)
         report["agreement"] = cmp
         print(f"BOP toolkit:  {twall:.1f} s, peak RSS {trss:.0f} MiB, AR {tk['final']['bop19_average_recall']:.4f}")
         print(f"speed-up {twall / wall:.1f}x")
