@@ -158,18 +158,25 @@ def test_osmesa_backend_renders_the_same(renderer, tmp_path):
 
     R = Rotation.from_euler("xyz", POSES[1][0], degrees=True).as_matrix()
     t = np.array(POSES[1][1])
-    out = tmp_path / "osmesa.npy"
+    out = tmp_path / "osmesa.npz"
     code = ("import numpy as np, trimesh, sys\n"
-            "from cslpose_cli.render.renderer import Renderer\n"
+            "from cslpose_cli.render.renderer import Renderer, Instance\n"
             f"r = Renderer({W}, {H}); r.add_model(1, trimesh.creation.box(extents={list(2 * HALF)}))\n"
-            f"d = r.render_depth(1, np.array({K0.tolist()}), np.array({R.tolist()}), np.array({t.tolist()}))\n"
-            f"np.save({str(out)!r}, d); print(r.backend)\n")
+            f"K, R, t = np.array({K0.tolist()}), np.array({R.tolist()}), np.array({t.tolist()})\n"
+            "w = r.render_depth(1, K, R, t, window=(20, 25, 70, 50))\n"  # resizes the viewport
+            "s = r.render_scene(K, [Instance(1, R, t)], shade=True)\n"
+            "d = r.render_depth(1, K, R, t)\n"
+            f"np.savez({str(out)!r}, d=d, w=w, g=s.gray); print(r.backend)\n")
     env = {k: v for k, v in os.environ.items() if k not in ("PYOPENGL_PLATFORM", "EGL_PLATFORM")}
     env["PYOPENGL_PLATFORM"] = "osmesa"
     proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert proc.stdout.strip() == "osmesa"
-    d_osmesa = np.load(out)
+    z = np.load(out)
     d_egl = renderer.render_depth(1, K0, R, t)
-    assert np.array_equal(d_osmesa > 0, d_egl > 0)
-    assert np.abs(d_osmesa - d_egl).max() < 0.01
+    w_egl = renderer.render_depth(1, K0, R, t, window=(20, 25, 70, 50))
+    g_egl = renderer.render_scene(K0, [Instance(1, R, t)], shade=True).gray
+    for a, b in ((z["d"], d_egl), (z["w"], w_egl)):
+        assert np.array_equal(a > 0, b > 0) and (a > 0).sum() > 100
+        assert np.abs(a - b).max() < 0.01
+    assert np.abs(z["g"].astype(int) - g_egl.astype(int)).max() <= 2

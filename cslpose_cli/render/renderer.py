@@ -174,6 +174,13 @@ def _import_pyrender():
         # pyrender allocates its main framebuffer with 4x MSAA; with single-sample storage the
         # final blit is an exact copy: depth from the pixel centre, hard silhouette edges.
         prr.glRenderbufferStorageMultisample = _single_sample
+        if os.environ.get("PYOPENGL_PLATFORM") == "osmesa":
+            # Mesa's OSMesa contexts do support framebuffer objects; pyrender assumes not and would
+            # destroy and re-create the whole context (and our uploaded meshes and shaders) at every
+            # change of the viewport size, e.g. for each instance window.
+            from pyrender.platforms.osmesa import OSMesaPlatform
+
+            OSMesaPlatform.supports_framebuffers = lambda self: True
         _PATCHED = True
     return pyrender
 
