@@ -100,8 +100,9 @@ def render_gt_cmd(
             pass
         dt = time.perf_counter() - t0
         console.print(f"{n} images completed, {plan.skipped_images} already complete; scene_gt_info.json written for "
-                      f"{len(plan.scenes_info)} scenes" + (f"; {dataset / TARGETS_NAME} written" if plan.write_targets
-                                                           else "") + f" ({dt:.1f} s, {n / max(dt, 1e-9):.1f} images/s)")
+                      f"{len(plan.scenes_info)} scenes" + (f"; {dataset / TARGETS_NAME} written" if plan.targets_written
+                                                           else "; test targets wait for the other shards"
+                                                           if plan.write_targets else "") + f" ({dt:.1f} s, {n / max(dt, 1e-9):.1f} images/s)")
         return
     if models_dir is None or out is None:
         raise ConfigError("give MODELS_DIR and --out DATASET (synthesis) or --dataset DATASET --split SPLIT")

@@ -52,6 +52,7 @@ class DatasetPlan:
     images_per_scene: dict[int, list[int]] = field(default_factory=dict)
     write_targets: bool = False
     skipped_images: int = 0
+    targets_written: bool = False
 
 
 def _image_size(dataset: Path, split: str, camera: Path | None) -> tuple[int, int]:
@@ -228,9 +229,14 @@ def _finalize_info(plan: DatasetPlan, scene_id: int) -> None:
     bop.write_scene_gt_info(bop.scene_dir(plan.dataset, plan.split, scene_id) / "scene_gt_info.json", infos)
 
 
-def _write_targets(plan: DatasetPlan) -> Path:
+def _write_targets(plan: DatasetPlan) -> Path | None:
+    """Write the split's test targets; None (nothing written) while some scene still lacks its
+    scene_gt_info.json (other shards running: the last one to finish writes the file)."""
     targets = []
-    for scene_id in bop.scene_ids(plan.dataset, plan.split):
+    scenes = bop.scene_ids(plan.dataset, plan.split)
+    if not all((bop.scene_dir(plan.dataset, plan.split, s) / "scene_gt_info.json").exists() for s in scenes):
+        return None
+    for scene_id in scenes:
         sdir = bop.scene_dir(plan.dataset, plan.split, scene_id)
         gts = bop.read_scene_gt(sdir / "scene_gt.json")
         infos = bop.read_scene_gt_info(sdir / "scene_gt_info.json")
@@ -263,7 +269,7 @@ def run_dataset(plan: DatasetPlan, workers: int = 1) -> Iterator[tuple[int, int]
                 _finalize_info(plan, scene_id)
         yield scene_id, im_id
     if plan.write_targets:
-        _write_targets(plan)
+        plan.targets_written = _write_targets(plan) is not None
 
 
 class _Work:
