@@ -51,11 +51,9 @@ def eval_cmd(
 ) -> None:
     """Score pose estimates with the BOP19 protocol: VSD, MSSD, MSPD and their mean, AR.
 
-    Per results file this writes {stem}_scores_bop19.json (the BOP toolkit's keys
-    bop19_average_recall[_vsd|_mssd|_mspd], bop19_average_time_per_image, and recall per object,
-    per symmetry class and per threshold) and prints a table. Targets come from
-    DATASET/test_targets_bop19.json (or are computed from scene_gt_info when it is absent);
-    models from DATASET/models_eval/.
+    Per results file: a table, and {stem}_scores_bop19.json with the BOP toolkit's keys (bop19_average_recall, _vsd, _mssd, _mspd, bop19_average_time_per_image) plus recall per object, per symmetry class and per threshold.
+
+    Targets come from DATASET/test_targets_bop19.json (computed from scene_gt_info when it is absent), models from DATASET/models_eval/, test depth for VSD from SPLIT/SCENE/depth/. See docs/eval.md.
     """
     from ..evaluation import EvalConfig, evaluate, load_dataset
     from ..evaluation.report import output_paths, plot_recalls, write_errors_csv, write_scores
