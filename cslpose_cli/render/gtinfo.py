@@ -61,23 +61,34 @@ def visible_mask(dist_scene: np.ndarray, dist_gt: np.ndarray, delta: float = DEF
     return (dist_gt > 0) & ((diff <= delta) | (dist_scene == 0))
 
 
+def _extent(mask: np.ndarray) -> tuple[int, int, int, int] | None:
+    """(x_min, y_min, x_max, y_max) of a 2-D mask's set pixels, None if empty (row/column reductions,
+    cheaper than nonzero on large masks)."""
+    cols = np.flatnonzero(mask.any(axis=0))
+    if len(cols) == 0:
+        return None
+    rows = np.flatnonzero(mask.any(axis=1))
+    return int(cols[0]), int(rows[0]), int(cols[-1]), int(rows[-1])
+
+
 def bop_bbox(mask: np.ndarray, offset: tuple[int, int] = (0, 0)) -> tuple[int, int, int, int]:
     """The toolkit's box of a mask: [x_min, y_min, x_max - x_min, y_max - y_min] in image pixels
     (``offset`` = image position of the mask's pixel (0, 0)); [-1, -1, -1, -1] if empty."""
-    ys, xs = np.nonzero(mask)
-    if len(xs) == 0:
+    e = _extent(mask)
+    if e is None:
         return (-1, -1, -1, -1)
-    x0, y0 = int(xs.min()) + offset[0], int(ys.min()) + offset[1]
-    return (x0, y0, int(xs.max()) + offset[0] - x0, int(ys.max()) + offset[1] - y0)
+    x0, y0, x1, y1 = e
+    return (x0 + offset[0], y0 + offset[1], x1 - x0, y1 - y0)
 
 
 def pixel_window(mask: np.ndarray) -> tuple[int, int, int, int]:
     """The tight window [x, y, w, h] of a mask with w, h = pixel counts (maps' convention);
     (0, 0, 0, 0) if empty."""
-    ys, xs = np.nonzero(mask)
-    if len(xs) == 0:
+    e = _extent(mask)
+    if e is None:
         return (0, 0, 0, 0)
-    return (int(xs.min()), int(ys.min()), int(xs.max() - xs.min() + 1), int(ys.max() - ys.min() + 1))
+    x0, y0, x1, y1 = e
+    return (x0, y0, x1 - x0 + 1, y1 - y0 + 1)
 
 
 @dataclass
@@ -107,21 +118,24 @@ def instance_gt(render: InstanceRender, scene_depth: np.ndarray, K: np.ndarray, 
     mask = np.zeros((H, W), bool)
     visib = np.zeros((H, W), bool)
     x0, y0, x1, y1 = _clip_window(render.window, W, H)
-    px_valid = 0
+    px_valid = px_visib = 0
+    bbox_visib = (-1, -1, -1, -1)
     if x1 > x0 and y1 > y0:
         rx, ry = render.window[:2]
         d = render.depth[y0 - ry:y1 - ry, x0 - rx:x1 - rx]
         dist_gt = depth_to_distance(d, K, (x0, y0))
         ds = depth_to_distance(scene_depth[y0:y1, x0:x1], K, (x0, y0))
-        mask[y0:y1, x0:x1] = dist_gt > 0
-        visib[y0:y1, x0:x1] = visible_mask(ds, dist_gt, delta)
-        px_valid = int(np.count_nonzero(ds[dist_gt > 0] > 0))
+        m_w = dist_gt > 0
+        v_w = visible_mask(ds, dist_gt, delta)
+        mask[y0:y1, x0:x1] = m_w
+        visib[y0:y1, x0:x1] = v_w
+        px_valid = int(np.count_nonzero(ds[m_w] > 0))
+        px_visib = int(np.count_nonzero(v_w))
+        bbox_visib = bop_bbox(v_w, (x0, y0))
     px_all = int(np.count_nonzero(render.depth > 0))
-    px_visib = int(np.count_nonzero(visib))
     vf = px_visib / float(px_all) if px_all > 0 else 0.0
     if px_visib > 0:
         bbox_obj = bop_bbox(render.depth > 0, (render.window[0], render.window[1]))
-        bbox_visib = bop_bbox(visib)
     else:
         bbox_obj = bbox_visib = (-1, -1, -1, -1)
     return InstanceGt(mask, visib, GtInfo(bbox_obj, bbox_visib, px_all, px_valid, px_visib, vf))

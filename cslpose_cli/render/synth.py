@@ -257,8 +257,12 @@ def render_image(job: tuple[int, int, bool]) -> tuple[int, int]:
     scene = r.render_scene(K, insts, clutter=[Instance(("clutter", s), R, t) for s, R, t in clutter], shade=True,
                            light=light, region=gtinfo.amodal_region(W, H))
     depth = scene.depth
-    gray = np.where(depth > 0, scene.gray, background).astype(np.float32) + noise
-    gray = np.clip(np.round(gray), 0, 255).astype(np.uint8)
+    gray = np.where(depth > 0, scene.gray, background)
+    if sigma > 0:
+        g = gray.astype(np.float32)
+        g += noise
+        np.clip(g, 0.0, 255.0, out=g)
+        gray = np.rint(g, out=g).astype(np.uint8)
     poses = [bop.GtPose(o, R, t) for o, R, t in objects]
 
     # BOP ground truth (the chosen convention) and exact object coordinates (always OpenCV's).
