@@ -112,7 +112,7 @@ _STATE: dict = {}
 
 
 def _init_worker(dataset: str, split: str, models_dir: str) -> None:
-    specs, infos = load_symmetries(models_dir)
+    specs, _ = load_symmetries(models_dir)
     _STATE.clear()
     _STATE.update(dataset=Path(dataset), split=split, specs=specs, scenes={})
 

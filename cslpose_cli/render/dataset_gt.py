@@ -14,8 +14,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
 
-import numpy as np
-
 from .. import bop
 from ..errors import FormatError
 from ..maps import objcoords_path, write_objcoords

@@ -29,7 +29,7 @@ import numpy as np
 from ..bop import GtInfo, GtPose, ModelInfo, Target
 from ..geometry.camera import backproject, check_K, pixel_grid
 from ..maps import ObjCoords
-from .renderer import Instance, InstanceRender, Renderer
+from .renderer import InstanceRender, Renderer
 
 DEFAULT_DELTA = 15.0  # mm (BOP: 5 mm for PBR images of 2020 and for ITODD)
 VISIB_GT_MIN = 0.1  # test targets count instances at least this visible
@@ -204,4 +204,4 @@ def object_coordinates(render: InstanceRender, visib: np.ndarray, K: np.ndarray,
 
 __all__ = ["DEFAULT_DELTA", "VISIB_GT_MIN", "InstanceGt", "amodal_region", "depth_to_distance", "visible_mask",
            "bop_bbox", "pixel_window", "instance_gt", "render_instances", "scene_depth_from_renders", "image_gt",
-           "image_targets", "object_coordinates", "Instance"]
+           "image_targets", "object_coordinates"]
