@@ -131,8 +131,9 @@ def check_agreement(root, expected_shift):
 
 def test_dataset_mode_matches_exact_answers(tmp_path):
     root = make_dataset(tmp_path / "ds")
-    r = runner.invoke(app, ["render-gt", "--dataset", str(root), "--split", "test", "-j", "1"])
+    r = runner.invoke(app, ["render-gt", "--dataset", str(root), "--split", "test", "-j", "1", "--overview", "5"])
     assert r.exit_code == 0, r.output
+    assert sorted(p.name for p in (root / "test" / "overview").iterdir()) == ["000001_000000.png", "000001_000001.png"]
     infos = check_agreement(root, expected_shift=0.0)
     # Hand-checkable facts of the constructed scene.
     cut, front = infos[0]

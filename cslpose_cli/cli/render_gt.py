@@ -90,7 +90,7 @@ def render_gt_cmd(
             raise ConfigError("use either MODELS_DIR --out DATASET (synthesis) or --dataset DATASET --split SPLIT")
         if split is None:
             raise ConfigError("--dataset needs --split (e.g. test, train_pbr)", entry="--split")
-        from ..render.dataset_gt import TARGETS_NAME, plan_dataset, run_dataset
+        from ..render.dataset_gt import TARGETS_NAME, plan_dataset, run_dataset, write_overviews
 
         plan = plan_dataset(dataset, split, models_dir=models, delta=delta, pixel_convention=pixel_convention,
                             obj_coords=obj_coords, targets=targets, overwrite=overwrite, shard=shard_kn,
@@ -103,6 +103,9 @@ def render_gt_cmd(
                       f"{len(plan.scenes_info)} scenes" + (f"; {dataset / TARGETS_NAME} written" if plan.targets_written
                                                            else "; test targets wait for the other shards"
                                                            if plan.write_targets else "") + f" ({dt:.1f} s, {n / max(dt, 1e-9):.1f} images/s)")
+        if overview > 0:
+            pics = write_overviews(dataset, split, overview)
+            console.print(f"{len(pics)} overviews in {dataset / split / 'overview'}")
         return
     if models_dir is None or out is None:
         raise ConfigError("give MODELS_DIR and --out DATASET (synthesis) or --dataset DATASET --split SPLIT")

@@ -270,6 +270,39 @@ def run_dataset(plan: DatasetPlan, workers: int = 1) -> Iterator[tuple[int, int]
         plan.targets_written = _write_targets(plan) is not None
 
 
+def write_overviews(dataset: str | Path, split: str, count: int) -> list[Path]:
+    """Overview PNGs (image, visible-mask contours, obj ids, visib_fract) of ``count`` images spread
+    evenly over the split, from the files on disk: ``SPLIT/overview/{scene:06d}_{im:06d}.png``."""
+    from ..vis import gt_overview
+
+    dataset = Path(dataset)
+    images = []
+    for scene_id in bop.scene_ids(dataset, split):
+        sdir = bop.scene_dir(dataset, split, scene_id)
+        images += [(scene_id, im_id) for im_id in sorted(bop.read_scene_gt(sdir / "scene_gt.json"))]
+    if count <= 0 or not images:
+        return []
+    m = min(count, len(images))
+    picks = [images[int(k * len(images) / m)] for k in range(m)]
+    out, infos_cache = [], {}
+    for scene_id, im_id in picks:
+        sdir = bop.scene_dir(dataset, split, scene_id)
+        if scene_id not in infos_cache:
+            gts = bop.read_scene_gt(sdir / "scene_gt.json")
+            path = sdir / "scene_gt_info.json"
+            infos_cache = {scene_id: (gts, bop.read_scene_gt_info(path) if path.exists() else {})}
+        gts, infos = infos_cache[scene_id]
+        kind = "rgb" if bop.image_path(dataset, split, scene_id, im_id, "rgb").exists() else "gray"
+        img = bop.read_image(bop.image_path(dataset, split, scene_id, im_id, kind))
+        masks = [bop.read_mask(bop.mask_path(dataset, split, scene_id, im_id, g, visib=True))
+                 for g in range(len(gts[im_id]))]
+        vf = [i.visib_fract for i in infos[im_id]] if im_id in infos else None
+        dest = dataset / split / "overview" / f"{scene_id:06d}_{im_id:06d}.png"
+        bop.write_image(dest, gt_overview(img, masks, [g.obj_id for g in gts[im_id]], vf))
+        out.append(dest)
+    return out
+
+
 class _Work:
     """Picklable job function carrying the overwrite flag into the workers."""
 
@@ -281,4 +314,4 @@ class _Work:
         return complete_image(job)
 
 
-__all__ = ["plan_dataset", "run_dataset", "DatasetPlan", "ImageJob", "TARGETS_NAME"]
+__all__ = ["plan_dataset", "run_dataset", "write_overviews", "DatasetPlan", "ImageJob", "TARGETS_NAME"]
