@@ -1,70 +1,77 @@
-"""The demo's core: what the README's first command runs.
+"""The demo: the whole pipeline on the built-in objects, as a list of the suite's own commands.
 
-At this stage of the project it is the csl geometry round trip on the built-in parts (one per
-T-LESS symmetry class): sample the visible surface at a random pose, encode star and dash, add noise,
-destar, solve RANSAC PnP, and measure the pose error up to symmetry (MSSD / diameter).
-It grows into the full pipeline (render -> infer -> eval) as the stages land.
+``cslpose demo`` makes the built-in objects, renders a small test split, makes detections from the
+ground truth (boxes with a 5 % jitter), estimates poses with the network shipped in the package
+(trained by ``cslpose train`` on the built-in objects; see ``SHIPPED_RUN``), from RGB and from
+RGB-D, scores them with ``cslpose eval``, and leaves overlays to look at. ``--train`` first renders a
+training split, encodes it and trains the same network from scratch with the shipped run's config.
+
+The demo is nothing but these commands, so a user can run each one by hand (the CLI prints them).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
-import numpy as np
+#: The network shipped with the package: a `cslpose train` run folder (config.yaml, run.json, shared/).
+SHIPPED_RUN = Path(__file__).resolve().parent / "data" / "demo-run"
 
-from .geometry import SymmetrySpec, dash, destar, project, solve_pnp_ransac, star
+#: Image size and camera distance of the demo's renders (the shipped network was trained on these).
+IMAGE_SIZE = "400x300"
+DISTANCE = "450-850"
 
 
 @dataclass
-class RoundTrip:
-    name: str
-    kind: str
-    order: int
-    trials: int
-    mssd_rel_median: float
-    success_rate: float  # MSSD < 0.02 diameter
+class DemoOptions:
+    """out: output folder; train: retrain from scratch first; test_images: images in the test split;
+    train_images / train_steps: size of the training split and of the training (with --train; the
+    defaults are those of the shipped network); jitter: relative noise of the GT detection boxes;
+    seed: test split seed."""
+
+    out: Path
+    train: bool = False
+    test_images: int = 10
+    train_images: int = 1500
+    train_steps: int = 1000
+    jitter: float = 0.05
+    seed: int = 1000
+    workers: int = 0
 
 
-def _parts():
-    from .render.builtin import builtin_objects
-
-    return [(o.name, o.mesh(), o.symmetry) for o in builtin_objects()]
-
-
-def _mssd(p: np.ndarray, R_e, t_e, R_g, t_g, spec: SymmetrySpec) -> float:
-    Rs, ts = spec.sample_continuous(360) if spec.order == 0 else spec.transforms()
-    est = p @ R_e.T + t_e
-    errs = [np.linalg.norm(est - ((p @ Rs[k].T + ts[k]) @ R_g.T + t_g), axis=1).max() for k in range(len(Rs))]
-    return float(min(errs))
-
-
-def geometry_roundtrip(trials: int = 20, noise_mm: float = 1.0, seed: int = 0) -> list[RoundTrip]:
-    """Run the round trip ``trials`` times per part; returns one summary per part."""
-    from scipy.spatial.transform import Rotation
-
-    rng = np.random.default_rng(seed)
-    K = np.array([[600.0, 0.0, 320.0], [0.0, 600.0, 240.0], [0.0, 0.0, 1.0]])
-    out = []
-    for name, mesh, spec in _parts():
-        pts = np.asarray(mesh.sample(4000, seed=int(rng.integers(1 << 31))), dtype=np.float64)
-        diameter = float(np.linalg.norm(mesh.bounds[1] - mesh.bounds[0]))
-        errs = []
-        for _ in range(trials):
-            R = Rotation.random(random_state=int(rng.integers(1 << 31))).as_matrix()
-            t = np.array([rng.uniform(-50, 50), rng.uniform(-50, 50), rng.uniform(400, 800)])
-            # Visible half: points whose normal-free proxy (towards the camera) is in front.
-            cam = pts @ R.T + t
-            front = (cam - t) @ (-t / np.linalg.norm(t)) > -0.2 * diameter
-            p = pts[front]
-            uv = project(p @ R.T + t, K)
-            s = star(p, spec) + rng.normal(0, noise_mm, p.shape)
-            d = dash(p, R, uv, K, spec) + rng.normal(0, noise_mm, p.shape)
-            res = destar(s, d, np.ones(len(p), bool), uv, K, spec)
-            pnp = solve_pnp_ransac(res.points, uv, K)
-            errs.append(_mssd(pts[::8], pnp.R_m2c, pnp.t_m2c, R, t, spec) / diameter)
-        errs_a = np.array(errs)
-        out.append(RoundTrip(name, spec.kind, spec.order, trials, float(np.median(errs_a)), float(np.mean(errs_a < 0.02))))
-    return out
+def demo_commands(opt: DemoOptions) -> list[tuple[str, list[str]]]:
+    """The demo as (what, cslpose arguments) pairs, in order."""
+    data = opt.out / "data"
+    run = opt.out / "run" if opt.train else SHIPPED_RUN
+    j = ["-j", str(opt.workers)]
+    cmds: list[tuple[str, list]] = [("the built-in objects", ["models", "builtin", data])]
+    if opt.train:
+        cmds += [
+            ("a training split", ["render-gt", data / "models", "--out", data, "--split", "train_synth",
+                                  "-n", opt.train_images, "--size", IMAGE_SIZE, "--distance", DISTANCE,
+                                  "--seed", 1, *j]),
+            ("its star/dash maps", ["encode", data, "--split", "train_synth", *j]),
+            ("the network, from scratch", ["train", SHIPPED_RUN / "config.yaml", "--out", run, "--dataset", data,
+                                           "--set", "data.split=train_synth", "--set", "train.unit=steps",
+                                           "--set", f"train.pretrain={opt.train_steps * 2 // 5}",
+                                           "--set", f"train.finetune={opt.train_steps - opt.train_steps * 2 // 5}"]),
+        ]
+    dets = data / "test_detections.json"
+    infer = ["infer", "--dataset", data, "--split", "test", "--detections", dets, "--model", run]
+    cmds += [
+        ("a test split", ["render-gt", data / "models", "--out", data, "--split", "test", "-n", opt.test_images,
+                          "--size", IMAGE_SIZE, "--distance", DISTANCE, "--objects-per-image", "3-5",
+                          "--seed", opt.seed, *j]),
+        ("detections (GT boxes, jittered)", ["gt-detections", data, "--split", "test", "--jitter", opt.jitter,
+                                             "--out", dets]),
+        ("poses from RGB", [*infer, "--out", opt.out / "rgb", "--vis"]),
+        ("poses from RGB-D (depth fusion)", [*infer, "--use-depth", "--name", "csl-rgbd", "--out", opt.out / "rgbd"]),
+        ("BOP scores", ["eval", *result_files(opt), "--dataset", data, "--split", "test", "--out", opt.out,
+                        "--plot"]),
+    ]
+    return [(what, [str(a) for a in args]) for what, args in cmds]
 
 
-__all__ = ["RoundTrip", "geometry_roundtrip"]
+def result_files(opt: DemoOptions) -> list[Path]:
+    """The results CSVs the demo writes (RGB, RGB-D)."""
+    return [opt.out / "rgb" / "csl_data-test.csv", opt.out / "rgbd" / "csl-rgbd_data-test.csv"]

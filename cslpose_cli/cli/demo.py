@@ -2,9 +2,15 @@
 
 from __future__ import annotations
 
+import json
+import shlex
+import time
+from pathlib import Path
+
 import typer
 from rich.table import Table
 
+from ..errors import CslposeError
 from . import app
 from ._common import console, handle_errors
 
@@ -12,22 +18,49 @@ from ._common import console, handle_errors
 @app.command("demo")
 @handle_errors
 def demo_cmd(
-    trials: int = typer.Option(20, min=1, help="Random poses per part."),
-    noise: float = typer.Option(1.0, min=0.0, help="Gaussian noise (mm) added to the star and dash maps."),
-    seed: int = typer.Option(0, help="Random seed."),
+    out: Path = typer.Option(Path("demo-out"), "--out", help="Output folder (data, poses, overlays, scores)."),
+    train: bool = typer.Option(False, "--train", help="Train the network from scratch first instead of using "
+                               "the shipped one (see README for the time it takes)."),
+    test_images: int = typer.Option(10, "--test-images", min=1, help="Images in the test split."),
+    train_images: int = typer.Option(1500, "--train-images", min=10, help="With --train: training images "
+                                     "(the shipped network saw 1500)."),
+    train_steps: int = typer.Option(1000, "--train-steps", min=2, help="With --train: training steps of 16 crops "
+                                    "(the shipped network: 1000)."),
+    workers: int = typer.Option(0, "--workers", "-j", help="Worker processes for rendering (0 = one per core)."),
 ) -> None:
-    """Run the csl round trip on the built-in parts (every symmetry class) and print the errors.
+    """Run the whole pipeline on the built-in objects and print the BOP scores.
 
-    For each part: random pose -> star and dash of the visible surface (+ noise) -> destar ->
-    RANSAC PnP -> pose error up to symmetry (MSSD relative to the diameter).
+    Built-in objects -> a rendered test split -> detections from the GT boxes (5 % jitter) ->
+    poses from RGB and from RGB-D with the shipped network -> `cslpose eval`. Every step is one of
+    the suite's own commands, printed before it runs, so you can rerun any of them by hand.
+    Overlays: OUT/rgb/vis/*.png; recall curves: OUT/*_recall.png.
     """
-    from ..demo import geometry_roundtrip
+    from typer.main import get_command
 
-    rows = geometry_roundtrip(trials=trials, noise_mm=noise, seed=seed)
-    table = Table(title=f"csl round trip: {trials} poses per part, {noise:g} mm noise on star and dash")
-    for col in ("part", "symmetry", "median MSSD / diameter", "MSSD < 0.02 d"):
-        table.add_column(col)
-    for r in rows:
-        sym = "continuous" if r.order == 0 else ("none" if r.order == 1 else f"{r.order}-fold")
-        table.add_row(r.name, sym, f"{r.mssd_rel_median:.4f}", f"{100 * r.success_rate:.0f} %")
+    from ..demo import DemoOptions, demo_commands, result_files
+    from ..evaluation.report import output_paths
+
+    opt = DemoOptions(out=out, train=train, test_images=test_images, train_images=train_images,
+                      train_steps=train_steps, workers=workers)
+    cli = get_command(app)
+    t_start = time.perf_counter()
+    steps = demo_commands(opt)
+    for i, (what, args) in enumerate(steps, start=1):
+        console.rule(f"[bold]{i}/{len(steps)}[/] {what}")
+        console.print("$ cslpose " + " ".join(shlex.quote(a) for a in args), style="dim", highlight=False)
+        code = cli.main(args=args, prog_name="cslpose", standalone_mode=False)
+        if code:
+            raise CslposeError(f"demo step {i} ({what}) failed; rerun it by hand to see why", path=out)
+    table = Table(title=f"cslpose demo: built-in objects, {test_images} test images, GT boxes with 5 % jitter")
+    for col in ("input", "AR", "AR_VSD", "AR_MSSD", "AR_MSPD", "time / image"):
+        table.add_column(col, justify="left" if col == "input" else "right")
+    for label, csv in zip(("RGB", "RGB-D"), result_files(opt)):
+        s = json.loads(output_paths(csv, out)["json"].read_text())
+        t = s["bop19_average_time_per_image"]
+        table.add_row(label, *(f"{s[k]:.3f}" for k in ("bop19_average_recall", "bop19_average_recall_vsd",
+                                                        "bop19_average_recall_mssd", "bop19_average_recall_mspd")),
+                      "unknown" if t < 0 else f"{t:.2f} s")
+    console.rule()
     console.print(table)
+    console.print(f"overlays: {out / 'rgb' / 'vis'}   recall plots: {out}/*_recall.png   "
+                  f"({time.perf_counter() - t_start:.0f} s)")

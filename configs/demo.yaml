@@ -1,0 +1,68 @@
+# cslpose train configs/demo.yaml -- the network `cslpose demo` ships: the cpu preset with ONE network
+# shared by the six built-in objects (one small file to ship). `cslpose demo --train` retrains it:
+#   cslpose models builtin data/demo && cslpose render-gt data/demo/models --out data/demo -n 1500 --size 400x300
+#   cslpose encode data/demo --split train_synth && cslpose train configs/demo.yaml
+# Any key can be overridden on the command line: --set train.batch_size=8 --set data.objects=[1,2]
+
+out: runs/demo                    # run folder: config.yaml, run.json, NAME/checkpoint.pt, NAME/metrics.jsonl
+
+data:
+  dataset: data/demo              # BOP dataset root (holds SPLIT/); relative to the current folder
+  split: train_synth              # split folder with rgb/ (or gray/), scene_*.json and the csl/ + obj_coords/ maps
+  objects: null                   # object ids to train, e.g. [1, 2]; null = every object in the split
+  models_info: ""                 # models_info.json for the symmetries; "" = read them from the csl/ maps' headers
+  image: auto                     # auto (rgb/ if present, else gray/), rgb or gray
+  min_visib_fract: 0.1            # use instances whose visible fraction is above this
+  crops_per_instance: 1           # crops per instance per epoch (the paper used 10), each drawn afresh
+  workers: 1                      # DataLoader worker processes (0 = load in the training process)
+  prefetch: 4                     # batches each worker prepares ahead
+
+crop:
+  input_size: 64                  # network input side in pixels (multiple of 16); outputs are half of it
+  scale_mean: 1.0                 # crop side = s * max(w, h) of the amodal box, s ~ max(N(mean, std), min)
+  scale_std: 0.2
+  scale_min: 0.6
+  shift_std: 0.1                  # crop centre jitter per axis ~ N(0, shift_std * side)
+
+augment:
+  enabled: true                   # photometric augmentation of every training crop (drawn afresh each time)
+  contrast: [0.75, 1.25]          # contrast factor ~ U(lo, hi) about the crop's mean
+  per_channel_prob: 0.5           # probability of drawing one contrast factor per colour channel
+  noise_std: 10.24                # additive Gaussian noise sigma (0..255 scale)
+  brightness: 25.6                # brightness offset ~ U(-b, b) (0..255 scale)
+
+model:
+  widths: [16, 32, 48, 64]        # channels of the strided conv of each encoder level (1/2, 1/4, 1/8, 1/16)
+  dense_layers: [1, 1, 2, 2]      # dense layers (1x1 then 3x3 conv, concatenated) per encoder level
+  growth: [8, 8, 16, 16]          # channels each dense layer adds, per encoder level
+  decoder_widths: [48, 32, 16]    # channels after each 2x upsampling (1/8, 1/4, 1/2 = output)
+  decoder_layers: [1, 1, 1]       # dense layers per decoder level (after concatenating the skip)
+  decoder_growth: [16, 8, 8]      # growth per decoder level
+  decoders: shared                # separate = one decoder per head (as the authors); shared = one trunk (cheaper)
+  coord_scale_mm: 0               # mm per unit of the coordinate outputs; 0 = the object's radius from the data
+
+loss:
+  coord: l2                       # l2 (squared error, as the authors' 6-DoF code) or l1 (absolute, as the toy study)
+  seg_weight: 1.0                 # weight of the segmentation BCE
+  coord_weight: 1.0               # weight of star + dash (csl) or of the object points (baselines)
+  nll_weight: 0.1                 # weight of the reprojection NLL (phase 2)
+  depth_weight: 0.1               # weight of the depth NLL (phase 2; 0 leaves the depth head untrained)
+  nll_cap: 20.0                   # per-pixel cap of each NLL (nats), so gross outliers do not dominate
+  info_eps: 0.0001                # eps added to the information (Omega + eps I, omega + eps)
+
+train:
+  method: csl                     # csl, or a baseline on plain object points: plain, pmos, imos
+  share_objects: true             # one network for all objects (false = one per object, as the paper)
+  batch_size: 16                  # images per step and per process (torchrun: x the number of processes)
+  lr: 0.0001                      # Adam learning rate
+  amsgrad: true                   # Adam's amsgrad variant (as the authors)
+  unit: steps                     # unit of pretrain and finetune: epochs or steps
+  pretrain: 400                   # phase 1: segmentation + coordinates (paper: 2 epochs; here ~1 epoch of 1500 images)
+  finetune: 600                   # phase 2: + the uncertainty NLLs (paper: 10 epochs; here ~1.5, to train on a CPU)
+  continuous_samples: 36          # angles sampling a continuous symmetry for the pmos/imos minimum
+  seed: 0                         # seed of initialisation, crops and augmentation
+  device: auto                    # auto (CUDA when present), cpu, cuda or cuda:N
+  threads: 0                      # torch CPU threads per process; 0 = torch's default (cores / processes under torchrun)
+  log_every: 10                   # steps between lines of metrics.jsonl
+  checkpoint_every: 200           # steps between checkpoints (and one at the end)
+  deterministic: true             # deterministic cuDNN kernels (reproducible on a GPU; a little slower)
