@@ -179,7 +179,11 @@ def _coerce(value: Any, tp: Any, key: str, path: str | None, meta: dict) -> Any:
                 return _coerce(value, a, key, path, meta)
             except ConfigError as err:
                 errors.append(err)
-        raise errors[-1] if len(errors) == 1 else bad
+        inner = [a for a in args if a is not type(None)]
+        # A value of the right kind with a bad part (e.g. one list entry) gets the specific message.
+        if len(inner) == 1 and isinstance(value, typing.get_origin(inner[0]) or inner[0]):
+            raise errors[0]
+        raise bad
     if origin is Literal:
         if value not in typing.get_args(tp):
             raise ConfigError(f"{key} must be one of {', '.join(map(repr, typing.get_args(tp)))}, got {value!r}",

@@ -26,9 +26,15 @@ FAST = ["train.unit=steps", "train.pretrain=1", "train.finetune=1", "train.batch
 
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
-    from _train_tiny import make_tiny_dataset
+    """8 images of 128 x 96 of the built-in objects, rendered and encoded by the real commands."""
+    from conftest import run_cli
 
-    return make_tiny_dataset(tmp_path_factory.mktemp("tiny") / "ds", n_images=6)
+    root = tmp_path_factory.mktemp("rendered") / "ds"
+    run_cli("models", "builtin", root, check=True)
+    run_cli("render-gt", root / "models", "--out", root, "-n", "8", "--size", "128x96", "--distance", "250-350",
+            "-j", "1", check=True)
+    run_cli("encode", root, "--split", "train_synth", "-j", "1", check=True)
+    return root
 
 
 def _cfg(preset: str, dataset: Path, out: Path, *extra: str):
@@ -45,30 +51,43 @@ def test_presets_exist():
 
 @pytest.mark.parametrize("preset", PRESETS)
 def test_every_preset_trains_two_steps(preset, dataset, tmp_path):
-    cfg = _cfg(preset, dataset, tmp_path / "run", "data.objects=[1, 4]")
-    (net1, net4) = train(cfg)
-    assert (net1.name, net4.name) == ("obj_000001", "obj_000004") and net1.finished and net1.step == 2
-    lines = _metrics(tmp_path / "run" / "obj_000001" / "metrics.jsonl")
+    # One image per step for the ~10 M-parameter paper network keeps this test short on a CPU.
+    cfg = _cfg(preset, dataset, tmp_path / "run", "data.objects=[5]", *(["train.batch_size=1"] if preset == "paper.yaml" else []))
+    (net,) = train(cfg)
+    name = "shared" if cfg.train.share_objects else "obj_000005"
+    assert net.name == name and net.finished and net.step == 2
+    lines = _metrics(tmp_path / "run" / name / "metrics.jsonl")
     assert [m["phase"] for m in lines] == [1, 2]
     assert all(math.isfinite(m["loss"]) for m in lines) and "nll" in lines[1] and "nll" not in lines[0]
-    ckpt = read_checkpoint(tmp_path / "run" / "obj_000004" / "checkpoint.pt")
+    ckpt = read_checkpoint(tmp_path / "run" / name / "checkpoint.pt")
     assert ckpt["finished"] and ckpt["step"] == 2 and ckpt["method"] == cfg.train.method
-    assert ckpt["symmetries"]["4"]["point"] == pytest.approx([10.0, 0.0, 0.0])  # the offset axis is kept
+    assert ckpt["symmetries"]["5"]["point"] == pytest.approx([-8.0, 3.0, 0.0], abs=1e-6)  # the offset axis is kept
     run = load_run(tmp_path / "run", require_finished=True)
-    net, k = run.network_for(4)
+    loaded, k = run.network_for(5)
     S = run.input_size
     with torch.no_grad():
-        out = net.model(torch.zeros(1, 1, S, S), torch.tensor([k]))
+        out = loaded.model(torch.zeros(1, 1, S, S), torch.tensor([k]))
     assert out["seg"].shape == (1, 1, S // 2, S // 2) and run.output_size == S // 2
-    assert torch.equal(next(iter(net.model.state_dict().values())), next(iter(net4.model.state_dict().values())))
+    a, b = loaded.model.state_dict(), net.model.state_dict()
+    assert all(torch.equal(a[key], b[key]) for key in a)
+
+
+def test_one_network_per_object_by_default(dataset, tmp_path):
+    cfg = _cfg("cpu.yaml", dataset, tmp_path / "run", "data.objects=[1, 5]", "train.finetune=0")
+    nets = train(cfg)
+    assert [n.name for n in nets] == ["obj_000001", "obj_000005"] and all(n.model.n_objects == 1 for n in nets)
+    info = json.loads((tmp_path / "run" / "run.json").read_text())
+    assert [n["name"] for n in info["networks"]] == ["obj_000001", "obj_000005"]
+    assert info["networks"][0]["symmetries"]["1"]["class"] == "continuous"
+    assert load_run(tmp_path / "run").obj_ids == [1, 5]
 
 
 def test_one_network_shared_by_all_objects(dataset, tmp_path):
     cfg = _cfg("cpu-pmos.yaml", dataset, tmp_path / "run", "train.share_objects=true")
     (net,) = train(cfg)
-    assert net.name == "shared" and net.obj_ids == [1, 2, 3, 4] and net.model.n_objects == 4
+    assert net.name == "shared" and net.obj_ids == [1, 2, 3, 4, 5, 6] and net.model.n_objects == 6
     run = load_run(tmp_path / "run")
-    assert run.network_for(3)[1] == 2 and run.obj_ids == [1, 2, 3, 4]
+    assert run.network_for(3)[1] == 2 and run.obj_ids == [1, 2, 3, 4, 5, 6]
 
 
 def test_a_fixed_tiny_batch_is_overfitted(dataset):

@@ -34,14 +34,14 @@ def train_cmd(
     checkpoint left off. Under `torchrun --nproc_per_node N` it trains with DistributedDataParallel
     (gloo on the CPU, nccl on GPUs); CUDA is used when present (train.device).
     """
-    from ..nn.train import train  # torch is imported only for this command
-
     sets = list(overrides or [])
     if out is not None:
         sets.append(f"out={out}")
     if dataset is not None:
         sets.append(f"data.dataset={dataset}")
     cfg = load_train_config(config, sets)
+    from ..nn.train import train  # torch is imported only once the config is valid
+
     main = int(os.environ.get("RANK", "0")) == 0
     columns = [TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                TextColumn("loss {task.fields[loss]:.4f}"), TextColumn("{task.fields[ips]:.1f} img/s"),

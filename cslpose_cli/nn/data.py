@@ -343,6 +343,8 @@ def make_loader(ds: CropDataset, data: DataConfig, batch_size: int, start: int, 
     """A DataLoader yielding the batches of steps [start, stop) of this rank."""
     kw = {}
     if data.workers > 0:
+        # Workers are spawned, not forked: a fork of a process whose OpenMP / OpenCV thread pools
+        # have run can deadlock in the child (seen here as a hang on the second loader of a process).
         kw = {"num_workers": data.workers, "prefetch_factor": data.prefetch, "persistent_workers": False,
-              "worker_init_fn": _worker_init}
+              "worker_init_fn": _worker_init, "multiprocessing_context": "spawn"}
     return torch.utils.data.DataLoader(ds, batch_sampler=StepBatchSampler(batch_size, start, stop, rank, world), **kw)
