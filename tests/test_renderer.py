@@ -180,3 +180,21 @@ def test_osmesa_backend_renders_the_same(renderer, tmp_path):
         assert np.array_equal(a > 0, b > 0) and (a > 0).sum() > 100
         assert np.abs(a - b).max() < 0.01
     assert np.abs(z["g"].astype(int) - g_egl.astype(int)).max() <= 2
+
+
+def test_a_forked_child_gets_a_clear_error_not_a_hang(renderer):
+    """OpenGL cannot be used after fork() (Mesa deadlocks): a child of a process with a context
+    gets a RendererError telling it to use spawn; the parent keeps working."""
+    import multiprocessing as mp
+
+    from cslpose_cli.render.renderer import RendererError, gl_context_exists
+
+    assert gl_context_exists()
+    with mp.get_context("fork").Pool(1) as pool:
+        with pytest.raises(RendererError, match="spawn"):
+            pool.apply(_render_in_child, (K0,))
+    assert (renderer.render_depth(1, K0, np.eye(3), np.array([0.0, 0.0, 400.0])) > 0).sum() > 100
+
+
+def _render_in_child(K):
+    Renderer(W, H)

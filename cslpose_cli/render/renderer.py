@@ -277,26 +277,39 @@ _BEHIND = np.array([[1.0, 0, 0, 0], [0, 1.0, 0, 0], [0, 0, 1.0, -1e6], [0, 0, 0,
 
 # One GL context per process, shared by every Renderer (pyrender's EGL teardown terminates the
 # display for everyone, so contexts cannot be made and deleted independently).
-_CONTEXT: dict = {"renderer": None, "users": 0}
+_CONTEXT: dict = {"renderer": None, "users": 0, "pid": None}
 
 
 def _acquire_context(pr, width: int, height: int):
+    if _CONTEXT["renderer"] is not None and _CONTEXT["pid"] != os.getpid():
+        # Mesa's state does not survive fork(): a new context in the child deadlocks (measured).
+        raise RendererError("this process was forked from one that had a GL context, and OpenGL cannot be used "
+                            "after fork(); start worker processes with multiprocessing's 'spawn' method, or make "
+                            "renderers only in the workers")
     if _CONTEXT["renderer"] is None:
         try:
             _CONTEXT["renderer"] = pr.OffscreenRenderer(width, height)
         except Exception as err:  # EGL/OSMesa context errors come in many types
             raise RendererError(f"cannot create an offscreen GL context ({type(err).__name__}: {err})") from None
+        _CONTEXT["pid"] = os.getpid()
     _CONTEXT["users"] += 1
     return _CONTEXT["renderer"]
 
 
+def gl_context_exists() -> bool:
+    """True once this process has a GL context (then fork()-ed children must not render: use spawn)."""
+    return _CONTEXT["renderer"] is not None
+
+
 def _release_shaders(cache) -> None:
-    if _CONTEXT["renderer"] is not None:
+    if _CONTEXT["renderer"] is not None and _CONTEXT["pid"] == os.getpid():
         _CONTEXT["renderer"]._platform.make_current()
         cache.clear()
 
 
 def _release_context() -> None:
+    if _CONTEXT["pid"] != os.getpid():
+        return  # a Renderer inherited through fork() (not usable here)
     _CONTEXT["users"] -= 1
     if _CONTEXT["users"] <= 0 and _CONTEXT["renderer"] is not None:
         _CONTEXT["renderer"].delete()
@@ -535,4 +548,5 @@ class Renderer:
             pass
 
 
-__all__ = ["Renderer", "Instance", "InstanceRender", "Light", "SceneRender", "RendererError", "select_backend", "PIXEL_CONVENTIONS"]
+__all__ = ["Renderer", "Instance", "InstanceRender", "Light", "SceneRender", "RendererError", "select_backend",
+           "gl_context_exists", "PIXEL_CONVENTIONS"]
