@@ -42,7 +42,8 @@ class InferConfig:
     original-image pixels (raised to 2 output pixels for large crops); use_uncertainty: weight the
     refinement with the predicted Omega (else identity); depth_sigma_mm: depth noise assumed when the
     network gives no depth uncertainty (from-maps); score_mode: "det" (the detection score) or
-    "det*conf" (times the pose confidence = RANSAC inlier fraction); batch_size: crops per forward.
+    "det*conf" (times the pose confidence = RANSAC inlier fraction); batch_size: crops per forward;
+    use_det_masks: where a detection carries a COCO RLE segmentation, keep only the pixels inside it.
     """
 
     seg_threshold: float = 0.75
@@ -52,6 +53,7 @@ class InferConfig:
     depth_sigma_mm: float = 5.0
     score_mode: str = "det"
     batch_size: int = 8
+    use_det_masks: bool = True
 
 
 @dataclass
@@ -149,6 +151,28 @@ def sample_depth(depth: np.ndarray, uv: np.ndarray) -> np.ndarray:
     i = np.rint(uv[..., 1]).astype(np.int64)
     inside = (i >= 0) & (i < H) & (j >= 0) & (j < W)
     return np.where(inside, depth[np.clip(i, 0, H - 1), np.clip(j, 0, W - 1)], 0.0)
+
+
+def decode_rle(segmentation: dict, shape: tuple[int, int]) -> np.ndarray:
+    """A detection's COCO RLE segmentation ({size: [h, w], counts}) -> (H, W) bool mask."""
+    from pycocotools import mask as mask_util
+
+    rle = dict(segmentation)
+    if isinstance(rle.get("counts"), str):
+        rle["counts"] = rle["counts"].encode("ascii")
+    try:
+        m = mask_util.decode(rle).astype(bool)
+    except Exception as err:  # pycocotools raises bare exceptions on malformed RLE
+        raise GeometryError(f"cannot decode the detection's segmentation ({err})") from None
+    if m.shape != tuple(shape):
+        raise GeometryError(f"the detection's segmentation is {m.shape[1]} x {m.shape[0]}, the image "
+                            f"{shape[1]} x {shape[0]}")
+    return m
+
+
+def sample_mask(mask: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """(H, W) bool mask at pixel positions uv (..., 2) by nearest neighbour (False outside)."""
+    return sample_depth(mask.astype(np.float32), uv) > 0.5
 
 
 def check_detection(det: bop.Detection, width: int, height: int) -> str | None:
@@ -306,6 +330,8 @@ def infer_image(job: ImageJob, predictor: NetworkPredictor, cfg: InferConfig, *,
             if save_maps is not None:
                 save_maps(k, det, out, uv)
             try:
+                if det.segmentation is not None and cfg.use_det_masks:
+                    mask &= sample_mask(decode_rle(det.segmentation, (H, W)), uv)
                 R, t, cov, n, n_inl, tm = decode_instance(coords, dash, mask, uv, job.K, spec, cfg, info=info,
                                                           depth=d, depth_info=dinfo, pixel_size=a)
             except GeometryError as err:

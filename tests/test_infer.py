@@ -161,12 +161,23 @@ def test_network_inference_writes_results_eval_accepts(data, run_dir, tmp_path, 
     bad = [bop.Detection(0, 0, dets[0].obj_id, 0.5, (10.0, 10.0, 0.0, 5.0)),
            bop.Detection(0, 0, dets[0].obj_id, 0.5, (5000.0, 10.0, 20.0, 20.0)),
            bop.Detection(0, 0, 99, 0.5, (10.0, 10.0, 30.0, 30.0))]
+    # A detection mask (COCO RLE) restricts the pixels: an empty one leaves none, a wrong size is a reason.
+    from pycocotools import mask as mask_util
+
+    H, W = bop.read_image(bop.image_path(data, "test", 0, 0, "rgb")).shape[:2]
+    empty = mask_util.encode(np.zeros((H, W), np.uint8, order="F"))
+    wrong = mask_util.encode(np.zeros((H + 1, W), np.uint8, order="F"))
+    first = next(d for d in dets if d.im_id == 0)
+    for rle in (empty, wrong):
+        rle["counts"] = rle["counts"].decode()
+        bad.append(bop.Detection(0, 0, first.obj_id, 0.5, first.bbox, rle))
     bop.write_detections(tmp_path / "dets.json", dets + bad)
     proc = cli("infer", "--dataset", data, "--split", "test", "--detections", tmp_path / "dets.json", "--model",
                run_dir, "--out", out, "--seg-threshold", "0.0", "--vis", "--save-maps", check=True)
     poses = json.loads((out / "csl_ds-test.poses.json").read_text())
     reasons = " | ".join(s["reason"] for s in poses["skipped"])
     assert "zero area" in reasons and "outside" in reasons and "object 99" in reasons, reasons
+    assert "only 0 valid pixels" in reasons and "segmentation is" in reasons, reasons
     ests = bop.read_results(out / "csl_ds-test.csv")
     assert len(ests) + len(poses["skipped"]) == len(dets) + len(bad)
     assert {e.score for e in ests} <= {d.score for d in dets}  # the real detection scores

@@ -48,6 +48,8 @@ def infer_cmd(
     score_mode: str = typer.Option("det", "--score", help="det: the detection score; det*conf: times the pose "
                                    "confidence (RANSAC inlier fraction)."),
     no_uncertainty: bool = typer.Option(False, "--no-uncertainty", help="Unweighted refinement (ignore Omega)."),
+    det_masks: bool = typer.Option(True, "--det-masks/--no-det-masks", help="Keep only pixels inside a "
+                                   "detection's COCO RLE segmentation, where it has one."),
     device: Optional[str] = typer.Option(None, "--device", help="torch device (default: cuda when present, else cpu)."),
 ) -> None:
     """Estimate 6-DoF poses from detections: crop, network, destar, RANSAC + weighted PnP (+ depth).
@@ -69,7 +71,8 @@ def infer_cmd(
         raise FormatError(f"--name must not contain '_' (BOP results are METHOD_DATASET-SPLIT.csv), got {name!r}")
     if score_mode not in ("det", "det*conf"):
         raise FormatError(f"--score must be det or det*conf, got {score_mode!r}")
-    cfg = core.InferConfig(seg_threshold=seg_threshold, score_mode=score_mode, use_uncertainty=not no_uncertainty)
+    cfg = core.InferConfig(seg_threshold=seg_threshold, score_mode=score_mode, use_uncertainty=not no_uncertainty,
+                           use_det_masks=det_masks)
     shard_kn = parse_shard(shard) if shard else None
 
     if from_maps is not None:

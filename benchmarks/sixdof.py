@@ -1,0 +1,136 @@
+"""The 6-DoF benchmark: does csl beat the usual symmetry handling?
+
+On the built-in T-LESS-like objects, trains csl and the three object-coordinate baselines (plain,
+pmos, imos) with the same network, data and step budget (`configs/cpu*.yaml`, one network shared
+by all objects), estimates poses for the same detections (GT visible boxes with a 5 % jitter) from
+RGB and from RGB-D (depth fusion), scores them with `cslpose eval`, and writes
+`docs/results/sixdof.md`.
+
+Runnable in parts and resumable: every step is a `cslpose` command whose output is kept; a rerun
+skips finished steps (training resumes from its last checkpoint).
+
+    .venv/bin/python benchmarks/sixdof.py                       # everything (hours on 2 CPU cores)
+    .venv/bin/python benchmarks/sixdof.py --methods csl         # one method
+    .venv/bin/python benchmarks/sixdof.py --objects 2,4 --steps 200 --work /tmp/six   # a quick look
+    .venv/bin/python benchmarks/sixdof.py --report-only         # rewrite the report from what exists
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shlex
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+METHODS = ("csl", "plain", "pmos", "imos")
+CONFIGS = {"csl": "configs/cpu.yaml", "plain": "configs/cpu-plain.yaml", "pmos": "configs/cpu-pmos.yaml",
+           "imos": "configs/cpu-imos.yaml"}
+INPUTS = ("rgb", "rgbd")
+
+
+def cslpose(*args, log: list[str]) -> None:
+    cmd = [sys.executable, "-m", "cslpose_cli", *map(str, args)]
+    log.append("cslpose " + " ".join(shlex.quote(str(a)) for a in args))
+    print("$", log[-1], flush=True)
+    subprocess.run(cmd, check=True, cwd=ROOT)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--work", type=Path, default=ROOT / "bench-sixdof", help="working folder (data, runs, results)")
+    ap.add_argument("--methods", default=",".join(METHODS))
+    ap.add_argument("--inputs", default=",".join(INPUTS))
+    ap.add_argument("--objects", default="", help="comma-separated obj_ids (default all built-in objects)")
+    ap.add_argument("--train-images", type=int, default=3000)
+    ap.add_argument("--test-images", type=int, default=60)
+    ap.add_argument("--steps", type=int, default=4000, help="training steps of 16 crops, the same for every method")
+    ap.add_argument("--jitter", type=float, default=0.05)
+    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "results" / "sixdof.md")
+    ap.add_argument("--report-only", action="store_true")
+    args = ap.parse_args()
+    methods = [m for m in args.methods.split(",") if m]
+    inputs = [i for i in args.inputs.split(",") if i]
+    work, data = args.work.resolve(), args.work.resolve() / "data"
+    objects = ["--objects", args.objects] if args.objects else []
+    log: list[str] = []
+    t0 = time.time()
+    if not args.report_only:
+        cslpose("models", "builtin", data, log=log)
+        for split, n, seed in (("train_synth", args.train_images, 1), ("test", args.test_images, 1000)):
+            cslpose("render-gt", data / "models", "--out", data, "--split", split, "-n", n, "--size", "400x300",
+                    "--seed", seed, *objects, *(["--objects-per-image", "3-5"] if split == "test" else []), log=log)
+        cslpose("encode", data, "--split", "train_synth", log=log)
+        cslpose("gt-detections", data, "--split", "test", "--jitter", args.jitter, "--out", data / "dets.json", log=log)
+        pre = args.steps * 2 // 5
+        for m in methods:
+            run = work / "runs" / m
+            common = [ROOT / CONFIGS[m], "--out", run, "--dataset", data, "--set", "train.share_objects=true",
+                      "--set", "train.unit=steps", "--set", f"train.pretrain={pre}",
+                      "--set", f"train.finetune={args.steps - pre}"]
+            if args.objects:
+                common += ["--set", f"data.objects=[{args.objects}]"]
+            cslpose("train", *common, *(["--resume"] if (run / "run.json").exists() else []), log=log)
+            for inp in inputs:
+                res = work / "results" / f"{m}-{inp}"
+                csv = res / f"{m}{'-rgbd' if inp == 'rgbd' else ''}_data-test.csv"
+                if not csv.exists():
+                    cslpose("infer", "--dataset", data, "--split", "test", "--detections", data / "dets.json",
+                            "--model", run, "--out", res, "--name", csv.name.split("_")[0],
+                            *(["--use-depth"] if inp == "rgbd" else []), log=log)
+                if not (res / f"{csv.stem}_scores_bop19.json").exists():
+                    cslpose("eval", csv, "--dataset", data, "--split", "test", "--out", res, log=log)
+    write_report(args, work, methods, inputs, log, time.time() - t0)
+
+
+def _row(cells) -> str:
+    return "| " + " | ".join(str(c) for c in cells) + " |"
+
+
+def write_report(args, work: Path, methods, inputs, log: list[str], seconds: float) -> None:
+    rows, per_obj, per_class = [], [], []
+    for m in METHODS:
+        for inp in INPUTS:
+            res = work / "results" / f"{m}-{inp}"
+            files = list(res.glob("*_scores_bop19.json")) if res.is_dir() else []
+            if not files:
+                continue
+            s = json.loads(files[0].read_text())
+            label = "RGB-D" if inp == "rgbd" else "RGB"
+            rows.append(_row([m, label, *(f"{s[k]:.3f}" for k in ("bop19_average_recall", "bop19_average_recall_vsd",
+                                                                  "bop19_average_recall_mssd",
+                                                                  "bop19_average_recall_mspd"))]))
+            for obj_id, g in s["recall_per_object"].items():
+                per_obj.append(_row([m, label, obj_id, g["symmetry_class"], *(f"{g[k]:.3f}" for k in
+                                                                              ("ar", "ar_vsd", "ar_mssd", "ar_mspd"))]))
+            for cls, g in s["recall_per_symmetry_class"].items():
+                per_class.append(_row([m, label, cls, *(f"{g[k]:.3f}" for k in ("ar", "ar_vsd", "ar_mssd", "ar_mspd"))]))
+    head = ["method", "input", "AR", "AR_VSD", "AR_MSSD", "AR_MSPD"]
+    lines = ["# 6-DoF benchmark: csl against the usual symmetry handling", "",
+             "Built-in T-LESS-like objects (`cslpose models builtin`), synthetic images (`cslpose render-gt`), "
+             f"detections = GT visible boxes with a {args.jitter:g} jitter (`cslpose gt-detections`), "
+             f"one network shared by all objects per method, {args.steps} steps of 16 crops each "
+             f"(identical for every method), {args.train_images} training images, {args.test_images} test images.",
+             "", _row(head), _row(["---"] * len(head)), *rows, "",
+             "## Per symmetry class", "", _row(["method", "input", "class", "AR", "AR_VSD", "AR_MSSD", "AR_MSPD"]),
+             _row(["---"] * 7), *per_class, "",
+             "## Per object", "", _row(["method", "input", "obj_id", "class", "AR", "AR_VSD", "AR_MSSD", "AR_MSPD"]),
+             _row(["---"] * 8), *per_obj, "",
+             "## Machine and commands", "",
+             f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}; this run took "
+             f"{seconds / 60:.0f} min (steps already done by earlier runs are not counted).", "",
+             "Reproduce: `.venv/bin/python benchmarks/sixdof.py " + " ".join(sys.argv[1:]) + "`, which ran:", "",
+             "```", *log, "```", ""]
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text("\n".join(lines))
+    print("\n".join(lines[:8 + len(rows)]))
+    print(f"-> {args.out}")
+
+
+if __name__ == "__main__":
+    main()
