@@ -163,7 +163,8 @@ def run_jobs(jobs: list, work: Callable[[Any], Any], init: Callable[..., None], 
     """Run ``work(job)`` for every job, yielding results as they finish (any order).
 
     ``init(*init_args)`` prepares each worker's state (its renderer, models). workers <= 1 runs
-    in this process; more use fresh (spawned) processes, which never inherit a GL context.
+    in this process; more use worker processes, forked while this process has not imported
+    OpenGL (fast start), else spawned (OpenGL does not survive fork()).
     """
     if not jobs:
         return
@@ -174,8 +175,10 @@ def run_jobs(jobs: list, work: Callable[[Any], Any], init: Callable[..., None], 
         return
     from .renderer import select_backend
 
-    select_backend()  # probe once here; the workers inherit the environment
-    ctx = mp.get_context("spawn")
+    select_backend()  # probe once here (in a subprocess); the workers inherit the environment
+    import sys
+
+    ctx = mp.get_context("fork" if sys.platform.startswith("linux") and "OpenGL" not in sys.modules else "spawn")
     pool = ctx.Pool(min(workers, len(jobs)), initializer=init, initargs=init_args)
     try:
         yield from pool.imap_unordered(work, jobs, chunksize=1)
