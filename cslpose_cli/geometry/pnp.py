@@ -100,8 +100,8 @@ def _residuals(P, uv, K, R, t, info, depth, depth_info, want_jac: bool):
     u = fx * x / z + s * y / z + cx
     v = fy * y / z + cy
     d = np.stack([u - uv[:, 0], v - uv[:, 1]], axis=-1)  # (N, 2)
-    Od = np.einsum("nij,nj->ni", info, d)
-    cost = float(np.einsum("ni,ni->", d, Od))
+    Od = np.matmul(info, d[:, :, None])[:, :, 0]
+    cost = float(np.sum(d * Od))
     if depth is not None:
         has = depth > 0
         rz = np.where(has, z - depth, 0.0)
@@ -122,13 +122,14 @@ def _residuals(P, uv, K, R, t, info, depth, depth_info, want_jac: bool):
     J_pi[:, 0, 2] = -(fx * x + s * y) * iz * iz
     J_pi[:, 1, 1] = fy * iz
     J_pi[:, 1, 2] = -fy * y * iz * iz
-    J = np.einsum("nij,njk->nik", J_pi, J_X)  # (N, 2, 6)
-    H = np.einsum("nji,njk,nkl->il", J, info, J)
-    g = np.einsum("nji,nj->i", J, Od)
+    J = np.matmul(J_pi, J_X)  # (N, 2, 6)
+    Jf = J.reshape(-1, 6)  # plain matrix products: far faster than multi-operand einsum
+    H = Jf.T @ np.matmul(info, J).reshape(-1, 6)
+    g = Jf.T @ Od.reshape(-1)
     if depth is not None:
         Jz = J_X[:, 2, :]  # (N, 6)
-        H += np.einsum("n,ni,nj->ij", wz, Jz, Jz)
-        g += np.einsum("n,n,ni->i", wz, rz, Jz)
+        H += (Jz * wz[:, None]).T @ Jz
+        g += Jz.T @ (wz * rz)
     return cost, H, g
 
 
