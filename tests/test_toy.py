@@ -153,7 +153,8 @@ def test_cli_quick_study_table_checks_and_resume(tmp_path):
         assert (out / name).stat().st_size > 10_000
     # rerun: every run is recorded, nothing is retrained, the same figures come out
     res2 = runner.invoke(app, ["toy", "--quick", "--out", str(out), "--no-plots"])
-    assert res2.exit_code == 0 and "resuming: 21 runs" in res2.output and "0 to train" in res2.output
+    said = " ".join(res2.output.split())  # rich wraps long lines
+    assert res2.exit_code == 0 and "resuming: 21 runs recorded" in said and ", 0 to train" in said
     assert json.loads((out / "runs.json").read_text())["runs"] == doc["runs"]
 
 

@@ -455,7 +455,9 @@ class ToyStudy:
                         "runs": len(recs), "median_seed": med["seed"],
                         "angle_error": med["angle_error"], "pixel_error": med["pixel_error"],
                         "paper_angle_error": row.paper_angle, "paper_pixel_error": row.paper_pixel,
-                        "angle_error_all_runs": sorted(r["angle_error"] for r in recs)})
+                        "angle_error_all_runs": sorted(r["angle_error"] for r in recs),
+                        "outlier_fraction": med["outlier_fraction"],
+                        "runs_with_outliers": sum(r["outlier_fraction"] > 0 for r in recs)})
         return out
 
     def finish(self, plots: bool = True) -> dict:
@@ -510,11 +512,12 @@ def table_markdown(table: list[dict], cfg: StudyConfig) -> str:
     lines = [
         "# Table I: 1-DoF toy study (ours vs. the paper)",
         "",
-        f"Median run (by final training loss) of {cfg.runs} seeds per row ({cfg.seed}..{cfg.seed + cfg.runs - 1}); "
+        f"Median run (by final training loss) of the runs of each row (seeds {cfg.seed}..{cfg.seed + cfg.runs - 1}); "
         f"{cfg.steps_pose} (angle/vector rows) and {cfg.steps_image} (image rows) full-batch Adam steps "
-        "per run. Angle error: mean absolute difference modulo "
-        "theta = pi/3 over the 1,800 test angles, in rad. Pixel error: mean per-pixel Euclidean error "
-        "of the output image in disc radii (unit disc; csl image in star space).",
+        "per run. Angle error: mean absolute difference modulo theta = pi/3 over the 1,800 test angles, "
+        "in rad. Pixel error: mean per-pixel Euclidean error of the output image in disc radii (unit "
+        "disc; csl image in star space, p^O / pmos per pixel against its nearest equivalent, p^O / imos "
+        "against the best equivalent of the whole image).",
         "",
         "| output | loss | angle error (ours) | pixel error (ours) | angle error (paper) | pixel error (paper) |",
         "|---|---|---|---|---|---|",
@@ -522,5 +525,16 @@ def table_markdown(table: list[dict], cfg: StudyConfig) -> str:
     for t in table:
         lines.append(f"| {t['output']} | {t['loss']} | {_fmt(t['angle_error'])} | {_fmt(t['pixel_error'])} | "
                      f"{_fmt(t['paper_angle_error'])} | {_fmt(t['paper_pixel_error'])} |")
+    lines += ["", "Spread over the runs of each row (angle error in rad; outliers: test angles with an error "
+              "above theta/10, i.e. transitions):", "",
+              "| output | loss | runs | min | median run | max | outliers (median run) | runs with outliers |",
+              "|---|---|---|---|---|---|---|---|"]
+    for t in table:
+        a = t["angle_error_all_runs"]
+        lines.append(f"| {t['output']} | {t['loss']} | {t['runs']} | {a[0]:.4f} | {t['angle_error']:.4f} | {a[-1]:.4f} | "
+                     f"{100 * t['outlier_fraction']:.2f} % | {t['runs_with_outliers']} |")
+    short = [f"{t['output']} / {t['loss']}: {t['runs']}" for t in table if t["runs"] < cfg.runs]
+    if short:
+        lines += ["", f"Unfinished: only these rows' runs of the {cfg.runs} planned are recorded: " + "; ".join(short) + "."]
     lines += ["", f"Config hash {cfg.result_hash()}; every run's figures are in runs.json.", ""]
     return "\n".join(lines)
