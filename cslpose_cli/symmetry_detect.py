@@ -42,8 +42,8 @@ CONTINUOUS_ANGLES = np.concatenate([[math.radians(1.0)],
                                     2 * math.pi * np.mod(np.arange(1, 12) * 0.6180339887498949, 1.0)])
 #: How many of CONTINUOUS_ANGLES are also tested on the dense sample set.
 CONTINUOUS_FINE = 5
-#: Step of the sweep of in-plane flip axes (rad).
-SWEEP_STEP = math.radians(1.0)
+#: Step of the sweep of in-plane flip axes (rad); the best directions are then refined by ICP.
+SWEEP_STEP = math.radians(2.0)
 #: Distances estimated below this fraction of the tolerance are not measured exactly (residuals
 #: reported below it are upper bounds).
 EXACT_FLOOR_REL = 0.05
@@ -182,11 +182,11 @@ class Surface:
             batch = min(batch * 4, 8192)
         return worst
 
-    def mean_estimate(self, R: np.ndarray, t: np.ndarray) -> float:
-        """Mean nearest-sample distance estimate (mm) of the coarse samples, both directions: a cheap,
-        smooth score for ranking candidates (not for decisions)."""
+    def estimate(self, R: np.ndarray, t: np.ndarray) -> float:
+        """Largest nearest-triangle distance estimate (mm) of the coarse samples, both directions: a cheap
+        score for ranking candidates (an upper bound, not exact; not for decisions)."""
         P = self.coarse
-        return float(self._tree.query(P @ R.T + t)[0].mean() + self._tree.query((P - t) @ R)[0].mean()) / 2
+        return float(max(self.closest(P @ R.T + t, 1)[0].max(), self.closest((P - t) @ R, 1)[0].max()))
 
     def residual(self, R: np.ndarray, t: np.ndarray, level: str = "fine", *, floor: float = 0.0,
                  stop_above: float | None = None) -> float:
@@ -391,7 +391,9 @@ def _order(tst: _Tester, axis: np.ndarray, tol: float, max_order: int = MAX_ORDE
     matches = [m for m in range(2, max_order + 1) if tst.coarse(axis, 2 * np.pi / m) <= tol]
     if not matches:
         return 1
-    tried = sorted({math.lcm(*matches), *matches}, reverse=True)
+    # n = lcm of the matching m (their common multiple); beyond 2 * max_order it is not believed
+    # (every m matching means a near-continuous axis that failed the continuous test).
+    tried = sorted({n for n in (math.lcm(*matches), *matches) if n <= 2 * max_order}, reverse=True)
     for n in tried:
         if all(tst.fine(axis, 2 * np.pi * k / n) <= tol for k in range(1, n // 2 + 1)):
             return n
@@ -403,10 +405,10 @@ def _best_flip(tst: _Tester, axis: np.ndarray, period: float, tol: float) -> np.
     u, v = _perp_basis(axis)
     thetas = np.arange(0.0, period, SWEEP_STEP) if period > SWEEP_STEP else np.array([0.0])
     dirs = np.cos(thetas)[:, None] * u + np.sin(thetas)[:, None] * v
-    res = np.array([tst.surf.mean_estimate(*tst.rot(d, np.pi)) for d in dirs])
+    res = np.array([tst.surf.estimate(*tst.rot(d, np.pi)) for d in dirs])
     if len(res) > 2:  # local minima on the circle of directions, best first
         is_min = (res <= np.roll(res, 1)) & (res <= np.roll(res, -1))
-        order = [int(i) for i in np.argsort(res) if is_min[i]][:2]
+        order = [int(i) for i in np.argsort(res) if is_min[i]][:3]
     else:
         order = [int(np.argmin(res))]
     best = None
@@ -515,7 +517,7 @@ def detect_symmetries(surf: Surface, tolerance: float, *, max_order: int = MAX_O
     radius = math.sqrt(max(float(np.trace(surf.cov)), 1e-12))
     # Eigenvalues closer than this may belong to a symmetric plane (a shift of the surface by tol
     # moves a variance r^2 by about 2 r tol).
-    close = max(0.02, 3 * tol / radius) * scale
+    close = min(max(0.02, 3 * tol / radius), 0.1) * scale
     gap01, gap12 = evals[1] - evals[0], evals[2] - evals[1]
     det = Detection(tolerance=tol, centroid=c.copy())
 
