@@ -62,7 +62,8 @@ train:
   continuous_samples: 36          # angles sampling a continuous symmetry for the pmos/imos minimum
   seed: 0                         # seed of initialisation, crops and augmentation
   device: auto                    # auto (CUDA when present), cpu, cuda or cuda:N
-  threads: 0                      # torch CPU threads per process; 0 = torch's default (cores / processes under torchrun)
+  threads: 1                      # torch CPU threads per process (0 = torch's default); 1 leaves a core to the
+                                  # loader: 2 OpenMP threads + a worker on 2 shared cores ran 20x slower
   log_every: 10                   # steps between lines of metrics.jsonl
   checkpoint_every: 200           # steps between checkpoints (and one at the end)
   deterministic: true             # deterministic cuDNN kernels (reproducible on a GPU; a little slower)

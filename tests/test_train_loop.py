@@ -17,11 +17,11 @@ from cslpose_cli.nn.model import build_model
 from cslpose_cli.nn.run import load_run, read_checkpoint
 from cslpose_cli.nn.train import StopTraining, train
 
-torch.set_num_threads(2)
+torch.set_num_threads(1)  # 2 OpenMP threads on the shared 2-core machine were many times slower
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 PRESETS = sorted(p.name for p in CONFIGS.glob("*.yaml"))
 FAST = ["train.unit=steps", "train.pretrain=1", "train.finetune=1", "train.batch_size=2", "data.workers=0",
-        "train.log_every=1"]
+        "train.log_every=1", "train.threads=1"]
 
 
 @pytest.fixture(scope="module")

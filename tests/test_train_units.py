@@ -16,7 +16,7 @@ from cslpose_cli.nn import data as D
 from cslpose_cli.nn import losses as L
 from cslpose_cli.nn.model import build_model, count_parameters
 
-torch.set_num_threads(2)
+torch.set_num_threads(1)  # 2 OpenMP threads on the shared 2-core machine were many times slower
 TINY = ModelConfig(widths=[8, 8, 16, 16], dense_layers=[1, 1, 1, 1], growth=[4, 4, 4, 4], decoder_widths=[16, 8, 8],
                    decoder_layers=[1, 1, 1], decoder_growth=[4, 4, 4])
 
