@@ -13,7 +13,7 @@ from cslpose_cli import bop
 from cslpose_cli.errors import GeometryError
 from cslpose_cli.geometry.mesh import diameter
 from cslpose_cli.geometry.symmetry import symmetry_from_info
-from cslpose_cli.symmetry_detect import analyse_mesh
+from cslpose_cli.symmetry_detect import analyse_mesh, check_mesh
 
 X, Y, Z = np.eye(3)
 ANY_PERP = None  # expected flip axis: any direction perpendicular to the continuous axis
@@ -161,14 +161,15 @@ def test_found_symmetries_under_random_rigid_transforms(name, seed):
 
 
 def test_builtin_objects_and_moved_copies():
-    from cslpose_cli.render.builtin import builtin_objects
+    from cslpose_cli.render.builtin import builtin_model_info, builtin_objects
 
     for obj in builtin_objects():
         s = obj.symmetry
         expected = [] if s.order == 1 else [(s.order, s.axis, s.center)]
         mesh = obj.mesh()
-        info, det = analyse_mesh(mesh.vertices, mesh.faces)
+        info, det, problems = check_mesh(mesh.vertices, mesh.faces, builtin_model_info(obj, mesh))
         assert_same_group(det, expected, obj.name)
+        assert problems == []  # the built-in annotation agrees with the mesh
         spec = symmetry_from_info(info)  # what csl reads back from the written entry
         assert spec.order == s.order
         if obj.obj_id in (4, 5):  # 4-fold, and the offset axis: also after a random rigid transform
@@ -247,9 +248,6 @@ def test_cli_writes_models_info_and_check_catches_wrong_annotations(tmp_path, cl
     assert "offset" not in json.loads((models / "models_info.json").read_text())["4"]
     proc = cli("models", "info", models)  # no silent overwrite
     assert proc.returncode == 1 and "--overwrite" in proc.stderr
-
-    proc = cli("models", "info", models, "--check")
-    assert proc.returncode == 0, proc.stdout + proc.stderr
 
     wrong = dict(found)
     wrong[2] = _write_entry(found[2], [_rot(Z, 90), _rot(Z, 180), _rot(Z, 270)])  # wrong order (is 2-fold)
