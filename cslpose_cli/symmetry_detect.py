@@ -104,7 +104,9 @@ class Surface:
         self._aabb.init(self._aabb_V, self._aabb_F)
         self.coarse = np.concatenate([self._sample(rng, n_coarse, areas)[0], self._some_vertices(rng, n_coarse // 4)])
         self.fine = np.concatenate([self._sample(rng, n_fine, areas)[0], self._some_vertices(rng, max_vertices)])
-        self.refine = self._sample(rng, 2000, areas)[0]
+        self.refine = self._sample(rng, 1000, areas)[0]
+        #: Largest distance of a vertex from the centroid (mm).
+        self.rmax = float(np.linalg.norm(self.vertices - self.centroid, axis=1).max())
 
     @staticmethod
     def _face_neighbours(F: np.ndarray, V: np.ndarray, scale: float) -> np.ndarray:
@@ -183,10 +185,11 @@ class Surface:
         return worst
 
     def estimate(self, R: np.ndarray, t: np.ndarray) -> float:
-        """Largest nearest-triangle distance estimate (mm) of the coarse samples, both directions: a cheap
-        score for ranking candidates (an upper bound, not exact; not for decisions)."""
+        """Largest distance (mm) from the coarse samples' images (both directions) to the nearest
+        reference sample: a cheap score for ranking candidates (within about the sample spacing of
+        the residual; not for decisions)."""
         P = self.coarse
-        return float(max(self.closest(P @ R.T + t, 1)[0].max(), self.closest((P - t) @ R, 1)[0].max()))
+        return float(max(self._tree.query(P @ R.T + t)[0].max(), self._tree.query((P - t) @ R)[0].max()))
 
     def residual(self, R: np.ndarray, t: np.ndarray, level: str = "fine", *, floor: float = 0.0,
                  stop_above: float | None = None) -> float:
@@ -320,7 +323,7 @@ def _perp_basis(axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     raise AssertionError("unreachable")
 
 
-def _refine(surf: Surface, axis: np.ndarray, angle: float, iters: int = 10) -> np.ndarray:
+def _refine(surf: Surface, axis: np.ndarray, angle: float, iters: int = 8) -> np.ndarray:
     """Axis (3,) of the rotation by ``angle`` about a line through the centroid that best maps the surface
     onto itself: point-to-plane ICP from ``axis`` (20 % worst matches trimmed), angle kept exact."""
     c = surf.centroid
@@ -411,8 +414,12 @@ def _best_flip(tst: _Tester, axis: np.ndarray, period: float, tol: float) -> np.
         order = [int(i) for i in np.argsort(res) if is_min[i]][:3]
     else:
         order = [int(np.argmin(res))]
+    # A direction within step / 2 of a true flip axis moves points by at most 2 rmax sin(step / 2).
+    gate = 3 * tol + 2 * tst.surf.rmax * SWEEP_STEP
     best = None
     for i in order:
+        if res[i] > gate:
+            continue
         d = _refine(tst.surf, dirs[i], np.pi)
         d = d - np.dot(d, axis) * axis  # keep it exactly perpendicular to the main axis
         d /= np.linalg.norm(d)
