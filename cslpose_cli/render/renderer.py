@@ -17,8 +17,10 @@ pyrender's 4x multisampling is replaced by plain renderbuffers (exact depth, har
 pyrender's pixel-edge convention gets cx + 0.5, cy + 0.5; clip planes are fitted to the scene's
 bounding spheres so the 24-bit depth buffer resolves ~1e-4 mm; numpy 2 lacks ``np.infty``.
 
-Renderers hold a GL context: make one per process (worker processes make their own, after the
-fork or spawn) and :meth:`Renderer.close` it, or use it as a context manager.
+Renderers share one GL context per process: make them in the process that renders (workers make
+their own) and :meth:`Renderer.close` them, or use them as context managers. OpenGL does not
+survive fork(): a forked child of a process that has a context gets a :class:`RendererError`
+(start such workers with 'spawn'; :func:`gl_context_exists` tells).
 """
 
 from __future__ import annotations
