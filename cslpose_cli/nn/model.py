@@ -141,8 +141,10 @@ class CslNet(nn.Module):
             self.outputs[h] = nn.Conv2d(dec.out_channels, self.heads[h] * self.n_objects, 1)
         _lecun_normal_(self)
         with torch.no_grad():
-            # Start the uncertainty heads near a broad, valid information: W = I (1 px), s = 0.1 (10 mm).
-            for h, bias in (("w", [1.0, 0.0, 0.0, 1.0]), ("depth_w", [0.1])):
+            # Start the uncertainty heads at a broad, valid information, W = 0.1 I (sigma 10 px) and
+            # s = 0.02 (sigma 50 mm), so that the residuals of a pretrained star head lie under the
+            # per-pixel NLL cap (a capped pixel gives no gradient).
+            for h, bias in (("w", [0.1, 0.0, 0.0, 0.1]), ("depth_w", [0.02])):
                 if h in self.outputs:
                     self.outputs[h].weight.mul_(0.01)
                     self.outputs[h].bias.copy_(torch.tensor(bias * self.n_objects))

@@ -254,11 +254,18 @@ def _train_network(cfg: TrainRunConfig, dist: Dist, name: str, index: int, count
         torch.distributed.barrier()
 
     table = SymmetryTable.build([specs[o] for o in obj_ids], cfg.train.continuous_samples).to(dist.device)
-    net: torch.nn.Module = model
-    if dist.world > 1:
-        net = torch.nn.parallel.DistributedDataParallel(
+
+    def wrap(phase: int) -> torch.nn.Module:
+        """DDP around the model; phase 1 skips the uncertainty heads, so DDP must look for unused
+        parameters then (and only then: the search costs a graph traversal per step)."""
+        if dist.world == 1:
+            return model
+        return torch.nn.parallel.DistributedDataParallel(
             model, device_ids=[dist.device.index] if dist.device.type == "cuda" else None,
-            find_unused_parameters=True)
+            find_unused_parameters=phase == 1)
+
+    net_phase = 1 if step < pre else 2
+    net = wrap(net_phase)
     coord_heads = ["seg", "star", "dash"] if method == "csl" else ["seg", "xyz"]
     n_params = count_parameters(model)
 
@@ -286,6 +293,8 @@ def _train_network(cfg: TrainRunConfig, dist: Dist, name: str, index: int, count
         t1 = time.perf_counter()
         batch = {k: v.to(dist.device, non_blocking=True) for k, v in batch.items()}
         phase = 1 if step < pre else 2
+        if phase != net_phase:
+            net, net_phase = wrap(phase), phase
         outputs = net(batch["image"], batch["obj_index"], None if phase >= 2 else coord_heads)
         scale = model.coord_scale_mm[batch["obj_index"]]
         losses = compute_losses(outputs, batch, method, phase, table, cfg.loss, scale)
