@@ -542,7 +542,10 @@ def detect_symmetries(surf: Surface, tolerance: float, *, max_order: int = MAX_O
             det.warnings.append("every rotation about the centroid is a symmetry (a sphere); BOP cannot express "
                                 "this, three continuous axes (z, y, x) are written")
             return det
+        known: list[np.ndarray] = []  # axes of the group found so far: not searched again
         for d in [*evecs, *_hull_directions(surf)]:
+            if any(abs(np.dot(d, a)) > math.cos(math.radians(1.0)) for a in known):
+                continue
             best = None
             for m in range(min(max_order, 6), 1, -1):
                 if tst.coarse(d, 2 * np.pi / m, 3 * tol) <= 3 * tol:
@@ -559,8 +562,11 @@ def detect_symmetries(surf: Surface, tolerance: float, *, max_order: int = MAX_O
             n = _order(tst, d, tol, max_order)
             if n >= 2:
                 gens.append(axis_angle_to_matrix(d, 2 * np.pi / n))
-                if _close_group(tst, gens, tol) is None:
+                group = _close_group(tst, gens, tol)
+                if group is None:
                     gens.pop()
+                else:
+                    known = [matrix_to_axis_angle(M)[0] for M in group]
         else:
             main = None
         if main is None:

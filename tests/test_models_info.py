@@ -160,6 +160,20 @@ def test_found_symmetries_under_random_rigid_transforms(name, seed):
     assert_same_group(det, _moved(expected, R, t), f"{name}, moved")
 
 
+def test_cube_at_a_random_pose_has_the_octahedral_group():
+    # Three equal inertia eigenvalues: axes come from the convex hull; the group is closed (24 elements).
+    mesh = _box([50, 50, 50])
+    R, t = _random_pose(7)
+    mesh.apply_transform(np.block([[R, t[:, None]], [np.zeros((1, 3)), np.ones((1, 1))]]))
+    info, det = analyse_mesh(mesh.vertices, mesh.faces)
+    assert sorted(a.order for a in det.axes()) == [2] * 6 + [3] * 4 + [4] * 3
+    assert len(info.symmetries_discrete) == 23
+    assert_same_group(det, [(4, R @ ax, t) for ax in (X, Y, Z)] + [(3, R @ d, t) for d in
+                            ([1, 1, 1], [1, 1, -1], [1, -1, 1], [-1, 1, 1])] +
+                      [(2, R @ d, t) for d in ([1, 1, 0], [1, -1, 0], [1, 0, 1], [1, 0, -1], [0, 1, 1], [0, 1, -1])],
+                      "cube")
+
+
 def test_builtin_objects_and_moved_copies():
     from cslpose_cli.render.builtin import builtin_model_info, builtin_objects
 
