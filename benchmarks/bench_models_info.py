@@ -52,7 +52,7 @@ def main() -> None:
             cases.append((f"{obj.name} (builtin {obj_id})", _refined(obj.mesh(), target)))
         ell = trimesh.creation.icosphere(4 if target == 10_000 else 6, radius=1.0)
         ell.apply_scale([60.0, 40.0, 25.0])
-        cases.append(("ellipsoid 120 x 80 x 50", ell))
+        cases.append(("ellipsoid 120 x 80 x 50", _refined(ell, target) if target == 10_000 else ell))
 
     analyse_mesh(cases[0][1].vertices, cases[0][1].faces)  # warm-up (imports, caches)
     lines = [f"# cslpose models info: seconds per model (median of {args.repeats}), {platform.processor() or platform.machine()}, "

@@ -46,7 +46,7 @@ CONTINUOUS_FINE = 5
 SWEEP_STEP = math.radians(2.0)
 #: Distances estimated below this fraction of the tolerance are not measured exactly (residuals
 #: reported below it are upper bounds).
-EXACT_FLOOR_REL = 0.05
+EXACT_FLOOR_REL = 0.01
 #: Largest group closed from found generators (the icosahedral group has 60 elements).
 MAX_GROUP = 120
 
