@@ -62,9 +62,15 @@ class EncodedMaps:
 
 
 def _save(path: str | Path, arrays: dict) -> None:
+    """An NPZ (a zip of .npy files, as ``np.savez_compressed`` writes) at deflate level 1: about
+    twice as fast to write as numpy's default level for ~2 % larger files."""
+    import zipfile
+
     with atomic_path(path) as tmp:
-        with open(tmp, "wb") as f:
-            np.savez_compressed(f, **arrays)
+        with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as zf:
+            for name, value in arrays.items():
+                with zf.open(f"{name}.npy", "w", force_zip64=True) as f:
+                    np.lib.format.write_array(f, np.asanyarray(value), allow_pickle=False)
 
 
 def _load(path: str | Path, schema: str, keys: tuple[str, ...]) -> dict:
