@@ -184,12 +184,15 @@ class Surface:
             batch = min(batch * 4, 8192)
         return worst
 
-    def estimate(self, R: np.ndarray, t: np.ndarray) -> float:
+    def estimate(self, R: np.ndarray, t: np.ndarray) -> np.ndarray:
         """Largest distance (mm) from the coarse samples' images (both directions) to the nearest
-        reference sample: a cheap score for ranking candidates (within about the sample spacing of
-        the residual; not for decisions)."""
+        reference sample, for K transforms at once: R (K, 3, 3), t (K, 3) -> (K,). A cheap score for
+        ranking candidates (within about the sample spacing of the residual; not for decisions)."""
         P = self.coarse
-        return float(max(self._tree.query(P @ R.T + t)[0].max(), self._tree.query((P - t) @ R)[0].max()))
+        fwd = np.einsum("kij,mj->kmi", R, P) + t[:, None]
+        bwd = np.einsum("kji,kmj->kmi", R, P[None] - t[:, None])
+        d = self._tree.query(np.concatenate([fwd, bwd], axis=1).reshape(-1, 3))[0]
+        return d.reshape(len(R), -1).max(axis=1)
 
     def residual(self, R: np.ndarray, t: np.ndarray, level: str = "fine", *, floor: float = 0.0,
                  stop_above: float | None = None) -> float:
@@ -408,7 +411,9 @@ def _best_flip(tst: _Tester, axis: np.ndarray, period: float, tol: float) -> np.
     u, v = _perp_basis(axis)
     thetas = np.arange(0.0, period, SWEEP_STEP) if period > SWEEP_STEP else np.array([0.0])
     dirs = np.cos(thetas)[:, None] * u + np.sin(thetas)[:, None] * v
-    res = np.array([tst.surf.estimate(*tst.rot(d, np.pi)) for d in dirs])
+    R = axis_angle_to_matrix(dirs, np.pi)
+    c = tst.surf.centroid
+    res = tst.surf.estimate(R, c - R @ c)
     if len(res) > 2:  # local minima on the circle of directions, best first
         is_min = (res <= np.roll(res, 1)) & (res <= np.roll(res, -1))
         order = [int(i) for i in np.argsort(res) if is_min[i]][:3]
