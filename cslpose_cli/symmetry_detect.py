@@ -92,6 +92,8 @@ class Surface:
         rng = np.random.default_rng(seed)
         used = np.unique(F[keep])
         self.vertices = V[used]
+        #: Largest distance of a vertex from the centroid (mm).
+        self.rmax = float(np.linalg.norm(self.vertices - self.centroid, axis=1).max())
         ref_pts, ref_face = self._sample(rng, n_ref, areas)
         n_tri = len(self.triangles)
         self._ref_face = np.concatenate([np.arange(n_tri), ref_face])
@@ -105,8 +107,6 @@ class Surface:
         self.coarse = np.concatenate([self._sample(rng, n_coarse, areas)[0], self._some_vertices(rng, n_coarse // 4)])
         self.fine = np.concatenate([self._sample(rng, n_fine, areas)[0], self._some_vertices(rng, max_vertices)])
         self.refine = self._sample(rng, 1000, areas)[0]
-        #: Largest distance of a vertex from the centroid (mm).
-        self.rmax = float(np.linalg.norm(self.vertices - self.centroid, axis=1).max())
 
     @staticmethod
     def _face_neighbours(F: np.ndarray, V: np.ndarray, scale: float) -> np.ndarray:
@@ -138,7 +138,7 @@ class Surface:
             return self.vertices
         return self.vertices[rng.choice(len(self.vertices), size=n, replace=False)]
 
-    def closest(self, points: np.ndarray, k: int = 3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def closest(self, points: np.ndarray, k: int = 3, cap: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Distance (M,) mm from points (M, 3) to the surface, the closest points (M, 3), their normals (M, 3).
 
         Measured exactly to the triangles of the k nearest reference samples and the edge neighbours
@@ -147,8 +147,13 @@ class Surface:
         """
         from trimesh.triangles import closest_point
 
-        _, idx = self._tree.query(points, k=k)
-        face = self._ref_face[idx.reshape(len(points), k)]
+        # Points farther than ``cap`` (default: a fifth of the object's radius) from every reference sample
+        # end the tree search early (far queries are slow); they are measured to an arbitrary face
+        # instead, which keeps the result an upper bound.
+        _, idx = self._tree.query(points, k=k, distance_upper_bound=0.2 * self.rmax if cap is None else cap)
+        idx = idx.reshape(len(points), k)
+        idx[idx >= len(self._ref_face)] = 0
+        face = self._ref_face[idx]
         face = np.concatenate([face, self._neighbours[face[:, 0]]], axis=1)  # and the nearest one's neighbours
         k = face.shape[1]
         cp = closest_point(self.triangles[face.ravel()], np.repeat(points, k, axis=0)).reshape(len(points), k, 3)
@@ -170,7 +175,7 @@ class Surface:
         (mm), worst first; with ``stop_above`` it returns as soon as an exact distance
         exceeds it (then the value is a lower bound of the max, but above ``stop_above``).
         """
-        est = self.closest(points, k)[0]
+        est = self.closest(points, k, cap=None if stop_above is None else 2 * max(stop_above, floor))[0]
         order = np.argsort(-est)
         order = order[est[order] > floor]
         worst = float(est[est <= floor].max(initial=0.0))
@@ -184,15 +189,16 @@ class Surface:
             batch = min(batch * 4, 8192)
         return worst
 
-    def estimate(self, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    def estimate(self, R: np.ndarray, t: np.ndarray, cap: float) -> np.ndarray:
         """Largest distance (mm) from the coarse samples' images (both directions) to the nearest
         reference sample, for K transforms at once: R (K, 3, 3), t (K, 3) -> (K,). A cheap score for
-        ranking candidates (within about the sample spacing of the residual; not for decisions)."""
-        P = self.coarse
+        ranking candidates (within about the sample spacing of the residual; not for decisions);
+        distances beyond ``cap`` (mm) count as ``cap`` (which ends the tree search early)."""
+        P = self.coarse[::2]
         fwd = np.einsum("kij,mj->kmi", R, P) + t[:, None]
         bwd = np.einsum("kji,kmj->kmi", R, P[None] - t[:, None])
-        d = self._tree.query(np.concatenate([fwd, bwd], axis=1).reshape(-1, 3))[0]
-        return d.reshape(len(R), -1).max(axis=1)
+        d = self._tree.query(np.concatenate([fwd, bwd], axis=1).reshape(-1, 3), distance_upper_bound=cap)[0]
+        return np.minimum(d, cap).reshape(len(R), -1).max(axis=1)
 
     def residual(self, R: np.ndarray, t: np.ndarray, level: str = "fine", *, floor: float = 0.0,
                  stop_above: float | None = None) -> float:
@@ -411,19 +417,19 @@ def _best_flip(tst: _Tester, axis: np.ndarray, period: float, tol: float) -> np.
     u, v = _perp_basis(axis)
     thetas = np.arange(0.0, period, SWEEP_STEP) if period > SWEEP_STEP else np.array([0.0])
     dirs = np.cos(thetas)[:, None] * u + np.sin(thetas)[:, None] * v
+    # A direction within step / 2 of a true flip axis moves points by at most 2 rmax sin(step / 2).
+    gate = 3 * tol + 2 * tst.surf.rmax * SWEEP_STEP
     R = axis_angle_to_matrix(dirs, np.pi)
     c = tst.surf.centroid
-    res = tst.surf.estimate(R, c - R @ c)
+    res = tst.surf.estimate(R, c - R @ c, cap=gate)
     if len(res) > 2:  # local minima on the circle of directions, best first
         is_min = (res <= np.roll(res, 1)) & (res <= np.roll(res, -1))
         order = [int(i) for i in np.argsort(res) if is_min[i]][:3]
     else:
         order = [int(np.argmin(res))]
-    # A direction within step / 2 of a true flip axis moves points by at most 2 rmax sin(step / 2).
-    gate = 3 * tol + 2 * tst.surf.rmax * SWEEP_STEP
     best = None
     for i in order:
-        if res[i] > gate:
+        if res[i] >= gate:
             continue
         d = _refine(tst.surf, dirs[i], np.pi)
         d = d - np.dot(d, axis) * axis  # keep it exactly perpendicular to the main axis
