@@ -1,7 +1,7 @@
 """Training throughput of a preset (default configs/cpu.yaml): images/s, the loader's share of step
 time, and peak memory of all processes together (trainer + DataLoader workers).
 
-    .venv/bin/python benchmarks/bench_train.py [--config configs/cpu.yaml] [--steps 60] [--workers 1]
+    .venv/bin/python benchmarks/bench_train.py [--config configs/cpu.yaml] [--steps 60] [--workers N]
 
 The data are the built-in objects rendered by `cslpose render-gt` (720 x 540, cached under
 --data) and encoded by `cslpose encode`. Figures are medians over the logged windows after a
@@ -74,7 +74,7 @@ def main() -> None:
     ap.add_argument("--images", type=int, default=30)
     ap.add_argument("--steps", type=int, default=60, help="steps per phase")
     ap.add_argument("--warmup", type=int, default=10, help="first steps left out of the figures")
-    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--workers", type=int, default=None, help="data.workers (default: the config's)")
     ap.add_argument("--objects", default="[2]", help="data.objects (one network is enough to measure)")
     ap.add_argument("--out", default=str(REPO / "docs" / "results" / "bench_train.json"))
     args = ap.parse_args()
@@ -88,8 +88,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         cfg = load_train_config(args.config, [
             f"data.dataset={root}", f"out={tmp}/run", "train.unit=steps", f"train.pretrain={args.steps}",
-            f"train.finetune={args.steps}", "train.log_every=5", f"data.workers={args.workers}",
-            f"data.objects={args.objects}", "train.checkpoint_every=100000"])
+            f"train.finetune={args.steps}", "train.log_every=5", f"data.objects={args.objects}",
+            "train.checkpoint_every=100000", *([f"data.workers={args.workers}"] if args.workers is not None else [])])
         sampler = PeakSampler()
         sampler.start()
         t0 = time.perf_counter()
@@ -99,7 +99,7 @@ def main() -> None:
         sampler.join()
         lines = [json.loads(s) for s in (Path(cfg.out) / net.name / "metrics.jsonl").read_text().splitlines()]
     result = {"config": str(Path(args.config).relative_to(REPO)) if Path(args.config).is_relative_to(REPO) else args.config,
-              "batch_size": cfg.train.batch_size, "input_size": cfg.crop.input_size, "workers": args.workers,
+              "batch_size": cfg.train.batch_size, "input_size": cfg.crop.input_size, "workers": cfg.data.workers,
               "torch_threads": torch.get_num_threads(), "parameters": sum(p.numel() for p in net.model.parameters()),
               "steps": net.step, "wall_s": round(wall, 1), "peak_rss_gb_all_processes": round(sampler.peak / 2**30, 3)}
     for phase in (1, 2):

@@ -14,7 +14,8 @@ data:
   image: auto                     # auto (rgb/ if present, else gray/), rgb or gray
   min_visib_fract: 0.1            # use instances whose visible fraction is above this
   crops_per_instance: 1           # crops per instance per epoch (the paper used 10), each drawn afresh
-  workers: 1                      # DataLoader worker processes (0 = load in the training process)
+  workers: 2                      # DataLoader worker processes (0 = load in the training process); with
+                                  # 1 the loader took 7-17 % of the step time on the shared 2-core machine, with 2 < 5 %
   prefetch: 4                     # batches each worker prepares ahead
 
 crop:

@@ -83,8 +83,12 @@ def crop_image(img: np.ndarray, center: np.ndarray, side: float, n: int) -> np.n
 
     a, u0, v0 = crop_grid(center, side, n)
     M = np.array([[a, 0.0, u0], [0.0, a, v0]])
-    return cv2.warpAffine(np.asarray(img, dtype=np.float32), M, (n, n), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
-                          borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    img = np.asarray(img)
+    if img.dtype != np.uint8:  # uint8 images are cropped as they are (no float copy of the whole image)
+        img = img.astype(np.float32, copy=False)
+    out = cv2.warpAffine(img, M, (n, n), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                         borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return out.astype(np.float32, copy=False)
 
 
 def nearest_in_window(bbox: np.ndarray, mask: np.ndarray, center: np.ndarray, side: float, n: int):
