@@ -312,10 +312,18 @@ class Detection:
         return out
 
     def apply_to(self, info: ModelInfo) -> ModelInfo:
-        """``info`` with its symmetries replaced by the found ones (BOP convention)."""
-        return ModelInfo(info.diameter, info.min_xyz, info.size_xyz,
-                         [e.matrix() for e in self.discrete],
-                         [(c.axis.copy(), c.offset.copy()) for c in self.continuous])
+        """``info`` with its symmetries replaced by the found ones (BOP convention), rounded to 1e-9
+        (rotations, axes) and 1e-6 mm (translations, offsets) so that files show 0 and 1 as such."""
+        def clean(a, decimals):
+            return np.round(a, decimals) + 0.0  # + 0.0 turns -0.0 into 0.0
+
+        mats = []
+        for e in self.discrete:
+            M = e.matrix()
+            M[:3, :3], M[:3, 3] = clean(M[:3, :3], 9), clean(M[:3, 3], 6)
+            mats.append(M)
+        return ModelInfo(info.diameter, info.min_xyz, info.size_xyz, mats,
+                         [(clean(c.axis, 9), clean(c.offset, 6)) for c in self.continuous])
 
 
 # ----------------------------------------------------------------------------------------------
