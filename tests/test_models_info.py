@@ -211,6 +211,43 @@ def test_near_symmetries_need_a_tolerance_larger_than_the_feature():
     assert sorted(a.order for a in det.axes()) == [2, 2, 2, 2, 4]
 
 
+def test_surface_distance_equals_brute_force():
+    from trimesh.triangles import closest_point
+
+    from cslpose_cli.symmetry_detect import Surface
+
+    mesh = SHAPES["square box with a boss: 4-fold z"][0]()
+    surf = Surface(mesh.vertices, mesh.faces)
+    rng = np.random.default_rng(0)
+    pts = surf.fine[:300] + rng.normal(scale=2.0, size=(300, 3))  # near the surface, off it
+    tri = mesh.triangles
+    brute = np.array([np.linalg.norm(closest_point(tri, np.repeat(p[None], len(tri), 0)) - p, axis=1).min()
+                      for p in pts])
+    np.testing.assert_allclose(surf.exact_distance(pts), brute, atol=1e-9)
+    assert surf.distance(pts, floor=0.0) == pytest.approx(brute.max(), abs=1e-9)
+    est = surf.closest(pts, 1)[0]
+    assert np.all(est >= brute - 1e-9)  # the cheap estimate is an upper bound
+
+
+def test_diameter_is_exact_on_smooth_hulls():
+    from scipy.spatial.distance import pdist
+
+    rng = np.random.default_rng(1)
+    v = rng.normal(size=(3000, 3))
+    v = v / np.linalg.norm(v, axis=1, keepdims=True) * [50.0, 40.0, 30.0]  # every point on the hull
+    assert diameter(v) == pytest.approx(pdist(v).max(), rel=1e-12)
+
+
+def test_check_flags_a_continuous_annotation_that_is_not_one():
+    mesh = SHAPES["square box with a boss: 4-fold z"][0]()
+    info, _ = analyse_mesh(mesh.vertices, mesh.faces)
+    listed = _write_entry(info, cont=[(Z, np.zeros(3))])
+    _, _, problems = check_mesh(mesh.vertices, mesh.faces, listed)
+    kinds = sorted(p.kind for p in problems)
+    assert kinds == ["not a symmetry"]  # the true 4-fold rotations are in the listed (too large) group
+    assert "symmetries_continuous[0]" in [p for p in problems if p.kind == "not a symmetry"][0].message
+
+
 def test_metres_and_point_clouds_are_refused():
     mesh = CYLINDER()
     with pytest.raises(GeometryError, match="metres"):
