@@ -52,8 +52,8 @@ def models_info_cmd(
     out: Optional[Path] = typer.Option(None, "--out", help="File to write (default: MODELS_DIR/models_info.json); "
                                        "with --check, the file to check."),
     tolerance: Optional[float] = typer.Option(None, "--tolerance", min=0.0, help=(
-        f"Largest surface deviation (mm) a symmetry may have, for every model [default: "
-        f"{DEFAULT_TOLERANCE_REL:g} x each model's diameter].")),
+        f"Largest surface deviation (mm) a symmetry may have, for every model (default: "
+        f"{DEFAULT_TOLERANCE_REL:g} x each model's diameter).")),
     check: bool = typer.Option(False, "--check", help="Compare an existing models_info.json with the meshes instead "
                                "of writing one; exit code 1 when they disagree."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing output file."),
