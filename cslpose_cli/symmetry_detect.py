@@ -171,8 +171,9 @@ class Surface:
                  batch: int = 64) -> float:
         """Max distance (mm) from points (M, 3) to the surface.
 
-        The nearest-sample estimate (an upper bound) is made exact for every point above ``floor``
-        (mm), worst first; with ``stop_above`` it returns as soon as an exact distance
+        The nearest-sample estimate (an upper bound) is made exact, worst first, for the points
+        above ``floor`` (mm) whose estimate exceeds the largest exact distance so far (the others
+        cannot raise the max, so the result is the exact max where it is above ``floor``); with ``stop_above`` it returns as soon as an exact distance
         exceeds it (then the value is a lower bound of the max, but above ``stop_above``).
         """
         est = self.closest(points, k, cap=None if stop_above is None else 2 * max(stop_above, floor))[0]
@@ -180,7 +181,7 @@ class Surface:
         order = order[est[order] > floor]
         worst = float(est[est <= floor].max(initial=0.0))
         start = 0
-        while start < len(order):
+        while start < len(order) and est[order[start]] > worst:  # the rest cannot raise the max
             sel = order[start:start + batch]
             start += len(sel)
             worst = max(worst, float(np.minimum(self.exact_distance(points[sel]), est[sel]).max()))
