@@ -203,7 +203,10 @@ class NetworkPredictor:
     """Runs a trained run's networks on detection crops: torch from a run folder (``run_dir``), or
     ONNX Runtime from an ``export_onnx`` output (``onnx``, which needs no run folder)."""
 
-    def __init__(self, run_dir: str | Path | None = None, *, onnx: str | Path | None = None, device: str | None = None):
+    def __init__(self, run_dir: str | Path | None = None, *, onnx: str | Path | None = None, device: str | None = None,
+                 threads: int = 1):
+        """threads: torch CPU threads (1 by default: with small batches, 2 OpenMP threads on a busy
+        2-core machine were measured 10x slower than one)."""
         if onnx is not None:
             from .export import load_onnx
 
@@ -219,6 +222,8 @@ class NetworkPredictor:
         from .nn.run import load_run
 
         device = device or ("cuda" if torch.cuda.is_available() else "cpu")
+        if threads > 0:
+            torch.set_num_threads(threads)
         run = load_run(run_dir, device)
         self.method, self.input_size, self.output_size = run.method, run.input_size, run.output_size
 

@@ -33,20 +33,22 @@ def _root(
     """6-DoF pose estimation of symmetric objects with the closed symmetry loop (csl)."""
 
 
-# Each command lives in its own module and registers itself on `app` when imported.
-from . import symmetry as _symmetry  # noqa: E402,F401
-from . import demo as _demo  # noqa: E402,F401
-from . import eval as _eval  # noqa: E402,F401
-from . import toy as _toy  # noqa: E402,F401
-from . import train as _train  # noqa: E402,F401
+# Each command lives in its own module and registers itself on `app` when imported; the order
+# here is the order of `cslpose --help`: the pipeline first, then the tools around it.
 from .models import models_app  # noqa: E402
+from . import models_info as _models_info  # noqa: E402,F401  (adds `models info`)
+
 app.add_typer(models_app, name="models")
-from . import models_info as _models_info  # noqa: E402,F401
 from . import render_gt as _render_gt  # noqa: E402,F401
 from . import encode as _encode  # noqa: E402,F401
+from . import train as _train  # noqa: E402,F401
 from . import infer as _infer  # noqa: E402,F401
-from . import export as _export  # noqa: E402,F401
+from . import eval as _eval  # noqa: E402,F401
+from . import demo as _demo  # noqa: E402,F401
+from . import symmetry as _symmetry  # noqa: E402,F401
 from . import gt_detections as _gt_detections  # noqa: E402,F401
+from . import export as _export  # noqa: E402,F401
+from . import toy as _toy  # noqa: E402,F401
 
 
 def main() -> None:

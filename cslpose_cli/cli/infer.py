@@ -51,6 +51,7 @@ def infer_cmd(
     det_masks: bool = typer.Option(True, "--det-masks/--no-det-masks", help="Keep only pixels inside a "
                                    "detection's COCO RLE segmentation, where it has one."),
     device: Optional[str] = typer.Option(None, "--device", help="torch device (default: cuda when present, else cpu)."),
+    threads: int = typer.Option(1, "--threads", min=0, help="torch CPU threads (0 = torch's default)."),
 ) -> None:
     """Estimate 6-DoF poses from detections: crop, network, destar, RANSAC + weighted PnP (+ depth).
 
@@ -98,7 +99,7 @@ def infer_cmd(
             stem = f"{name}_{image.stem.replace('_', '-')}-image"
         else:
             raise FormatError("give an IMAGE or --dataset DATASET (see cslpose infer --help)")
-        predictor = core.NetworkPredictor(model, onnx=onnx, device=device)  # after the cheap checks
+        predictor = core.NetworkPredictor(model, onnx=onnx, device=device, threads=threads)  # after the cheap checks
         maps_writer = _maps_writer(out / "maps" / split, predictor) if save_maps else None
         ests, skips = core.collect(core.infer_image(job, predictor, cfg, save_maps=maps_writer(job) if maps_writer
                                                     else None)
