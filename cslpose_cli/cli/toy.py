@@ -57,8 +57,9 @@ def toy_cmd(
     for col in ("output", "loss", "angle err (ours)", "pixel err (ours)", "angle err (paper)", "pixel err (paper)"):
         table.add_column(col, justify="left" if col in ("output", "loss") else "right")
     f = lambda v: "" if v is None else f"{v:.4f}"  # noqa: E731
+    g = lambda v: "" if v is None else f"{v:.5f}"  # noqa: E731
     for t in summary["table"]:
-        table.add_row(t["output"], t["loss"], f(t["angle_error"]), f(t["pixel_error"]),
+        table.add_row(t["output"], t["loss"], g(t["angle_error"]), g(t["pixel_error"]),
                       f(t["paper_angle_error"]), f(t["paper_pixel_error"]))
     console.print(table)
     for name, ok in summary["checks"].items():

@@ -503,8 +503,8 @@ def group_checks(table: list[dict]) -> dict[str, bool]:
     return checks
 
 
-def _fmt(v: float | None) -> str:
-    return "" if v is None else f"{v:.4f}"
+def _fmt(v: float | None, digits: int = 4) -> str:
+    return "" if v is None else f"{v:.{digits}f}"
 
 
 def table_markdown(table: list[dict], cfg: StudyConfig) -> str:
@@ -523,7 +523,7 @@ def table_markdown(table: list[dict], cfg: StudyConfig) -> str:
         "|---|---|---|---|---|---|",
     ]
     for t in table:
-        lines.append(f"| {t['output']} | {t['loss']} | {_fmt(t['angle_error'])} | {_fmt(t['pixel_error'])} | "
+        lines.append(f"| {t['output']} | {t['loss']} | {_fmt(t['angle_error'], 5)} | {_fmt(t['pixel_error'], 5)} | "
                      f"{_fmt(t['paper_angle_error'])} | {_fmt(t['paper_pixel_error'])} |")
     lines += ["", "Spread over the runs of each row (angle error in rad; outliers: test angles with an error "
               "above theta/10, i.e. transitions):", "",
@@ -531,7 +531,7 @@ def table_markdown(table: list[dict], cfg: StudyConfig) -> str:
               "|---|---|---|---|---|---|---|---|"]
     for t in table:
         a = t["angle_error_all_runs"]
-        lines.append(f"| {t['output']} | {t['loss']} | {t['runs']} | {a[0]:.4f} | {t['angle_error']:.4f} | {a[-1]:.4f} | "
+        lines.append(f"| {t['output']} | {t['loss']} | {t['runs']} | {a[0]:.5f} | {t['angle_error']:.5f} | {a[-1]:.5f} | "
                      f"{100 * t['outlier_fraction']:.2f} % | {t['runs_with_outliers']} |")
     short = [f"{t['output']} / {t['loss']}: {t['runs']}" for t in table if t["runs"] < cfg.runs]
     if short:
