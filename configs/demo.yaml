@@ -54,15 +54,16 @@ train:
   method: csl                     # csl, or a baseline on plain object points: plain, pmos, imos
   share_objects: true             # one network for all objects (false = one per object, as the paper)
   batch_size: 16                  # images per step and per process (torchrun: x the number of processes)
-  lr: 0.0001                      # Adam learning rate
+  lr: 0.001                       # Adam learning rate (paper: 1e-4; 1e-3 learns the short CPU schedule faster)
   amsgrad: true                   # Adam's amsgrad variant (as the authors)
   unit: steps                     # unit of pretrain and finetune: epochs or steps
   pretrain: 400                   # phase 1: segmentation + coordinates (paper: 2 epochs; here ~1 epoch of 1500 images)
-  finetune: 600                   # phase 2: + the uncertainty NLLs (paper: 10 epochs; here ~1.5, to train on a CPU)
+  finetune: 4600                  # phase 2: + the uncertainty NLLs (paper: 10 epochs; here ~11.6, to train on a CPU)
   continuous_samples: 36          # angles sampling a continuous symmetry for the pmos/imos minimum
   seed: 0                         # seed of initialisation, crops and augmentation
   device: auto                    # auto (CUDA when present), cpu, cuda or cuda:N
-  threads: 0                      # torch CPU threads per process; 0 = torch's default (cores / processes under torchrun)
+  threads: 1                      # torch CPU threads per process (0 = torch's default); 1 leaves a core to the
+                                  # loader: 2 OpenMP threads + a worker on 2 shared cores ran 20x slower
   log_every: 10                   # steps between lines of metrics.jsonl
   checkpoint_every: 200           # steps between checkpoints (and one at the end)
   deterministic: true             # deterministic cuDNN kernels (reproducible on a GPU; a little slower)

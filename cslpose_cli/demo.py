@@ -33,7 +33,7 @@ class DemoOptions:
     train: bool = False
     test_images: int = 10
     train_images: int = 1500
-    train_steps: int = 1000
+    train_steps: int = 5000
     jitter: float = 0.05
     seed: int = 1000
     workers: int = 0

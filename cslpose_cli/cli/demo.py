@@ -24,8 +24,8 @@ def demo_cmd(
     test_images: int = typer.Option(10, "--test-images", min=1, help="Images in the test split."),
     train_images: int = typer.Option(1500, "--train-images", min=10, help="With --train: training images "
                                      "(the shipped network saw 1500)."),
-    train_steps: int = typer.Option(1000, "--train-steps", min=2, help="With --train: training steps of 16 crops "
-                                    "(the shipped network: 1000)."),
+    train_steps: int = typer.Option(5000, "--train-steps", min=2, help="With --train: training steps of 16 crops "
+                                    "(the shipped network: 5000)."),
     workers: int = typer.Option(0, "--workers", "-j", help="Worker processes for rendering (0 = one per core)."),
 ) -> None:
     """Run the whole pipeline on the built-in objects and print the BOP scores.

@@ -1,0 +1,34 @@
+"""`cslpose demo`: the whole pipeline with the shipped network, and with --train (tiny sizes)."""
+
+from __future__ import annotations
+
+import json
+
+from cslpose_cli.demo import SHIPPED_RUN
+
+
+def test_shipped_network_is_a_finished_run_and_small():
+    from cslpose_cli.nn.run import load_run
+
+    run = load_run(SHIPPED_RUN, "cpu", require_finished=True)
+    assert sorted(run.obj_ids) == [1, 2, 3, 4, 5, 6] and run.method == "csl"
+    assert sum(p.stat().st_size for p in SHIPPED_RUN.rglob("*") if p.is_file()) < 20e6
+
+
+def test_demo_runs_end_to_end(cli, tmp_path):
+    out = tmp_path / "demo"
+    proc = cli("demo", "--out", out, "--test-images", "2", check=True)
+    assert "cslpose demo" in proc.stdout and "RGB-D" in proc.stdout and "$ cslpose infer" in proc.stdout
+    for name in ("csl_data-test", "csl-rgbd_data-test"):
+        scores = json.loads((out / f"{name}_scores_bop19.json").read_text())
+        assert 0.0 <= scores["bop19_average_recall"] <= 1.0 and scores["num_estimates"] > 0
+        assert (out / f"{name}_recall.png").exists()
+    assert list((out / "rgb" / "vis").glob("*.png"))
+
+
+def test_demo_train_from_scratch(cli, tmp_path):
+    out = tmp_path / "demo"
+    cli("demo", "--train", "--out", out, "--train-images", "12", "--train-steps", "3", "--test-images", "1",
+        check=True)
+    assert (out / "run" / "shared" / "checkpoint.pt").exists()
+    assert (out / "csl_data-test_scores_bop19.json").exists()
