@@ -24,6 +24,11 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
+def _rel(path: Path) -> str:
+    path = Path(path).resolve()
+    return str(path.relative_to(ROOT)) if path.is_relative_to(ROOT) else str(path)
+
+
 def main() -> None:
     from cslpose_cli import bop
     from cslpose_cli.demo import SHIPPED_RUN
@@ -67,7 +72,7 @@ def main() -> None:
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     med = {k: 1e3 * statistics.median(v) for k, v in per_det.items() if v}
     lines = ["# Inference speed", "",
-             f"Machine: {platform.machine()}, Python {platform.python_version()}; run `{args.model}` "
+             f"Machine: {platform.machine()}, Python {platform.python_version()}; run `{_rel(args.model)}` "
              f"(input {predictor.input_size} px); {len(jobs) - 1} images after a warm-up, {n_dets} detections, "
              f"batches of 8; {'RGB-D' if args.depth else 'RGB'}.", "",
              "Command: `.venv/bin/python benchmarks/bench_infer.py" + (" --depth" if args.depth else "") + "`", "",
