@@ -137,7 +137,8 @@ def test_cli_quick_study_table_checks_and_resume(tmp_path):
     res = runner.invoke(app, ["toy", "--quick", "--out", str(out), "--jobs", "2"])
     assert res.exit_code == 0, res.output
     md = (out / "table1.md").read_text()
-    assert HEADER in md and md.count("\n| ") == 8  # header + 7 rows
+    main_table = md.split(HEADER, 1)[1].split("\n\n", 1)[0]
+    assert HEADER in md and main_table.count("\n| ") == 7  # 7 rows under the header
     doc = json.loads((out / "runs.json").read_text())
     assert doc["schema"] == "cslpose.toy/1" and len(doc["runs"]) == 7 * 3 and len(doc["table"]) == 7
     table = {t["row"]: t for t in doc["table"]}
