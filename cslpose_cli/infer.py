@@ -29,7 +29,7 @@ import numpy as np
 from . import bop, maps
 from .errors import CslposeError, FormatError, GeometryError
 from .geometry import destar, refine_pose, solve_pnp_ransac
-from .geometry.camera import check_K
+from .geometry.camera import check_K, pixel_grid
 from .geometry.symmetry import SymmetrySpec
 
 
@@ -425,7 +425,10 @@ def infer_from_maps(maps_dir: Path, dataset: Path, split: str, cfg: InferConfig,
     for scene_id, im_id in keys:
         if scene_id not in cams:
             cams[scene_id] = bop.read_scene_camera(bop.scene_dir(dataset, split, scene_id) / "scene_camera.json")
-        cam = cams[scene_id][im_id]
+        cam = cams[scene_id].get(im_id)
+        if cam is None:
+            raise FormatError(f"no camera for image {im_id} (the maps name it)",
+                              path=bop.scene_dir(dataset, split, scene_id) / "scene_camera.json")
         t0 = time.perf_counter()
         depth = None
         if use_depth:
@@ -433,8 +436,6 @@ def infer_from_maps(maps_dir: Path, dataset: Path, split: str, cfg: InferConfig,
         ests, skips = [], []
         for k, p in sorted(by_image[(scene_id, im_id)]):
             m = maps.read_encoded(p)
-            from .geometry.camera import pixel_grid
-
             uv = pixel_grid(tuple(int(v) for v in m.bbox))
             d = sample_depth(depth, uv) if depth is not None else None
             try:
