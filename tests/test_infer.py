@@ -119,6 +119,9 @@ def test_refinement_with_uncertainty_beats_ransac_alone(data):
 
 
 def test_depth_fusion_reduces_the_error_along_the_ray(data):
+    """2 mm noise on the maps: fusing the rendered depth cuts the error along the viewing ray. The
+    error is measured at the symmetry axis point c in the camera (R c + t), which every symmetric
+    twin of the pose shares."""
     rng = np.random.default_rng(1)
     gts, cams, _ = _gt(data)
     depth = bop.read_depth(bop.image_path(data, "test", 0, 0, "depth"), cams[0].depth_scale)
@@ -127,18 +130,12 @@ def test_depth_fusion_reduces_the_error_along_the_ray(data):
         m, uv, star, dash, _ = _noisy_instance(data, rng, lambda s: np.full(s, 2.0))
         gt_id = int(next((bop.scene_dir(data, "test", 0) / "csl").glob("000000_*.npz")).stem.split("_")[1])
         g, K = gts[0][gt_id], cams[0].K
-        ray = g.t_m2c / np.linalg.norm(g.t_m2c)
-        _, t_rgb, *_ = decode_instance(star, dash, m.mask, uv, K, m.sym, InferConfig())
-        _, t_rgbd, *_ = decode_instance(star, dash, m.mask, uv, K, m.sym, InferConfig(),
-                                        depth=sample_depth(depth, uv))
-        # Compare the position of the symmetry axis point, which is the same for every twin.
-        c = m.sym.center
-        along_rgb.append(abs(ray @ (t_rgb - g.t_m2c)) if m.sym.order == 1 else None)
-        along_rgbd.append(abs(ray @ (t_rgbd - g.t_m2c)) if m.sym.order == 1 else None)
-        del c
-    if along_rgb[0] is None:
-        pytest.skip("first instance is symmetric; covered by test_pnp")
-    assert np.mean(along_rgbd) < 0.5 * np.mean(along_rgb)
+        c_true = g.R_m2c @ m.sym.center + g.t_m2c
+        ray = c_true / np.linalg.norm(c_true)
+        for out, kw in ((along_rgb, {}), (along_rgbd, {"depth": sample_depth(depth, uv)})):
+            R, t, *_ = decode_instance(star, dash, m.mask, uv, K, m.sym, InferConfig(), **kw)
+            out.append(abs(ray @ (R @ m.sym.center + t - c_true)))
+    assert np.mean(along_rgbd) < 0.5 * np.mean(along_rgb), (along_rgb, along_rgbd)
 
 
 def test_shards_concatenate_into_the_full_results(data, tmp_path, cli):
