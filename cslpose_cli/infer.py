@@ -358,6 +358,28 @@ def infer_image(job: ImageJob, predictor: NetworkPredictor, cfg: InferConfig, *,
 # Jobs from a dataset split or one image
 
 
+def _shard_keys(keys, shard: tuple[int, int] | None) -> list:
+    """Sorted (scene, image) keys; with ``shard`` = (K, N) every N-th starting at the K-th."""
+    keys = sorted(keys)
+    return keys if shard is None else keys[shard[0] - 1::shard[1]]
+
+
+class SplitCameras:
+    """scene_camera.json of a split, read once per scene; a missing image is a clear error."""
+
+    def __init__(self, dataset: Path, split: str):
+        self.dataset, self.split, self._cache = dataset, split, {}
+
+    def get(self, scene_id: int, im_id: int, who: str) -> bop.SceneCamera:
+        path = bop.scene_dir(self.dataset, self.split, scene_id) / "scene_camera.json"
+        if scene_id not in self._cache:
+            self._cache[scene_id] = bop.read_scene_camera(path)
+        cam = self._cache[scene_id].get(im_id)
+        if cam is None:
+            raise FormatError(f"no camera for image {im_id} ({who} name it)", path=path)
+        return cam
+
+
 def split_jobs(dataset: Path, split: str, detections: list[bop.Detection], *, use_depth: bool,
                targets: list[bop.Target] | None = None, shard: tuple[int, int] | None = None) -> list[ImageJob]:
     """One job per image of the split that has detections (optionally only target objects), sorted
@@ -368,18 +390,10 @@ def split_jobs(dataset: Path, split: str, detections: list[bop.Detection], *, us
         if wanted is not None and (det.scene_id, det.im_id, det.obj_id) not in wanted:
             continue
         by_image.setdefault((det.scene_id, det.im_id), []).append((k, det))
-    keys = sorted(by_image)
-    if shard is not None:
-        keys = keys[shard[0] - 1::shard[1]]
-    cams: dict[int, dict[int, bop.SceneCamera]] = {}
+    cams = SplitCameras(dataset, split)
     jobs = []
-    for scene_id, im_id in keys:
-        if scene_id not in cams:
-            cams[scene_id] = bop.read_scene_camera(bop.scene_dir(dataset, split, scene_id) / "scene_camera.json")
-        cam = cams[scene_id].get(im_id)
-        if cam is None:
-            raise FormatError(f"no camera for image {im_id} (detections name it)",
-                              path=bop.scene_dir(dataset, split, scene_id) / "scene_camera.json")
+    for scene_id, im_id in _shard_keys(by_image, shard):
+        cam = cams.get(scene_id, im_id, "detections")
         img = bop.image_path(dataset, split, scene_id, im_id, "rgb")
         if not img.exists():
             gray = bop.image_path(dataset, split, scene_id, im_id, "gray")
@@ -418,17 +432,9 @@ def infer_from_maps(maps_dir: Path, dataset: Path, split: str, cfg: InferConfig,
     for scene_id, p in files:
         im_str, k_str = p.stem.split("_")
         by_image.setdefault((scene_id, int(im_str)), []).append((int(k_str), p))
-    keys = sorted(by_image)
-    if shard is not None:
-        keys = keys[shard[0] - 1::shard[1]]
-    cams: dict[int, dict[int, bop.SceneCamera]] = {}
-    for scene_id, im_id in keys:
-        if scene_id not in cams:
-            cams[scene_id] = bop.read_scene_camera(bop.scene_dir(dataset, split, scene_id) / "scene_camera.json")
-        cam = cams[scene_id].get(im_id)
-        if cam is None:
-            raise FormatError(f"no camera for image {im_id} (the maps name it)",
-                              path=bop.scene_dir(dataset, split, scene_id) / "scene_camera.json")
+    cams = SplitCameras(dataset, split)
+    for scene_id, im_id in _shard_keys(by_image, shard):
+        cam = cams.get(scene_id, im_id, "the maps")
         t0 = time.perf_counter()
         depth = None
         if use_depth:

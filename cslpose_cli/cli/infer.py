@@ -118,12 +118,10 @@ def infer_cmd(
          "skipped": [s.as_dict() for s in skips]}, indent=1))
     if vis:
         if dataset is not None:
-            cams: dict[int, dict] = {}
+            cams = core.SplitCameras(dataset, split)
 
             def camera_of(scene_id: int, im_id: int) -> np.ndarray:
-                if scene_id not in cams:
-                    cams[scene_id] = bop.read_scene_camera(bop.scene_dir(dataset, split, scene_id) / "scene_camera.json")
-                return cams[scene_id][im_id].K
+                return cams.get(scene_id, im_id, "the estimates").K
 
             def image_of(scene_id: int, im_id: int) -> Path:
                 p = bop.image_path(dataset, split, scene_id, im_id, "rgb")
