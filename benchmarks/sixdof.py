@@ -32,6 +32,11 @@ METHODS = ("csl", "plain", "pmos", "imos")
 CONFIGS = {"csl": "configs/cpu.yaml", "plain": "configs/cpu-plain.yaml", "pmos": "configs/cpu-pmos.yaml",
            "imos": "configs/cpu-imos.yaml"}
 INPUTS = ("rgb", "rgbd")
+#: Training settings every method shares (on top of its cpu preset): one network for the objects,
+#: lr 1e-3 with a cosine decay (the presets' 1e-4 barely moves in a few thousand CPU steps), and
+#: the loading done in the training process so the run takes one of the two cores.
+SHARED_SETTINGS = ("train.share_objects=true", "train.unit=steps", "train.lr=0.001", "train.lr_schedule=cosine",
+                   "train.lr_final=0.00001", "data.workers=0", "train.threads=1")
 
 
 def cslpose(*args, log: list[str]) -> None:
@@ -46,8 +51,9 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=ROOT / "bench-sixdof", help="working folder (data, runs, results)")
     ap.add_argument("--methods", default=",".join(METHODS))
     ap.add_argument("--inputs", default=",".join(INPUTS))
-    ap.add_argument("--objects", default="", help="comma-separated obj_ids (default all built-in objects)")
-    ap.add_argument("--train-images", type=int, default=3000)
+    ap.add_argument("--objects", default="1,2,4", help="comma-separated obj_ids, '' = all six built-in objects "
+                    "(default: one of each symmetry class: continuous, 2-fold, 4-fold)")
+    ap.add_argument("--train-images", type=int, default=2000)
     ap.add_argument("--test-images", type=int, default=60)
     ap.add_argument("--steps", type=int, default=4000, help="training steps of 16 crops, the same for every method")
     ap.add_argument("--jitter", type=float, default=0.05)
@@ -70,9 +76,8 @@ def main() -> None:
         pre = args.steps * 2 // 5
         for m in methods:
             run = work / "runs" / m
-            common = [ROOT / CONFIGS[m], "--out", run, "--dataset", data, "--set", "train.share_objects=true",
-                      "--set", "train.unit=steps", "--set", f"train.pretrain={pre}",
-                      "--set", f"train.finetune={args.steps - pre}"]
+            settings = [*SHARED_SETTINGS, f"train.pretrain={pre}", f"train.finetune={args.steps - pre}"]
+            common = [ROOT / CONFIGS[m], "--out", run, "--dataset", data, *(x for kv in settings for x in ("--set", kv))]
             if args.objects:
                 common += ["--set", f"data.objects=[{args.objects}]"]
             cslpose("train", *common, *(["--resume"] if (run / "run.json").exists() else []), log=log)
@@ -114,8 +119,9 @@ def write_report(args, work: Path, methods, inputs, log: list[str], seconds: flo
     lines = ["# 6-DoF benchmark: csl against the usual symmetry handling", "",
              "Built-in T-LESS-like objects (`cslpose models builtin`), synthetic images (`cslpose render-gt`), "
              f"detections = GT visible boxes with a {args.jitter:g} jitter (`cslpose gt-detections`), "
-             f"one network shared by all objects per method, {args.steps} steps of 16 crops each "
-             f"(identical for every method), {args.train_images} training images, {args.test_images} test images.",
+             f"objects {args.objects or 'all'}, one network shared by them per method, {args.steps} steps of 16 crops "
+             f"each (identical for every method; settings {', '.join(SHARED_SETTINGS)} on top of the "
+             f"`configs/cpu*.yaml` presets), {args.train_images} training images, {args.test_images} test images.",
              "", _row(head), _row(["---"] * len(head)), *rows, "",
              "## Per symmetry class", "", _row(["method", "input", "class", "AR", "AR_VSD", "AR_MSSD", "AR_MSPD"]),
              _row(["---"] * 7), *per_class, "",

@@ -56,6 +56,8 @@ train:
   share_objects: false            # false = one network per object (as the paper); true = one for all objects
   batch_size: 16                  # images per step and per process (torchrun: x the number of processes)
   lr: 0.0001                      # Adam learning rate
+  lr_schedule: constant           # constant, or cosine: decay from lr to lr_final over all steps
+  lr_final: 0.0                   # lr of the last step (cosine only)
   amsgrad: true                   # Adam's amsgrad variant (as the authors)
   unit: epochs                    # unit of pretrain and finetune: epochs or steps
   pretrain: 2                     # phase 1: segmentation + coordinates (paper: 2 epochs)

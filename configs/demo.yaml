@@ -55,6 +55,8 @@ train:
   share_objects: true             # one network for all objects (false = one per object, as the paper)
   batch_size: 16                  # images per step and per process (torchrun: x the number of processes)
   lr: 0.001                       # Adam learning rate (paper: 1e-4; 1e-3 learns the short CPU schedule faster)
+  lr_schedule: constant           # constant, or cosine: decay from lr to lr_final over all steps
+  lr_final: 0.0                   # lr of the last step (cosine only)
   amsgrad: true                   # Adam's amsgrad variant (as the authors)
   unit: steps                     # unit of pretrain and finetune: epochs or steps
   pretrain: 400                   # phase 1: segmentation + coordinates (paper: 2 epochs; here ~1 epoch of 1500 images)

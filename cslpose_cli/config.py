@@ -105,6 +105,9 @@ class TrainConfig:
     share_objects: bool = _f(False, help="one network for all objects (default: one per object, as the paper)")
     batch_size: int = _f(16, lo=1, help="images per step and process")
     lr: float = _f(1e-4, lo=0.0, lo_open=True)
+    lr_schedule: Literal["constant", "cosine"] = _f(
+        "constant", help="constant lr, or cosine decay from lr to lr_final over all steps")
+    lr_final: float = _f(0.0, lo=0.0, help="the last step's lr of the cosine schedule")
     amsgrad: bool = _f(True)
     unit: Literal["steps", "epochs"] = _f("epochs", help="unit of pretrain and finetune")
     pretrain: float = _f(2.0, lo=0.0, help="phase 1: segmentation + coordinates")
@@ -201,6 +204,12 @@ def _coerce(value: Any, tp: Any, key: str, path: str | None, meta: dict) -> Any:
             raise bad
         return value
     if tp in (int, float):
+        if tp is float and isinstance(value, str):
+            # YAML 1.1 reads 1e-5 (no dot) as a string; take it as the number it spells.
+            try:
+                value = float(value)
+            except ValueError:
+                raise bad from None
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise bad
         if tp is int and (isinstance(value, float) and not value.is_integer()):

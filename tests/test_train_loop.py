@@ -15,7 +15,7 @@ from cslpose_cli.nn import data as D
 from cslpose_cli.nn.losses import SymmetryTable, compute_losses
 from cslpose_cli.nn.model import build_model
 from cslpose_cli.nn.run import load_run, read_checkpoint
-from cslpose_cli.nn.train import StopTraining, train
+from cslpose_cli.nn.train import StopTraining, lr_at, train
 
 torch.set_num_threads(1)  # 2 OpenMP threads on the shared 2-core machine were many times slower
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -116,7 +116,8 @@ def test_a_fixed_tiny_batch_is_overfitted(dataset):
 
 
 def test_resume_after_an_interruption_gives_the_same_weights(dataset, tmp_path):
-    over = ["train.pretrain=2", "train.finetune=3", "train.checkpoint_every=2", "data.objects=[2]"]
+    over = ["train.pretrain=2", "train.finetune=3", "train.checkpoint_every=2", "data.objects=[2]",
+            "train.lr_schedule=cosine", "train.lr_final=1e-5"]
     full = train(_cfg("cpu.yaml", dataset, tmp_path / "a", *over))[0]
 
     def kill_at_3(ev):
@@ -140,8 +141,19 @@ def test_resume_after_an_interruption_gives_the_same_weights(dataset, tmp_path):
     ma = [{k: m.get(k) for k in keys} for m in _metrics(tmp_path / "a" / "obj_000002" / "metrics.jsonl")]
     mb = [{k: m.get(k) for k in keys} for m in _metrics(tmp_path / "b" / "obj_000002" / "metrics.jsonl")]
     assert ma == mb and [m["step"] for m in ma] == [1, 2, 3, 4, 5]
+    lrs = [m["lr"] for m in _metrics(tmp_path / "b" / "obj_000002" / "metrics.jsonl")]
+    assert lrs == sorted(lrs, reverse=True) and lrs[-1] == pytest.approx(1e-5)  # the cosine ends at lr_final
     # A finished run resumes to nothing.
     assert train(cfg_b, resume=True)[0].step == 5
+
+
+def test_cosine_schedule_runs_from_lr_to_lr_final():
+    cfg = load_train_config(CONFIGS / "cpu.yaml", ["train.lr_schedule=cosine", "train.lr=1e-3", "train.lr_final=1e-5"])
+    lrs = [lr_at(cfg, s, 101) for s in range(101)]
+    assert lrs[0] == pytest.approx(1e-3) and lrs[50] == pytest.approx(0.5 * (1e-3 + 1e-5)) and lrs[-1] == pytest.approx(1e-5)
+    assert all(a > b for a, b in zip(lrs, lrs[1:]))
+    constant = load_train_config(CONFIGS / "cpu.yaml")
+    assert {lr_at(constant, s, 101) for s in range(101)} == {constant.train.lr}
 
 
 def test_cli_trains_and_reports_bad_configs_in_one_line(dataset, tmp_path, cli):

@@ -113,6 +113,15 @@ def phase_steps(cfg: TrainRunConfig, epoch_len: int, world: int) -> tuple[int, i
     return pre, pre + fine, per_epoch
 
 
+def lr_at(cfg: TrainRunConfig, step: int, total: int) -> float:
+    """The learning rate of the update that follows ``step`` updates (0-based) of ``total``. The
+    schedule is a pure function of the step, so a resumed run needs no scheduler state."""
+    t = cfg.train
+    if t.lr_schedule == "constant" or total <= 1:
+        return t.lr
+    return t.lr_final + 0.5 * (t.lr - t.lr_final) * (1.0 + math.cos(math.pi * step / (total - 1)))
+
+
 def _rng_state() -> dict:
     np_state = np.random.get_state()
     state = {"torch": torch.get_rng_state(), "python": list(random.getstate()[1]),
@@ -298,6 +307,9 @@ def _train_network(cfg: TrainRunConfig, dist: Dist, name: str, index: int, count
         outputs = net(batch["image"], batch["obj_index"], None if phase >= 2 else coord_heads)
         scale = model.coord_scale_mm[batch["obj_index"]]
         losses = compute_losses(outputs, batch, method, phase, table, cfg.loss, scale)
+        lr = lr_at(cfg, step, total)
+        for group in opt.param_groups:
+            group["lr"] = lr
         opt.zero_grad(set_to_none=True)
         losses["loss"].backward()
         opt.step()
@@ -321,7 +333,7 @@ def _train_network(cfg: TrainRunConfig, dist: Dist, name: str, index: int, count
                 means = dict(zip(keys, (vec / dist.world).tolist()))
             if dist.main:
                 line = {"step": step, "epoch": round(step / per_epoch, 4), "phase": phase,
-                        **{k: round(v, 6) for k, v in sorted(means.items())}, "lr": cfg.train.lr,
+                        **{k: round(v, 6) for k, v in sorted(means.items())}, "lr": lr,
                         "images_per_s": round(ips, 2), "loader_frac": round(wait_s / max(busy_s, 1e-9), 4),
                         "world_size": dist.world}
                 metrics_file.parent.mkdir(parents=True, exist_ok=True)
