@@ -58,6 +58,7 @@ def test_every_preset_trains_two_steps(preset, dataset, tmp_path):
     assert net.name == name and net.finished and net.step == 2
     lines = _metrics(tmp_path / "run" / name / "metrics.jsonl")
     assert [m["phase"] for m in lines] == [1, 2]
+    assert (tmp_path / "run" / name / "curves.png").stat().st_size > 1000  # the training curves, drawn at the end
     assert all(math.isfinite(m["loss"]) for m in lines) and "nll" in lines[1] and "nll" not in lines[0]
     ckpt = read_checkpoint(tmp_path / "run" / name / "checkpoint.pt")
     assert ckpt["finished"] and ckpt["step"] == 2 and ckpt["method"] == cfg.train.method

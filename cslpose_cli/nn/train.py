@@ -11,7 +11,8 @@ samples (see ``data.StepBatchSampler``), gradients are averaged, rank 0 writes t
 
 A step is one optimizer update over ``batch_size x world_size`` samples. Phase 1 (``pretrain``)
 trains segmentation and coordinates; phase 2 (``finetune``) adds the NLLs. Checkpoints are written
-every ``checkpoint_every`` steps and at the end; a resumed run reloads model, optimizer, step and
+every ``checkpoint_every`` steps and at the end (with ``NAME/curves.png``, the training curves,
+redrawn at most once a minute); a resumed run reloads model, optimizer, step and
 RNG states and continues the deterministic sample stream, so it ends with the weights of an
 uninterrupted run.
 """
@@ -33,6 +34,7 @@ import torch
 from ..config import TrainRunConfig, load_yaml, save_config, to_dict, train_config_from_dict
 from ..errors import ConfigError
 from ..fileio import write_text_atomic
+from .curves import plot_training
 from .data import CropDataset, coord_scales, index_instances, make_loader, object_symmetries
 from .losses import SymmetryTable, compute_losses
 from .model import CslNet, build_model, count_parameters
@@ -44,6 +46,8 @@ RESUMABLE_CHANGES = {"data.workers", "data.prefetch", "train.device", "train.thr
                      "train.checkpoint_every", "train.finetune"}
 
 Progress = Callable[[dict], None]
+#: NAME/curves.png is redrawn at a checkpoint when it is older than this (and always at the end).
+CURVES_EVERY_S = 60.0
 
 
 @dataclass
@@ -278,7 +282,12 @@ def _train_network(cfg: TrainRunConfig, dist: Dist, name: str, index: int, count
     coord_heads = ["seg", "star", "dash"] if method == "csl" else ["seg", "xyz"]
     n_params = count_parameters(model)
 
+    last_plot = [time.monotonic()]
+
     def checkpoint(at: int) -> None:
+        if dist.main and (at >= total or time.monotonic() - last_plot[0] > CURVES_EVERY_S):
+            plot_training(metrics_file, metrics_file.parent / "curves.png", f"{name} ({method})")
+            last_plot[0] = time.monotonic()
         if dist.main:
             save_checkpoint(ckpt_file, {
                 "schema": "cslpose.checkpoint/1", "name": name, "step": at, "total_steps": total,
