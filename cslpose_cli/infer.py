@@ -457,8 +457,10 @@ def infer_from_maps(maps_dir: Path, dataset: Path, split: str, cfg: InferConfig,
 
 
 def results_name(dataset: Path, split: str, method: str = "csl") -> str:
-    """BOP results file name ``METHOD_DATASET-SPLIT.csv`` (no '_' allowed in METHOD)."""
-    return f"{method}_{Path(dataset).resolve().name.replace('_', '-')}-{split}.csv"
+    """BOP results file name ``METHOD_DATASET-SPLIT.csv`` (no '_' allowed in METHOD). SPLIT is the
+    BOP split without its type, as the BOP toolkit and site expect: folder test_primesense of T-LESS
+    -> ``csl_tless-test.csv``."""
+    return f"{method}_{Path(dataset).resolve().name.replace('_', '-')}-{split.split('_')[0]}.csv"
 
 
 def check_camera(K: np.ndarray, source: str) -> np.ndarray:

@@ -10,7 +10,7 @@ import typer
 from rich.table import Table
 
 from ..errors import CslposeError
-from ._common import console, handle_errors
+from ._common import console, handle_errors, warn
 
 
 def parse_id_list(text: str, option: str) -> list[int]:
@@ -56,3 +56,42 @@ def builtin_cmd(
                 sym += f" through {np.round(s.center, 3).tolist()} mm"
         table.add_row(str(o.obj_id), o.name, sym, o.description)
     console.print(table)
+
+
+@models_app.command("import")
+@handle_errors
+def import_cmd(
+    meshes: list[Path] = typer.Argument(..., help="Mesh files (STL, OBJ, PLY, OFF, GLB, ...), in the order of their obj_ids."),
+    out: Path = typer.Option(..., "--out", help="BOP models folder to write obj_XXXXXX.ply into (created)."),
+    units: str = typer.Option("mm", "--units", help="Unit of the files' coordinates: mm, cm, m or in."),
+    first_id: int = typer.Option(1, "--first-id", min=1, help="obj_id of the first file; the next files count up."),
+    center: bool = typer.Option(False, "--center", help="Move each bounding-box centre to the origin (changes the "
+                                "model frame: only for models without poses)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace existing obj_XXXXXX.ply files."),
+) -> None:
+    """Convert CAD meshes to a BOP models folder: PLY in mm named obj_XXXXXX.ply.
+
+    Each file is scaled to millimetres, duplicated vertices are merged, degenerate and repeated
+    triangles dropped; holes, implausible sizes (wrong --units?) and far-away origins are reported.
+    The model frame is kept (poses refer to it) unless --center.
+
+    Next: cslpose models info OUT (models_info.json with the symmetries found in the meshes)
+    """
+    from ..models_import import import_mesh, write_imported
+
+    items = [import_mesh(p, first_id + k, units, center) for k, p in enumerate(meshes)]
+    write_imported(out, items, overwrite)
+    table = Table(title=f"{len(items)} models written to {out}")
+    for col in ("obj_id", "source", "vertices", "faces", "extent (mm)", "watertight"):
+        table.add_column(col)
+    for it in items:
+        m = it.mesh
+        table.add_row(str(it.obj_id), it.source.name, str(len(m.vertices)), str(len(m.faces)),
+                      "x".join(f"{e:.4g}" for e in it.extent_mm), "yes" if it.watertight else "[yellow]no[/]")
+    console.print(table)
+    console.print(f"cleaning: {sum(it.merged_vertices for it in items)} duplicated vertices merged, "
+                  f"{sum(it.dropped_faces for it in items)} degenerate or repeated triangles dropped")
+    for it in items:
+        for w in it.warnings:
+            warn(f"{it.source}: {w}")
+    console.print(f"Next: cslpose models info {out}")
