@@ -24,6 +24,7 @@ from .geometry.camera import pixel_grid
 from .geometry.csl import dash, star
 from .geometry.symmetry import SymmetrySpec, symmetries_from_models_info
 from .maps import EncodedMaps, ObjCoords, encoded_path, objcoords_path, read_encoded, read_objcoords, write_encoded
+from .render.jobs import in_shard
 
 
 def encode_instance(oc: ObjCoords, K: np.ndarray, R_m2c: np.ndarray, spec: SymmetrySpec) -> EncodedMaps:
@@ -72,8 +73,11 @@ def default_models_dir(dataset: Path) -> Path:
 
 
 def plan_encode(dataset: str | Path, split: str, *, models_dir: str | Path | None = None,
-                overwrite: bool = False) -> EncodePlan:
+                overwrite: bool = False, shard: tuple[int, int] = (1, 1)) -> EncodePlan:
     """List the instances whose encoded maps are missing (all with ``overwrite``).
+
+    shard (K, N): only every N-th scene of the split, starting with the K-th (as ``render-gt
+    --shard``), so that the tasks of an array job encode disjoint scenes.
 
     Instances without object coordinates are counted in ``missing_objcoords`` and are an error
     (run render-gt first) when no instance of the split has any."""
@@ -81,7 +85,9 @@ def plan_encode(dataset: str | Path, split: str, *, models_dir: str | Path | Non
     models_dir = Path(models_dir) if models_dir is not None else default_models_dir(dataset)
     specs, _ = load_symmetries(models_dir)
     job_list, n_inst, skipped, missing = [], 0, 0, 0
-    for scene_id in bop.scene_ids(dataset, split):
+    for index, scene_id in enumerate(bop.scene_ids(dataset, split)):
+        if not in_shard(index, shard):
+            continue
         sdir = bop.scene_dir(dataset, split, scene_id)
         gts = bop.read_scene_gt(sdir / "scene_gt.json")
         have_oc = {p.name for p in (sdir / "obj_coords").glob("*.npz")} if (sdir / "obj_coords").is_dir() else set()

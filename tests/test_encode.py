@@ -114,6 +114,25 @@ def test_encode_cli_end_to_end(tiny_dataset, tmp_path):
     assert r.exit_code == 0 and f"0 instances encoded, {n} already encoded" in " ".join(r.output.split())
 
 
+def test_encode_shards_cover_the_split_once(tiny_dataset, tmp_path):
+    root = tmp_path / "ds"
+    shutil.copytree(tiny_dataset, root)
+    for s in bop.scene_ids(root, "train_synth"):
+        shutil.rmtree(bop.scene_dir(root, "train_synth", s) / "csl", ignore_errors=True)
+    seen = []
+    for k in (1, 2):
+        r = runner.invoke(app, ["encode", str(root), "--split", "train_synth", "--shard", f"{k}/2", "-j", "1"])
+        assert r.exit_code == 0, r.output
+        now = sorted(str(p.relative_to(root)) for p in root.rglob("csl/*.npz"))
+        seen.append([p for p in now if p not in sum(seen, [])])
+    scenes = [{p.split("/")[1] for p in part} for part in seen]
+    assert scenes == [{"000000"}, {"000001"}]  # shard K/N takes the scenes K, K + N, ...
+    r = runner.invoke(app, ["encode", str(root), "--split", "train_synth", "-j", "1"])
+    assert "0 instances encoded" in " ".join(r.output.split())
+    r = runner.invoke(app, ["encode", str(root), "--split", "train_synth", "--shard", "3/2"])
+    assert r.exit_code == 1 and "--shard" in r.output
+
+
 def test_encode_bad_input(tiny_dataset, tmp_path):
     root = tmp_path / "ds"
     shutil.copytree(tiny_dataset, root)

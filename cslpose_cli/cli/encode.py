@@ -21,6 +21,8 @@ def encode_cmd(
                                           "default DATASET/models, else DATASET/models_eval)."),
     show: int = typer.Option(0, "--show", help="Write N pictures (image | star | dash) beside the NPZ files."),
     workers: int = typer.Option(0, "--workers", "-j", help="Worker processes (0 = one per core)."),
+    shard: Optional[str] = typer.Option(None, "--shard", help="K/N: only every N-th scene, starting with the K-th "
+                                        "(1-based), for cluster array jobs (as render-gt --shard)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Re-encode existing maps (default: keep, resume)."),
 ) -> None:
     """Encode star and dash maps for every GT instance: SPLIT/SCENE/csl/{im}_{gt}.npz.
@@ -30,10 +32,10 @@ def encode_cmd(
     Dash maps are the object points rotated into each pixel's viewing-ray frame.
     """
     from ..encode import plan_encode, run_encode, write_pictures
-    from ..render.jobs import default_workers
+    from ..render.jobs import default_workers, parse_shard
 
     t0 = time.perf_counter()
-    plan = plan_encode(dataset, split, models_dir=models, overwrite=overwrite)
+    plan = plan_encode(dataset, split, models_dir=models, overwrite=overwrite, shard=parse_shard(shard))
     n_workers = workers if workers > 0 else default_workers()
     # Encoding is light: more workers than images per second of work only adds start-up time.
     n_workers = 1 if plan.instances < 200 else n_workers
