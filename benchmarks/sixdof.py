@@ -39,11 +39,19 @@ SHARED_SETTINGS = ("train.share_objects=true", "train.unit=steps", "train.lr=0.0
                    "train.lr_final=0.00001", "data.workers=0", "train.threads=1")
 
 
-def cslpose(*args, log: list[str]) -> None:
-    cmd = [sys.executable, "-m", "cslpose_cli", *map(str, args)]
-    log.append("cslpose " + " ".join(shlex.quote(str(a)) for a in args))
-    print("$", log[-1], flush=True)
-    subprocess.run(cmd, check=True, cwd=ROOT)
+#: Everything after this line of an existing report is kept when the report is rewritten.
+ANALYSIS_MARK = "<!-- analysis: written by hand, kept when the report is rewritten -->"
+
+
+def cslpose(*args, log: Path) -> None:
+    """Run one cslpose command; append it with its wall time to the work folder's command log
+    (commands.jsonl), which the report lists."""
+    text = "cslpose " + " ".join(shlex.quote(str(a)) for a in args)
+    print("$", text, flush=True)
+    t0 = time.time()
+    subprocess.run([sys.executable, "-m", "cslpose_cli", *map(str, args)], check=True, cwd=ROOT)
+    with open(log, "a", encoding="utf-8") as f:
+        f.write(json.dumps({"cmd": text, "seconds": round(time.time() - t0, 1)}) + "\n")
 
 
 def main() -> None:
@@ -55,7 +63,7 @@ def main() -> None:
                     "(default: one of each symmetry class: continuous, 2-fold, 4-fold)")
     ap.add_argument("--train-images", type=int, default=2000)
     ap.add_argument("--test-images", type=int, default=60)
-    ap.add_argument("--steps", type=int, default=4000, help="training steps of 16 crops, the same for every method")
+    ap.add_argument("--steps", type=int, default=6000, help="training steps of 16 crops, the same for every method")
     ap.add_argument("--jitter", type=float, default=0.05)
     ap.add_argument("--out", type=Path, default=ROOT / "docs" / "results" / "sixdof.md")
     ap.add_argument("--report-only", action="store_true")
@@ -64,8 +72,8 @@ def main() -> None:
     inputs = [i for i in args.inputs.split(",") if i]
     work, data = args.work.resolve(), args.work.resolve() / "data"
     objects = ["--objects", args.objects] if args.objects else []
-    log: list[str] = []
-    t0 = time.time()
+    work.mkdir(parents=True, exist_ok=True)
+    log = work / "commands.jsonl"
     if not args.report_only:
         cslpose("models", "builtin", data, log=log)
         for split, n, seed in (("train_synth", args.train_images, 1), ("test", args.test_images, 1000)):
@@ -90,14 +98,14 @@ def main() -> None:
                             *(["--use-depth"] if inp == "rgbd" else []), log=log)
                 if not (res / f"{csv.stem}_scores_bop19.json").exists():
                     cslpose("eval", csv, "--dataset", data, "--split", "test", "--out", res, log=log)
-    write_report(args, work, methods, inputs, log, time.time() - t0)
+    write_report(args, work, log)
 
 
 def _row(cells) -> str:
     return "| " + " | ".join(str(c) for c in cells) + " |"
 
 
-def write_report(args, work: Path, methods, inputs, log: list[str], seconds: float) -> None:
+def write_report(args, work: Path, log: Path) -> None:
     rows, per_obj, per_class = [], [], []
     for m in METHODS:
         for inp in INPUTS:
@@ -128,14 +136,27 @@ def write_report(args, work: Path, methods, inputs, log: list[str], seconds: flo
              "## Per object", "", _row(["method", "input", "obj_id", "class", "AR", "AR_VSD", "AR_MSSD", "AR_MSPD"]),
              _row(["---"] * 8), *per_obj, "",
              "## Machine and commands", "",
-             f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}; this run took "
-             f"{seconds / 60:.0f} min (steps already done by earlier runs are not counted).", "",
-             "Reproduce: `.venv/bin/python benchmarks/sixdof.py " + " ".join(sys.argv[1:]) + "`, which ran:", "",
-             "```", *log, "```", ""]
+             f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}. "
+             "Reproduce: `.venv/bin/python benchmarks/sixdof.py` (the defaults are the settings above; "
+             "`--methods`, `--inputs` run parts), which ran these commands (wall time of each on this machine, "
+             "shared with other work; a rerun skips finished steps):", "",
+             "```", *_command_lines(log), "```", ""]
+    old = args.out.read_text(encoding="utf-8") if args.out.is_file() else ""
+    lines += [ANALYSIS_MARK, old.split(ANALYSIS_MARK, 1)[1].lstrip("\n") if ANALYSIS_MARK in old else ""]
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text("\n".join(lines))
     print("\n".join(lines[:8 + len(rows)]))
     print(f"-> {args.out}")
+
+
+def _command_lines(log: Path) -> list[str]:
+    """Each logged command once (its latest wall time), in the order first run."""
+    runs: dict[str, float] = {}
+    if log.is_file():
+        for line in log.read_text(encoding="utf-8").splitlines():
+            entry = json.loads(line)
+            runs[entry["cmd"]] = entry["seconds"]
+    return [f"{cmd.replace(str(ROOT) + '/', '')}   # {sec / 60:.1f} min" for cmd, sec in runs.items()]
 
 
 if __name__ == "__main__":
