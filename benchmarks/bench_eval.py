@@ -7,7 +7,7 @@ test_primesense, which exercises MSPD's 640 / width), a results CSV of >= 1,000 
 ``scripts/eval_bop19_pose.py`` (a checkout kept outside this repository, in its own venv). Prints
 wall time and peak memory (summed RSS of the process tree, sampled at 10 Hz) of both, the speed-up,
 and the differences of every AR figure and every per-threshold recall. Writes the figures as JSON
-to ``--report`` (default docs/eval_benchmark.json).
+to ``--report`` (default docs/results/eval_benchmark.json).
 
     .venv/bin/python benchmarks/bench_eval.py --images 150 \
         --toolkit /tmp/eval_bop_toolkit --toolkit-python /tmp/boptk_venv/bin/python
@@ -167,7 +167,7 @@ def main() -> None:
     ap.add_argument("--toolkit", type=Path, help="BOP toolkit checkout (outside this repository)")
     ap.add_argument("--toolkit-python", type=Path, help="python of the toolkit's venv")
     ap.add_argument("--toolkit-workers", type=int, default=None, help="the toolkit's num_workers (default --workers)")
-    ap.add_argument("--report", type=Path, default=Path(__file__).resolve().parents[1] / "docs" / "eval_benchmark.json")
+    ap.add_argument("--report", type=Path, default=Path(__file__).resolve().parents[1] / "docs" / "results" / "eval_benchmark.json")
     ap.add_argument("--as", dest="as_dataset", choices=("lm", "tless"), default="lm",
                     help="which of the toolkit's dataset tables the synthetic set poses as")
     ap.add_argument("--seed", type=int, default=0)

@@ -1,6 +1,6 @@
 """Seconds per model of `cslpose models info` (diameter, extents, symmetry search) at 10k and 100k faces.
 
-    .venv/bin/python benchmarks/bench_models_info.py [--out docs/bench_models_info.txt] [--repeats 3]
+    .venv/bin/python benchmarks/bench_models_info.py [--out docs/results/bench_models_info.txt] [--repeats 3]
 
 Meshes: built-in parts (continuous, 4-fold, offset 2-fold, none) refined by midpoint subdivision
 (same surface, more faces) to about 10k and 100k faces, and a smooth ellipsoid (three 2-fold axes).
@@ -36,7 +36,7 @@ def _refined(mesh, target_faces: int):
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", type=Path, default=Path("docs/bench_models_info.txt"))
+    ap.add_argument("--out", type=Path, default=Path("docs/results/bench_models_info.txt"))
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args()
 

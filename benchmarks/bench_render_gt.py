@@ -1,6 +1,6 @@
 """Benchmark ``render-gt``: images/s and peak RSS per worker, both modes, 720 x 540, 5 objects/image.
 
-    .venv/bin/python benchmarks/bench_render_gt.py [--images 120] [--workers 2] [--out docs/bench_render_gt.md]
+    .venv/bin/python benchmarks/bench_render_gt.py [--images 120] [--workers 2] [--out docs/results/bench_render_gt.md]
 
 Synthesis: the built-in set, 5 objects + 1-4 clutter shapes per image, everything written (rgb,
 depth, masks, object-coordinate NPZs, JSON). Dataset mode: the same split with its masks,
