@@ -13,6 +13,8 @@ skips finished steps (training resumes from its last checkpoint).
     .venv/bin/python benchmarks/sixdof.py --methods csl         # one method
     .venv/bin/python benchmarks/sixdof.py --objects 2,4 --steps 200 --work /tmp/six   # a quick look
     .venv/bin/python benchmarks/sixdof.py --report-only         # rewrite the report from what exists
+    .venv/bin/python benchmarks/sixdof.py --preset configs/paper.yaml --steps 100000 --train-images 20000 \
+        --work bench-sixdof-gpu --out docs/results/sixdof-gpu.md   # on a GPU (not run yet)
 """
 
 from __future__ import annotations
@@ -29,14 +31,14 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 METHODS = ("csl", "plain", "pmos", "imos")
-CONFIGS = {"csl": "configs/cpu.yaml", "plain": "configs/cpu-plain.yaml", "pmos": "configs/cpu-pmos.yaml",
-           "imos": "configs/cpu-imos.yaml"}
 INPUTS = ("rgb", "rgbd")
-#: Training settings every method shares (on top of its cpu preset): one network for the objects,
-#: lr 1e-3 with a cosine decay (the presets' 1e-4 barely moves in a few thousand CPU steps), and
-#: the loading done in the training process so the run takes one of the two cores.
+#: Training settings every method shares (on top of the preset, which differs between the methods
+#: only in train.method): one network for the objects, lr 1e-3 with a cosine decay (the presets'
+#: 1e-4 barely moves in a few thousand CPU steps). On a CPU also: loading in the training process,
+#: one torch thread, so that a run takes one of two cores.
 SHARED_SETTINGS = ("train.share_objects=true", "train.unit=steps", "train.lr=0.001", "train.lr_schedule=cosine",
-                   "train.lr_final=0.00001", "data.workers=0", "train.threads=1")
+                   "train.lr_final=0.00001")
+CPU_SETTINGS = ("data.workers=0", "train.threads=1")
 
 
 #: Everything after this line of an existing report is kept when the report is rewritten.
@@ -65,6 +67,10 @@ def main() -> None:
     ap.add_argument("--test-images", type=int, default=60)
     ap.add_argument("--steps", type=int, default=6000, help="training steps of 16 crops, the same for every method")
     ap.add_argument("--jitter", type=float, default=0.05)
+    ap.add_argument("--preset", type=Path, default=ROOT / "configs" / "cpu.yaml",
+                    help="training preset; each method runs it with train.method set (a GPU: configs/paper.yaml)")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                    help="one more training setting for every method (repeatable), e.g. train.batch_size=32")
     ap.add_argument("--out", type=Path, default=ROOT / "docs" / "results" / "sixdof.md")
     ap.add_argument("--report-only", action="store_true")
     args = ap.parse_args()
@@ -84,8 +90,9 @@ def main() -> None:
         pre = args.steps * 2 // 5
         for m in methods:
             run = work / "runs" / m
-            settings = [*SHARED_SETTINGS, f"train.pretrain={pre}", f"train.finetune={args.steps - pre}"]
-            common = [ROOT / CONFIGS[m], "--out", run, "--dataset", data, *(x for kv in settings for x in ("--set", kv))]
+            settings = [f"train.method={m}", *training_settings(args), f"train.pretrain={pre}",
+                        f"train.finetune={args.steps - pre}"]
+            common = [args.preset.resolve(), "--out", run, "--dataset", data, *(x for kv in settings for x in ("--set", kv))]
             if args.objects:
                 common += ["--set", f"data.objects=[{args.objects}]"]
             cslpose("train", *common, *(["--resume"] if (run / "run.json").exists() else []), log=log)
@@ -99,6 +106,13 @@ def main() -> None:
                 if not (res / f"{csv.stem}_scores_bop19.json").exists():
                     cslpose("eval", csv, "--dataset", data, "--split", "test", "--out", res, log=log)
     write_report(args, work, log)
+
+
+def training_settings(args) -> list[str]:
+    """The --set settings every method trains with (besides method and phase lengths)."""
+    import torch
+
+    return [*SHARED_SETTINGS, *(() if torch.cuda.is_available() else CPU_SETTINGS), *args.overrides]
 
 
 def _row(cells) -> str:
@@ -127,9 +141,10 @@ def write_report(args, work: Path, log: Path) -> None:
     lines = ["# 6-DoF benchmark: csl against the usual symmetry handling", "",
              "Built-in T-LESS-like objects (`cslpose models builtin`), synthetic images (`cslpose render-gt`), "
              f"detections = GT visible boxes with a {args.jitter:g} jitter (`cslpose gt-detections`), "
-             f"objects {args.objects or 'all'}, one network shared by them per method, {args.steps} steps of 16 crops "
-             f"each (identical for every method; settings {', '.join(SHARED_SETTINGS)} on top of the "
-             f"`configs/cpu*.yaml` presets), {args.train_images} training images, {args.test_images} test images.",
+             f"objects {args.objects or 'all'}, one network shared by them per method, {args.steps} steps "
+             f"(identical for every method: `{os.path.relpath(args.preset.resolve(), ROOT)}` with `train.method` set per "
+             f"method and {', '.join(f'`{kv}`' for kv in training_settings(args))}), {args.train_images} training "
+             f"images, {args.test_images} test images.",
              "", _row(head), _row(["---"] * len(head)), *rows, "",
              "## Per symmetry class", "", _row(["method", "input", "class", "AR", "AR_VSD", "AR_MSSD", "AR_MSPD"]),
              _row(["---"] * 7), *per_class, "",

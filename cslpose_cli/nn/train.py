@@ -285,10 +285,10 @@ def _train_network(cfg: TrainRunConfig, dist: Dist, name: str, index: int, count
     last_plot = [time.monotonic()]
 
     def checkpoint(at: int) -> None:
-        if dist.main and (at >= total or time.monotonic() - last_plot[0] > CURVES_EVERY_S):
-            plot_training(metrics_file, metrics_file.parent / "curves.png", f"{name} ({method})")
-            last_plot[0] = time.monotonic()
         if dist.main:
+            if at >= total or time.monotonic() - last_plot[0] > CURVES_EVERY_S:
+                plot_training(metrics_file, metrics_file.parent / "curves.png", f"{name} ({method})")
+                last_plot[0] = time.monotonic()
             save_checkpoint(ckpt_file, {
                 "schema": "cslpose.checkpoint/1", "name": name, "step": at, "total_steps": total,
                 "pretrain_steps": pre, "finished": at >= total, "method": method, "obj_ids": obj_ids,
