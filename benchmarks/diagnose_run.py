@@ -1,0 +1,92 @@
+"""Is a trained network learning? Its outputs on its own training crops, per object.
+
+For a ``cslpose train`` run (one network shared by its objects, or the first network of the run),
+takes ``--instances`` random training instances, crops them as training does without jitter or
+augmentation, and prints per object: the median over instances of the median star (csl) or
+object-coordinate (baselines) error over the instance's pixels (mm), and the median
+segmentation IoU at the inference threshold 0.75. ``--picture`` writes rows of crop | GT mask |
+predicted segmentation | GT star | predicted star (x, y, z -> R, G, B, one mm scale per crop: the
+GT's largest extent).
+
+    .venv/bin/python benchmarks/diagnose_run.py bench-sixdof/runs/csl --picture docs/images/sixdof-csl-star.png
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from cslpose_cli import bop
+from cslpose_cli.nn import data as D
+from cslpose_cli.nn.run import load_run
+from cslpose_cli.nn.train import saved_config
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("run", type=Path)
+    ap.add_argument("--instances", type=int, default=120)
+    ap.add_argument("--picture", type=Path)
+    ap.add_argument("--rows", type=int, default=8, help="instances in the picture")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    cfg = saved_config(args.run)
+    run = load_run(args.run, "cpu")
+    net = run.networks[0]
+    method = run.method
+    key = "star" if method == "csl" else "xyz"
+    insts = [i for i in D.index_instances(cfg.data, method) if i.obj_id in net.obj_ids]
+    specs = D.object_symmetries(cfg.data, insts)
+    ds = D.CropDataset(insts, net.obj_ids, specs, method, cfg.data, cfg.crop, cfg.augment, 0, train=False)
+    picks = np.random.default_rng(0).choice(len(ds), min(args.instances, len(ds)), replace=False)
+    per_obj: dict[int, list[tuple[float, float]]] = {}
+    tiles = []
+    for pos in picks:
+        s = ds[int(pos)]
+        with torch.no_grad():
+            out = net.model(s["image"][None], s["obj_index"][None])
+        mask = s["mask"].numpy() > 0
+        if mask.sum() < 10:
+            continue
+        seg = torch.sigmoid(out["seg"][0, 0]).numpy()
+        err = (out[key][0] - s[key]).norm(dim=0).numpy()[mask]
+        iou = ((seg > 0.75) & mask).sum() / max(((seg > 0.75) | mask).sum(), 1)
+        per_obj.setdefault(net.obj_ids[int(s["obj_index"])], []).append((float(np.median(err)), float(iou)))
+        if args.picture and len(tiles) < args.rows:
+            tiles.append(_tile(s, seg, out[key][0].numpy(), key, mask))
+    print(f"{args.run} ({method}, {net.name}): outputs on {sum(map(len, per_obj.values()))} training crops")
+    for obj_id, rows in sorted(per_obj.items()):
+        v = np.array(rows)
+        print(f"  obj {obj_id}: {len(v)} crops, median {key} error {np.median(v[:, 0]):.1f} mm, "
+              f"median segmentation IoU {np.median(v[:, 1]):.2f}")
+    if args.picture:
+        bop.write_image(args.picture, np.vstack(tiles))
+        print(f"-> {args.picture}")
+
+
+def _tile(sample: dict, seg: np.ndarray, pred: np.ndarray, key: str, mask: np.ndarray) -> np.ndarray:
+    """One row of the picture, each panel 4x the output size: (4n, 20n, 3) uint8 RGB."""
+    import cv2
+
+    n = mask.shape[0]
+    img = cv2.resize((sample["image"][0].numpy() * D.NORM_STD + D.NORM_MEAN).clip(0, 255).astype(np.uint8),
+                     (n, n), interpolation=cv2.INTER_AREA)
+    gt = sample[key].numpy()
+    lo, hi = gt[:, mask].min(axis=1), gt[:, mask].max(axis=1)
+    mid, span = ((lo + hi) / 2)[:, None, None], max(float((hi - lo).max()), 1.0)  # one mm scale for x, y, z
+
+    def colour(x: np.ndarray, where: np.ndarray) -> np.ndarray:
+        c = (128 + (x - mid) / span * 255).clip(0, 255).astype(np.uint8).transpose(1, 2, 0)
+        return c * where[..., None]
+
+    gray = lambda a: np.repeat((a * 255).clip(0, 255).astype(np.uint8)[..., None], 3, axis=2)  # noqa: E731
+    row = np.hstack([np.repeat(img[..., None], 3, axis=2), gray(mask.astype(float)), gray(seg),
+                     colour(gt, mask), colour(pred, seg > 0.5)])
+    return cv2.resize(row, None, fx=4, fy=4, interpolation=cv2.INTER_NEAREST)
+
+
+if __name__ == "__main__":
+    main()
