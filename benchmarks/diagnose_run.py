@@ -3,8 +3,9 @@
 For a ``cslpose train`` run (one network shared by its objects, or the first network of the run),
 takes ``--instances`` random training instances, crops them as training does without jitter or
 augmentation, and prints per object: the median over instances of the median star (csl) or
-object-coordinate (baselines) error over the instance's pixels (mm), and the median
-segmentation IoU at the inference threshold 0.75. ``--picture`` writes rows of crop | GT mask |
+object-coordinate (baselines) error over the instance's pixels (mm), the same for the best
+constant output (the object's mean target: a network that learned nothing but the mean scores
+this), and the median segmentation IoU at the inference threshold 0.75. ``--picture`` writes rows of crop | GT mask |
 predicted segmentation | GT star | predicted star (x, y, z -> R, G, B, one mm scale per crop: the
 GT's largest extent).
 
@@ -43,6 +44,7 @@ def main() -> None:
     ds = D.CropDataset(insts, net.obj_ids, specs, method, cfg.data, cfg.crop, cfg.augment, 0, train=False)
     picks = np.random.default_rng(0).choice(len(ds), min(args.instances, len(ds)), replace=False)
     per_obj: dict[int, list[tuple[float, float]]] = {}
+    gts: dict[int, list[np.ndarray]] = {}  # per object: the GT target of each crop's pixels (P, 3) mm
     tiles = []
     for pos in picks:
         s = ds[int(pos)]
@@ -54,14 +56,18 @@ def main() -> None:
         seg = torch.sigmoid(out["seg"][0, 0]).numpy()
         err = (out[key][0] - s[key]).norm(dim=0).numpy()[mask]
         iou = ((seg > 0.75) & mask).sum() / max(((seg > 0.75) | mask).sum(), 1)
-        per_obj.setdefault(net.obj_ids[int(s["obj_index"])], []).append((float(np.median(err)), float(iou)))
+        obj_id = net.obj_ids[int(s["obj_index"])]
+        per_obj.setdefault(obj_id, []).append((float(np.median(err)), float(iou)))
+        gts.setdefault(obj_id, []).append(s[key].numpy()[:, mask].T)
         if args.picture and len(tiles) < args.rows:
             tiles.append(_tile(s, seg, out[key][0].numpy(), key, mask))
     print(f"{args.run} ({method}, {net.name}): outputs on {sum(map(len, per_obj.values()))} training crops")
     for obj_id, rows in sorted(per_obj.items()):
         v = np.array(rows)
-        print(f"  obj {obj_id}: {len(v)} crops, median {key} error {np.median(v[:, 0]):.1f} mm, "
-              f"median segmentation IoU {np.median(v[:, 1]):.2f}")
+        mean = np.concatenate(gts[obj_id]).mean(axis=0)  # the best constant output (in the L2 sense)
+        const = np.median([np.median(np.linalg.norm(g - mean, axis=1)) for g in gts[obj_id]])
+        print(f"  obj {obj_id}: {len(v)} crops, median {key} error {np.median(v[:, 0]):.1f} mm "
+              f"(a constant output, the mean {key}: {const:.1f} mm), median segmentation IoU {np.median(v[:, 1]):.2f}")
     if args.picture:
         bop.write_image(args.picture, np.vstack(tiles))
         print(f"-> {args.picture}")
