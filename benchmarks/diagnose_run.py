@@ -3,7 +3,8 @@
 For a ``cslpose train`` run (one network shared by its objects, or the first network of the run),
 takes ``--instances`` random training instances, crops them as training does without jitter or
 augmentation, and prints per object: the median over instances of the median star (csl) or
-object-coordinate (baselines) error over the instance's pixels (mm), the same for the best
+object-coordinate (baselines; pmos/imos to the nearest symmetric twin) error over the
+instance's pixels (mm), the same for the best
 constant output (the object's mean target: a network that learned nothing but the mean scores
 this), and the median segmentation IoU at the inference threshold 0.75. ``--picture`` writes rows of crop | GT mask |
 predicted segmentation | GT star | predicted star (x, y, z -> R, G, B, one mm scale per crop: the
@@ -54,23 +55,36 @@ def main() -> None:
         if mask.sum() < 10:
             continue
         seg = torch.sigmoid(out["seg"][0, 0]).numpy()
-        err = (out[key][0] - s[key]).norm(dim=0).numpy()[mask]
-        iou = ((seg > 0.75) & mask).sum() / max(((seg > 0.75) | mask).sum(), 1)
         obj_id = net.obj_ids[int(s["obj_index"])]
+        gt = s[key].numpy()[:, mask].T
+        err = _error(out[key][0].numpy()[:, mask].T, gt, specs[obj_id], method)
+        iou = ((seg > 0.75) & mask).sum() / max(((seg > 0.75) | mask).sum(), 1)
         per_obj.setdefault(obj_id, []).append((float(np.median(err)), float(iou)))
-        gts.setdefault(obj_id, []).append(s[key].numpy()[:, mask].T)
+        gts.setdefault(obj_id, []).append(gt)
         if args.picture and len(tiles) < args.rows:
             tiles.append(_tile(s, seg, out[key][0].numpy(), key, mask))
     print(f"{args.run} ({method}, {net.name}): outputs on {sum(map(len, per_obj.values()))} training crops")
     for obj_id, rows in sorted(per_obj.items()):
         v = np.array(rows)
         mean = np.concatenate(gts[obj_id]).mean(axis=0)  # the best constant output (in the L2 sense)
-        const = np.median([np.median(np.linalg.norm(g - mean, axis=1)) for g in gts[obj_id]])
+        const = np.median([np.median(_error(np.broadcast_to(mean, g.shape), g, specs[obj_id], method))
+                           for g in gts[obj_id]])
         print(f"  obj {obj_id}: {len(v)} crops, median {key} error {np.median(v[:, 0]):.1f} mm "
               f"(a constant output, the mean {key}: {const:.1f} mm), median segmentation IoU {np.median(v[:, 1]):.2f}")
     if args.picture:
         bop.write_image(args.picture, np.vstack(tiles))
         print(f"-> {args.picture}")
+
+
+def _error(pred: np.ndarray, gt: np.ndarray, spec, method: str) -> np.ndarray:
+    """Per-pixel error (P,) mm of (P, 3) outputs: plain distance for csl's star (unique by
+    construction) and plain; for pmos/imos, whose outputs may be any symmetric twin of the GT
+    point, the distance to the nearest twin (continuous symmetries sampled at 36 angles)."""
+    if method in ("csl", "plain") or spec.order == 1:
+        return np.linalg.norm(pred - gt, axis=1)
+    R, t = spec.sample_continuous(36) if spec.order == 0 else spec.transforms()
+    twins = np.einsum("kij,pj->kpi", R, gt) + t[:, None, :]
+    return np.linalg.norm(twins - pred[None], axis=2).min(axis=0)
 
 
 def _tile(sample: dict, seg: np.ndarray, pred: np.ndarray, key: str, mask: np.ndarray) -> np.ndarray:
