@@ -648,9 +648,10 @@ def write_mask(path: PathLike, mask: np.ndarray) -> None:
 
 
 def read_model(path: PathLike):
-    """Read a PLY mesh through trimesh, keeping the vertex order (``process=False``).
+    """Read a PLY mesh (or any mesh format trimesh reads, chosen by the suffix) through trimesh,
+    keeping the vertex order (``process=False``).
 
-    Returns a ``trimesh.Trimesh`` with vertices in mm (model frame).
+    Returns a ``trimesh.Trimesh`` with the file's vertices (mm, model frame, for BOP models).
     """
     import trimesh
 

@@ -52,16 +52,9 @@ def import_mesh(path: str | Path, obj_id: int, units: str = "mm", center: bool =
     path = Path(path)
     if units not in UNITS:
         raise FormatError(f"unknown unit {units!r} (use {', '.join(UNITS)})", path=path)
-    if not path.is_file():
-        raise FormatError("mesh file not found", path=path)
-    try:
-        mesh = trimesh.load(str(path), force="mesh", process=False)
-    except Exception as err:  # trimesh raises many types on malformed files
-        raise FormatError(f"cannot read mesh ({type(err).__name__}: {err})", path=path) from None
-    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+    mesh = bop.read_model(path)  # any format trimesh reads, by the file's suffix; errors name the file
+    if len(mesh.faces) == 0:
         raise FormatError("file holds no triangle mesh", path=path)
-    if not np.all(np.isfinite(mesh.vertices)):
-        raise FormatError("mesh has NaN or infinite vertices", path=path)
     mesh = trimesh.Trimesh(vertices=np.asarray(mesh.vertices, dtype=np.float64) * UNITS[units],
                            faces=np.asarray(mesh.faces), process=False)
     n_vertices, n_faces = len(mesh.vertices), len(mesh.faces)
