@@ -10,7 +10,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import trimesh
 
 from cslpose_cli.render.builtin import builtin_object
 
