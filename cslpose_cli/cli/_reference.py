@@ -39,7 +39,8 @@ def _param_row(p, ctx: typer.Context) -> str:
         if p.required:
             kind += " (required)"
     default = p.default
-    shown = "" if default in (None, False, ()) or callable(default) else f"`{default}`"
+    # (`is`: 0 == False, and a default of 0 is worth showing)
+    shown = "" if default is None or default is False or default == () or callable(default) else f"`{default}`"
     help_text = _clean(getattr(p, "help", "") or "").replace("\n", " ").replace("|", "\\|")
     return f"| {names} | {kind} | {shown} | {help_text} |"
 
