@@ -1,20 +1,25 @@
-"""The 6-DoF benchmark: does csl beat the usual symmetry handling?
+"""The 6-DoF benchmark: does csl beat the usual symmetry handling at equal training budgets?
 
-On the built-in T-LESS-like objects, trains csl and the three object-coordinate baselines (plain,
-pmos, imos) with the same network, data and step budget (`configs/cpu*.yaml`, one network shared
-by all objects), estimates poses for the same detections (GT visible boxes with a 5 % jitter) from
-RGB and from RGB-D (depth fusion), scores them with `cslpose eval`, and writes
-`docs/results/sixdof.md`.
+On the built-in T-LESS-like objects 1 (continuous), 2 (2-fold) and 4 (4-fold), trains csl and the
+three object-coordinate baselines (plain, pmos, imos) with the same data, network, recipe
+(`configs/cpu.yaml`, with `train.method` set per method) and wall-time budget (`--minutes`,
+the step count fixed from the measured speed), estimates poses for the same detections (GT visible
+boxes with a 5 % jitter) from RGB and from RGB-D (depth fusion), scores them with `cslpose eval`,
+and writes `docs/results/sixdof.md` and `docs/results/sixdof.json`.
 
 Runnable in parts and resumable: every step is a `cslpose` command whose output is kept; a rerun
 skips finished steps (training resumes from its last checkpoint).
 
-    .venv/bin/python benchmarks/sixdof.py                       # everything (hours on 2 CPU cores)
-    .venv/bin/python benchmarks/sixdof.py --methods csl         # one method
-    .venv/bin/python benchmarks/sixdof.py --objects 2,4 --steps 200 --work /tmp/six   # a quick look
-    .venv/bin/python benchmarks/sixdof.py --report-only         # rewrite the report from what exists
-    .venv/bin/python benchmarks/sixdof.py --preset configs/paper.yaml --steps 100000 --train-images 20000 \
-        --work bench-sixdof-gpu --out docs/results/sixdof-gpu.md   # on a GPU (not run yet)
+    .venv/bin/python benchmarks/sixdof.py                           # everything (~2.5 h on 2 cores)
+    .venv/bin/python benchmarks/sixdof.py --methods csl --budgets 10
+    .venv/bin/python benchmarks/sixdof.py --budgets 2 --work /tmp/six --out /tmp/six.md   # a quick look
+    .venv/bin/python benchmarks/sixdof.py --report-only             # rewrite the report from what exists
+    .venv/bin/python benchmarks/sixdof.py --preset configs/paper.yaml --budgets 60 --parallel 1 \\
+        --train-images 20000 --work bench-sixdof-gpu --out docs/results/sixdof-gpu.md      # on a GPU
+
+With ``--parallel 2`` (the default on a CPU) two trainings of the same budget run side by side,
+each with one torch thread (and its loading thread), so every run of a budget gets the same share
+of the machine.
 """
 
 from __future__ import annotations
@@ -32,28 +37,79 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 METHODS = ("csl", "plain", "pmos", "imos")
 INPUTS = ("rgb", "rgbd")
-#: Training settings every method shares (on top of the preset, which differs between the methods
-#: only in train.method): one network for the objects, lr 1e-3 with a cosine decay (the presets'
-#: 1e-4 barely moves in a few thousand CPU steps). On a CPU also: loading in the training process,
-#: one torch thread, so that a run takes one of two cores.
-SHARED_SETTINGS = ("train.share_objects=true", "train.unit=steps", "train.lr=0.001", "train.lr_schedule=cosine",
-                   "train.lr_final=0.00001")
-CPU_SETTINGS = ("data.workers=0", "train.threads=1")
-
-
 #: Everything after this line of an existing report is kept when the report is rewritten.
 ANALYSIS_MARK = "<!-- analysis: written by hand, kept when the report is rewritten -->"
 
 
+def command_text(args) -> str:
+    return "cslpose " + " ".join(shlex.quote(str(a)) for a in args)
+
+
+def log_command(log: Path, text: str, seconds: float) -> None:
+    with open(log, "a", encoding="utf-8") as f:
+        f.write(json.dumps({"cmd": text.replace(str(ROOT) + "/", ""), "seconds": round(seconds, 1)}) + "\n")
+
+
 def cslpose(*args, log: Path) -> None:
-    """Run one cslpose command; append it with its wall time to the work folder's command log
-    (commands.jsonl), which the report lists."""
-    text = "cslpose " + " ".join(shlex.quote(str(a)) for a in args)
+    """Run one cslpose command; append it with its wall time to the command log (commands.jsonl)."""
+    text = command_text(args)
     print("$", text, flush=True)
     t0 = time.time()
     subprocess.run([sys.executable, "-m", "cslpose_cli", *map(str, args)], check=True, cwd=ROOT)
-    with open(log, "a", encoding="utf-8") as f:
-        f.write(json.dumps({"cmd": text, "seconds": round(time.time() - t0, 1)}) + "\n")
+    log_command(log, text, time.time() - t0)
+
+
+def cslpose_parallel(commands: list[list], log: Path, parallel: int) -> None:
+    """Run cslpose commands ``parallel`` at a time (each logged with its wall time); stop at the first failure."""
+    pending = list(commands)
+    running: list[tuple[subprocess.Popen, str, float]] = []
+    while pending or running:
+        while pending and len(running) < parallel:
+            args = pending.pop(0)
+            text = command_text(args)
+            print("$", text, flush=True)
+            running.append((subprocess.Popen([sys.executable, "-m", "cslpose_cli", *map(str, args)], cwd=ROOT,
+                                             stdout=subprocess.DEVNULL), text, time.time()))
+        time.sleep(2)
+        for item in list(running):
+            proc, text, t0 = item
+            if proc.poll() is None:
+                continue
+            running.remove(item)
+            if proc.returncode != 0:
+                for other, _, _ in running:
+                    other.terminate()
+                raise SystemExit(f"failed ({proc.returncode}): {text}")
+            log_command(log, text, time.time() - t0)
+
+
+def prepare_data(data: Path, log: Path, *, train_images: int = 2000, test_images: int = 60,
+                 objects: str = "1,2,4", jitter: float = 0.05) -> None:
+    """The benchmark's dataset: train_synth, val_synth (held-out validation), test (3-5 objects per
+    image), the csl maps of the first two, and the test detections (GT boxes with a jitter)."""
+    obj = ["--objects", objects] if objects else []
+    if not (data / "models" / "models_info.json").is_file():
+        cslpose("models", "builtin", data, log=log)
+    for split, n, seed, extra in (("train_synth", train_images, 1, []), ("val_synth", 200, 500, []),
+                                  ("test", test_images, 1000, ["--objects-per-image", "3-5"])):
+        cslpose("render-gt", data / "models", "--out", data, "--split", split, "-n", n, "--size", "400x300",
+                "--seed", seed, *obj, *extra, log=log)  # finished images are skipped
+    for split in ("train_synth", "val_synth"):
+        cslpose("encode", data, "--split", split, log=log)
+    if not (data / "dets.json").is_file():
+        cslpose("gt-detections", data, "--split", "test", "--jitter", jitter, "--out", data / "dets.json", log=log)
+
+
+def train_command(preset: Path, method: str, minutes: float, run: Path, data: Path, args) -> list:
+    """`cslpose train` of one method and budget (resumes an existing run)."""
+    sets = [f"train.method={method}", "val.split=val_synth", *args.overrides]
+    if args.objects:
+        sets.append(f"data.objects=[{args.objects}]")
+    if args.parallel > 1:
+        sets.append("train.threads=1")
+    cmd = ["train", preset.resolve(), "--out", run, "--dataset", data, "--minutes", minutes,
+           *(x for kv in sets for x in ("--set", kv))]
+    return cmd + (["--resume"] if (run / "run.json").exists() else [])
 
 
 def main() -> None:
@@ -61,12 +117,13 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=ROOT / "bench-sixdof", help="working folder (data, runs, results)")
     ap.add_argument("--methods", default=",".join(METHODS))
     ap.add_argument("--inputs", default=",".join(INPUTS))
-    ap.add_argument("--objects", default="1,2,4", help="comma-separated obj_ids, '' = all six built-in objects "
-                    "(default: one of each symmetry class: continuous, 2-fold, 4-fold)")
+    ap.add_argument("--budgets", default="10,20,30", help="training minutes of every method")
+    ap.add_argument("--csl-budgets", default="60", help="extra budgets for csl only")
+    ap.add_argument("--objects", default="1,2,4", help="comma-separated obj_ids, '' = all six built-in objects")
     ap.add_argument("--train-images", type=int, default=2000)
     ap.add_argument("--test-images", type=int, default=60)
-    ap.add_argument("--steps", type=int, default=6000, help="training steps of 16 crops, the same for every method")
     ap.add_argument("--jitter", type=float, default=0.05)
+    ap.add_argument("--parallel", type=int, default=None, help="trainings side by side (default: 2 on a CPU, 1 on a GPU)")
     ap.add_argument("--preset", type=Path, default=ROOT / "configs" / "cpu.yaml",
                     help="training preset; each method runs it with train.method set (a GPU: configs/paper.yaml)")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
@@ -74,94 +131,134 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=ROOT / "docs" / "results" / "sixdof.md")
     ap.add_argument("--report-only", action="store_true")
     args = ap.parse_args()
+    if args.parallel is None:
+        import torch
+
+        args.parallel = 1 if torch.cuda.is_available() else 2
     methods = [m for m in args.methods.split(",") if m]
     inputs = [i for i in args.inputs.split(",") if i]
+    budgets = [float(b) for b in args.budgets.split(",") if b]
+    extra = [float(b) for b in args.csl_budgets.split(",") if b] if "csl" in methods else []
     work, data = args.work.resolve(), args.work.resolve() / "data"
-    objects = ["--objects", args.objects] if args.objects else []
     work.mkdir(parents=True, exist_ok=True)
     log = work / "commands.jsonl"
+    runs = [(m, b) for b in budgets for m in methods] + [("csl", b) for b in extra if b not in budgets]
     if not args.report_only:
-        cslpose("models", "builtin", data, log=log)
-        for split, n, seed in (("train_synth", args.train_images, 1), ("test", args.test_images, 1000)):
-            cslpose("render-gt", data / "models", "--out", data, "--split", split, "-n", n, "--size", "400x300",
-                    "--seed", seed, *objects, *(["--objects-per-image", "3-5"] if split == "test" else []), log=log)
-        cslpose("encode", data, "--split", "train_synth", log=log)
-        cslpose("gt-detections", data, "--split", "test", "--jitter", args.jitter, "--out", data / "dets.json", log=log)
-        pre = args.steps * 2 // 5
-        for m in methods:
-            run = work / "runs" / m
-            settings = [f"train.method={m}", *training_settings(args), f"train.pretrain={pre}",
-                        f"train.finetune={args.steps - pre}"]
-            common = [args.preset.resolve(), "--out", run, "--dataset", data, *(x for kv in settings for x in ("--set", kv))]
-            if args.objects:
-                common += ["--set", f"data.objects=[{args.objects}]"]
-            cslpose("train", *common, *(["--resume"] if (run / "run.json").exists() else []), log=log)
+        prepare_data(data, log, train_images=args.train_images, test_images=args.test_images, objects=args.objects,
+                     jitter=args.jitter)
+        todo = [train_command(args.preset, m, b, run_dir(work, m, b), data, args) for m, b in runs
+                if not _finished(run_dir(work, m, b))]
+        cslpose_parallel(todo, log, args.parallel)
+        for m, b in runs:
             for inp in inputs:
-                res = work / "results" / f"{m}-{inp}"
-                csv = res / f"{m}{'-rgbd' if inp == 'rgbd' else ''}_data-test.csv"
+                res = work / "results" / f"{m}-{b:g}min-{inp}"
+                name = f"{m}{b:g}min{'-rgbd' if inp == 'rgbd' else ''}"
+                csv = res / f"{name}_data-test.csv"
                 if not csv.exists():
                     cslpose("infer", "--dataset", data, "--split", "test", "--detections", data / "dets.json",
-                            "--model", run, "--out", res, "--name", csv.name.split("_")[0],
+                            "--model", run_dir(work, m, b), "--out", res, "--name", name,
                             *(["--use-depth"] if inp == "rgbd" else []), log=log)
                 if not (res / f"{csv.stem}_scores_bop19.json").exists():
                     cslpose("eval", csv, "--dataset", data, "--split", "test", "--out", res, log=log)
-    write_report(args, work, log)
+    write_report(args, work, log, runs)
 
 
-def training_settings(args) -> list[str]:
-    """The --set settings every method trains with (besides method and phase lengths)."""
+def run_dir(work: Path, method: str, minutes: float) -> Path:
+    return work / "runs" / f"{method}-{minutes:g}min"
+
+
+def _finished(run: Path) -> bool:
+    """Whether every network of a run has finished (its checkpoint says so)."""
+    info = run / "run.json"
+    if not info.is_file():
+        return False
     import torch
 
-    return [*SHARED_SETTINGS, *(() if torch.cuda.is_available() else CPU_SETTINGS), *args.overrides]
+    for net in json.loads(info.read_text())["networks"]:
+        ckpt = run / net["name"] / "checkpoint.pt"
+        if not ckpt.is_file() or not torch.load(ckpt, map_location="cpu", weights_only=True).get("finished"):
+            return False
+    return True
 
 
 def _row(cells) -> str:
     return "| " + " | ".join(str(c) for c in cells) + " |"
 
 
-def write_report(args, work: Path, log: Path) -> None:
-    rows, per_obj, per_class = [], [], []
-    for m in METHODS:
+def _run_facts(run: Path) -> dict:
+    """Steps, measured training wall time and the last held-out validation of a run's first network."""
+    info = json.loads((run / "run.json").read_text())
+    net = info["networks"][0]
+    lines = [json.loads(x) for x in (run / net["name"] / "metrics.jsonl").read_text().splitlines() if x.strip()]
+    vals = [x["val"] for x in lines if "val" in x]
+    return {"steps": net.get("budget", {}).get("steps"), "val": vals[-1] if vals else {},
+            "train_minutes": round(vals[-1].get("elapsed_s", 0) / 60, 1) if vals else None}
+
+
+def collect(work: Path, runs) -> list[dict]:
+    """One record per (method, budget, input) that has scores."""
+    out = []
+    for m, b in runs:
+        run = run_dir(work, m, b)
+        if not (run / "run.json").is_file():
+            continue
+        facts = _run_facts(run)
         for inp in INPUTS:
-            res = work / "results" / f"{m}-{inp}"
+            res = work / "results" / f"{m}-{b:g}min-{inp}"
             files = list(res.glob("*_scores_bop19.json")) if res.is_dir() else []
             if not files:
                 continue
             s = json.loads(files[0].read_text())
-            label = "RGB-D" if inp == "rgbd" else "RGB"
-            rows.append(_row([m, label, *(f"{s[k]:.3f}" for k in ("bop19_average_recall", "bop19_average_recall_vsd",
-                                                                  "bop19_average_recall_mssd",
-                                                                  "bop19_average_recall_mspd"))]))
-            for obj_id, g in s["recall_per_object"].items():
-                per_obj.append(_row([m, label, obj_id, g["symmetry_class"], *(f"{g[k]:.3f}" for k in
-                                                                              ("ar", "ar_vsd", "ar_mssd", "ar_mspd"))]))
-            for cls, g in s["recall_per_symmetry_class"].items():
-                per_class.append(_row([m, label, cls, *(f"{g[k]:.3f}" for k in ("ar", "ar_vsd", "ar_mssd", "ar_mspd"))]))
-    head = ["method", "input", "AR", "AR_VSD", "AR_MSSD", "AR_MSPD"]
-    lines = ["# 6-DoF benchmark: csl against the usual symmetry handling", "",
-             "Built-in T-LESS-like objects (`cslpose models builtin`), synthetic images (`cslpose render-gt`), "
-             f"detections = GT visible boxes with a {args.jitter:g} jitter (`cslpose gt-detections`), "
-             f"objects {args.objects or 'all'}, one network shared by them per method, {args.steps} steps "
-             f"(identical for every method: `{os.path.relpath(args.preset.resolve(), ROOT)}` with `train.method` set per "
-             f"method and {', '.join(f'`{kv}`' for kv in training_settings(args))}), {args.train_images} training "
-             f"images, {args.test_images} test images.",
-             "", _row(head), _row(["---"] * len(head)), *rows, "",
-             "## Per symmetry class", "", _row(["method", "input", "class", "AR", "AR_VSD", "AR_MSSD", "AR_MSPD"]),
-             _row(["---"] * 7), *per_class, "",
-             "## Per object", "", _row(["method", "input", "obj_id", "class", "AR", "AR_VSD", "AR_MSSD", "AR_MSPD"]),
-             _row(["---"] * 8), *per_obj, "",
+            cls = s.get("recall_per_symmetry_class", {})
+            out.append({"method": m, "input": inp, "minutes": b, "steps": facts["steps"],
+                        "train_minutes_measured": facts["train_minutes"],
+                        "AR": round(s["bop19_average_recall"], 4), "AR_VSD": round(s["bop19_average_recall_vsd"], 4),
+                        "AR_MSSD": round(s["bop19_average_recall_mssd"], 4),
+                        "AR_MSPD": round(s["bop19_average_recall_mspd"], 4),
+                        "AR_discrete": round(cls.get("discrete", {}).get("ar", float("nan")), 4),
+                        "AR_continuous": round(cls.get("continuous", {}).get("ar", float("nan")), 4),
+                        "val_star_or_xyz_ratio": facts["val"].get("star_ratio", facts["val"].get("xyz_ratio")),
+                        "val_seg_iou": facts["val"].get("seg_iou")})
+    return out
+
+
+def write_report(args, work: Path, log: Path, runs) -> None:
+    rows = collect(work, runs)
+    json_path = args.out.with_suffix(".json")
+    json_path.parent.mkdir(parents=True, exist_ok=True)
+    json_path.write_text(json.dumps(rows, indent=1) + "\n")
+    head = ["method", "input", "minutes", "steps", "AR", "AR_VSD", "AR_MSSD", "AR_MSPD", "AR discrete",
+            "AR continuous", "held-out coord / const", "held-out seg IoU"]
+    table = [_row(head), _row(["---"] * len(head))]
+    for r in sorted(rows, key=lambda r: (r["minutes"], METHODS.index(r["method"]), r["input"])):
+        table.append(_row([r["method"], "RGB-D" if r["input"] == "rgbd" else "RGB", f"{r['minutes']:g}", r["steps"],
+                           *(f"{r[k]:.3f}" for k in ("AR", "AR_VSD", "AR_MSSD", "AR_MSPD", "AR_discrete",
+                                                      "AR_continuous")),
+                           r["val_star_or_xyz_ratio"], r["val_seg_iou"]]))
+    preset = os.path.relpath(args.preset.resolve(), ROOT)
+    lines = ["# 6-DoF benchmark: csl against the usual symmetry handling, at equal training budgets", "",
+             "Built-in T-LESS-like objects (`cslpose models builtin`), objects "
+             f"{args.objects or 'all'} (continuous, 2-fold, 4-fold), {args.train_images} synthetic training images "
+             f"(`cslpose render-gt`), {args.test_images} test images with 3-5 objects each, detections = GT visible "
+             f"boxes with a {args.jitter:g} jitter (`cslpose gt-detections`). Every method trains one network shared "
+             f"by the objects with `{preset}` (`train.method` set per method"
+             + (", " + ", ".join(f"`{kv}`" for kv in args.overrides) if args.overrides else "")
+             + f") for the budget in minutes (`cslpose train --minutes`: the step count is fixed from the measured "
+             f"speed), {args.parallel} trainings side by side"
+             + (" with one torch thread each" if args.parallel > 1 else "") + ". `held-out coord / const` is the "
+             "last validation's coordinate error (star for csl, object points for the baselines) as a fraction of "
+             "the best constant output's, on `val_synth`. Figures also in `"
+             f"{os.path.relpath(json_path, ROOT)}`.", "", *table, "",
              "## Machine and commands", "",
              f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}. "
-             "Reproduce: `.venv/bin/python benchmarks/sixdof.py` (the defaults are the settings above; "
-             "`--methods`, `--inputs` run parts), which ran these commands (wall time of each on this machine, "
-             "shared with other work; a rerun skips finished steps):", "",
+             "Reproduce: `.venv/bin/python benchmarks/sixdof.py` (the defaults are the settings above), which ran "
+             "these commands (wall time of each; a rerun skips finished steps):", "",
              "```", *_command_lines(log), "```", ""]
     old = args.out.read_text(encoding="utf-8") if args.out.is_file() else ""
     lines += [ANALYSIS_MARK, old.split(ANALYSIS_MARK, 1)[1].lstrip("\n") if ANALYSIS_MARK in old else ""]
-    args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text("\n".join(lines))
-    print("\n".join(lines[:8 + len(rows)]))
-    print(f"-> {args.out}")
+    print("\n".join(table))
+    print(f"-> {args.out}, {json_path}")
 
 
 def _command_lines(log: Path) -> list[str]:

@@ -46,16 +46,20 @@ class DataConfig:
     models_info: str = _f("", help="models_info.json for the symmetries; empty = from the encoded maps' headers")
     image: Literal["auto", "rgb", "gray"] = _f("auto", help="image folder; auto = rgb/ if present else gray/")
     min_visib_fract: float = _f(0.1, lo=0.0, hi=1.0, help="instances with visib_fract above this are used")
-    crops_per_instance: int = _f(1, lo=1, help="crops per instance per epoch (paper: 10), each drawn afresh")
+    crops_per_instance: int = _f(1, lo=1, help="crops per instance per epoch (paper: 10)")
+    crop_variants: int = _f(0, lo=0, help="fixed crops per instance, used in turn (0 = a fresh crop every time)")
+    cache: bool = _f(False, help="cut the crop variants once into a memory-mapped cache on disk (needs crop_variants > 0)")
+    cache_dir: str = _f("", help="where caches live; empty = DATASET/cslpose-cache")
     workers: int = _f(1, lo=0, help="DataLoader worker processes (0 = load in the training process)")
     prefetch: int = _f(4, lo=1, help="batches each worker prepares ahead")
 
 
 @dataclass
 class CropConfig:
-    """Training crops around the amodal box bbox_obj (the test crop is scale 1, no jitter)."""
+    """Training crops around an instance's box (the test crop is the detection box, scale 1, no jitter)."""
 
     input_size: int = _f(112, lo=16, help="input side in pixels (multiple of 16); outputs are half of it")
+    box: Literal["obj", "visib"] = _f("obj", help="centre crops on the amodal box (obj, as the authors) or the visible one")
     scale_mean: float = _f(1.0, lo=0.1, help="crop side = s * max(w, h), s ~ max(N(mean, std), min)")
     scale_std: float = _f(0.2, lo=0.0)
     scale_min: float = _f(0.6, lo=0.1)
@@ -75,8 +79,8 @@ class AugmentConfig:
 
 @dataclass
 class ModelConfig:
-    """The DenseNet-like encoder/decoder (SELU, LeCun-normal init). Encoder levels at 1/2, 1/4,
-    1/8, 1/16 of the input; decoder levels at 1/8, 1/4, 1/2 (the output)."""
+    """The DenseNet-like encoder/decoder. Encoder levels at 1/2, 1/4, 1/8, 1/16 of the input;
+    decoder levels at 1/8, 1/4, 1/2 (the output)."""
 
     widths: list[int] = _f(factory=lambda: [48, 96, 160, 256], length=4, lo=1, help="channels of the strided conv per encoder level")
     dense_layers: list[int] = _f(factory=lambda: [2, 3, 4, 4], length=4, lo=0, help="dense layers per encoder level")
@@ -86,6 +90,9 @@ class ModelConfig:
     decoder_growth: list[int] = _f(factory=lambda: [32, 24, 16], length=3, lo=1)
     decoders: Literal["separate", "shared"] = _f("separate", help="one decoder per head (paper) or one trunk for all")
     coord_scale_mm: float = _f(0.0, lo=0.0, help="mm per unit of the coordinate outputs; 0 = from the data")
+    norm: Literal["none", "batch", "group"] = _f("none", help="normalisation after every convolution")
+    activation: Literal["selu", "relu"] = _f("selu", help="selu (LeCun init, as the authors) or relu (He init)")
+    output_init: float = _f(1.0, lo=0.0, help="scale of the seg/coordinate output layers' initial weights")
 
 
 @dataclass
@@ -106,8 +113,14 @@ class TrainConfig:
     batch_size: int = _f(16, lo=1, help="images per step and process")
     lr: float = _f(1e-4, lo=0.0, lo_open=True)
     lr_schedule: Literal["constant", "cosine"] = _f(
-        "constant", help="constant lr, or cosine decay from lr to lr_final over all steps")
+        "constant", help="constant lr, or cosine decay from lr to lr_final (from decay_start on)")
     lr_final: float = _f(0.0, lo=0.0, help="the last step's lr of the cosine schedule")
+    warmup_steps: int = _f(0, lo=0, help="steps of linear lr warm-up from lr / warmup_steps to lr")
+    decay_start: float = _f(0.0, lo=0.0, hi=1.0, help="fraction of the steps after which the cosine decay starts")
+    minutes: float = _f(0.0, lo=0.0, help="train for this many minutes (the step count is fixed from the speed "
+                        "of the first steps); 0 = pretrain + finetune as given")
+    precision: Literal["auto", "fp32", "bf16"] = _f(
+        "fp32", help="bf16 autocast (the coordinate and seg outputs stay fp32); auto = bf16 where the CPU or GPU has it")
     amsgrad: bool = _f(True)
     unit: Literal["steps", "epochs"] = _f("epochs", help="unit of pretrain and finetune")
     pretrain: float = _f(2.0, lo=0.0, help="phase 1: segmentation + coordinates")
@@ -122,6 +135,19 @@ class TrainConfig:
 
 
 @dataclass
+class ValConfig:
+    """Held-out validation during training: scored at step 0, every ``every`` steps and at the end."""
+
+    every: int = _f(0, lo=0, help="steps between validations; 0 = no validation")
+    split: str = _f("", help="split to validate on (encoded like data.split); empty = held-out images of data.split")
+    holdout: float = _f(0.1, lo=0.0, hi=0.9, help="with split empty: this fraction of each scene's images (the "
+                        "last ones) is held out of training")
+    instances: int = _f(300, lo=1, help="at most this many validation instances (a fixed, seeded subset)")
+    jitter: float = _f(0.05, lo=0.0, help="GT visible boxes jittered as `gt-detections --jitter`")
+    pose: bool = _f(True, help="also estimate poses and score AR_MSSD and AR_MSPD (needs DATASET/models_eval or models)")
+
+
+@dataclass
 class TrainRunConfig:
     """A whole ``cslpose train`` config."""
 
@@ -132,6 +158,7 @@ class TrainRunConfig:
     model: ModelConfig = field(default_factory=ModelConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    val: ValConfig = field(default_factory=ValConfig)
 
     def check(self, path: str | None = None) -> "TrainRunConfig":
         """Cross-field rules; raises ConfigError."""
@@ -148,6 +175,9 @@ class TrainRunConfig:
             raise ConfigError(f"train.device must be auto, cpu, cuda or cuda:N, got {dev!r}", path=path)
         if not self.data.dataset:
             raise ConfigError("data.dataset is required (the BOP dataset root)", path=path)
+        if self.data.cache and self.data.crop_variants == 0:
+            raise ConfigError("data.cache needs data.crop_variants > 0 (the cache holds that many crops per instance)",
+                              path=path)
         return self
 
 
@@ -310,6 +340,8 @@ def load_train_config(path: str | Path | None, overrides: list[str] = (), *, res
             cfg.data.dataset = str(Path(cfg.data.dataset).expanduser().absolute())
         if cfg.data.models_info:
             cfg.data.models_info = str(Path(cfg.data.models_info).expanduser().absolute())
+        if cfg.data.cache_dir:
+            cfg.data.cache_dir = str(Path(cfg.data.cache_dir).expanduser().absolute())
         cfg.out = str(Path(cfg.out).expanduser().absolute())
     return cfg.check(where)
 

@@ -34,17 +34,27 @@ def gt_detections(dataset: str | Path, split: str, *, jitter: float = 0.0, min_v
             for gt, info in zip(gts[im_id], infos.get(im_id, [])):
                 if info.visib_fract < min_visib_fract or info.bbox_visib[2] <= 0:
                     continue
-                x, y, w, h = (float(v) for v in info.bbox_visib)
-                cx, cy = x + w / 2 + rng.normal(0, jitter * w), y + h / 2 + rng.normal(0, jitter * h)
-                w, h = w * np.exp(rng.normal(0, jitter)), h * np.exp(rng.normal(0, jitter))
-                x0, y0 = max(cx - w / 2, 0.0), max(cy - h / 2, 0.0)
-                x1, y1 = min(cx + w / 2, width), min(cy + h / 2, height)
-                if x1 - x0 < 1 or y1 - y0 < 1:
+                box = jitter_box(info.bbox_visib, jitter, rng, width, height)
+                if box is None:
                     continue
-                dets.append(bop.Detection(scene_id, im_id, gt.obj_id, round(float(info.visib_fract), 4),
-                                          tuple(float(round(v, 2)) for v in (x0, y0, x1 - x0, y1 - y0)),
+                dets.append(bop.Detection(scene_id, im_id, gt.obj_id, round(float(info.visib_fract), 4), box,
                                           None, 0.0))
     return dets
+
+
+def jitter_box(bbox, jitter: float, rng: np.random.Generator, width: int, height: int
+               ) -> tuple[float, float, float, float] | None:
+    """A BOP box [x, y, w, h] px with its centre moved by N(0, jitter * size) per axis and its size
+    scaled by exp(N(0, jitter)), clipped to the width x height image and rounded to 0.01 px; None
+    when less than a pixel is left."""
+    x, y, w, h = (float(v) for v in bbox)
+    cx, cy = x + w / 2 + rng.normal(0, jitter * w), y + h / 2 + rng.normal(0, jitter * h)
+    w, h = w * np.exp(rng.normal(0, jitter)), h * np.exp(rng.normal(0, jitter))
+    x0, y0 = max(cx - w / 2, 0.0), max(cy - h / 2, 0.0)
+    x1, y1 = min(cx + w / 2, width), min(cy + h / 2, height)
+    if x1 - x0 < 1 or y1 - y0 < 1:
+        return None
+    return tuple(float(round(v, 2)) for v in (x0, y0, x1 - x0, y1 - y0))
 
 
 def _image_size(path: Path) -> tuple[int, int]:

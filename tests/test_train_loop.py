@@ -73,8 +73,9 @@ def test_every_preset_trains_two_steps(preset, dataset, tmp_path):
     assert all(torch.equal(a[key], b[key]) for key in a)
 
 
-def test_one_network_per_object_by_default(dataset, tmp_path):
-    cfg = _cfg("cpu.yaml", dataset, tmp_path / "run", "data.objects=[1, 5]", "train.finetune=0")
+def test_one_network_per_object(dataset, tmp_path):
+    cfg = _cfg("cpu.yaml", dataset, tmp_path / "run", "data.objects=[1, 5]", "train.finetune=0",
+               "train.share_objects=false")
     nets = train(cfg)
     assert [n.name for n in nets] == ["obj_000001", "obj_000005"] and all(n.model.n_objects == 1 for n in nets)
     info = json.loads((tmp_path / "run" / "run.json").read_text())
@@ -118,7 +119,8 @@ def test_a_fixed_tiny_batch_is_overfitted(dataset):
 
 def test_resume_after_an_interruption_gives_the_same_weights(dataset, tmp_path):
     over = ["train.pretrain=2", "train.finetune=3", "train.checkpoint_every=2", "data.objects=[2]",
-            "train.lr_schedule=cosine", "train.lr_final=1e-5"]
+            "train.lr_schedule=cosine", "train.lr_final=1e-5", "train.share_objects=false", "train.warmup_steps=0",
+            "train.decay_start=0"]
     full = train(_cfg("cpu.yaml", dataset, tmp_path / "a", *over))[0]
 
     def kill_at_3(ev):
@@ -148,18 +150,52 @@ def test_resume_after_an_interruption_gives_the_same_weights(dataset, tmp_path):
     assert train(cfg_b, resume=True)[0].step == 5
 
 
+def test_minutes_fix_the_step_count_once_and_resume_keeps_it(dataset, tmp_path):
+    over = ["train.minutes=0.04", "train.pretrain=1", "train.finetune=3", "train.checkpoint_every=2",
+            "data.objects=[2]", "val.every=0", "train.lr_schedule=cosine", "train.decay_start=0.5"]
+
+    def kill_at_3(ev):
+        if ev.get("step") == 3:
+            raise StopTraining
+
+    cfg = _cfg("cpu.yaml", dataset, tmp_path / "a", *over)
+    with pytest.raises(StopTraining):
+        train(cfg, progress=kill_at_3)
+    budget = json.loads((tmp_path / "a" / "run.json").read_text())["networks"][0]["budget"]
+    assert budget["minutes"] == pytest.approx(0.04) and budget["steps"] > 3
+    assert budget["pretrain_steps"] == round(budget["steps"] / 4) and min(budget["seconds_per_step"]) > 0
+    resumed = train(cfg, resume=True)[0]  # the step count is not measured again
+    assert resumed.finished and resumed.step == resumed.total_steps == budget["steps"]
+    # ... and the run equals one given that step count from the start.
+    fixed = train(_cfg("cpu.yaml", dataset, tmp_path / "b", *over[1:], "train.minutes=0",
+                       f"train.pretrain={budget['pretrain_steps']}",
+                       f"train.finetune={budget['steps'] - budget['pretrain_steps']}"))[0]
+    a, b = resumed.model.state_dict(), fixed.model.state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_warmup_hold_and_late_cosine_decay():
+    cfg = load_train_config(CONFIGS / "cpu.yaml", ["train.lr=1e-3", "train.lr_final=1e-5", "train.warmup_steps=10",
+                                                   "train.decay_start=0.5", "train.lr_schedule=cosine"])
+    lrs = [lr_at(cfg, s, 101) for s in range(101)]
+    assert lrs[0] == pytest.approx(1e-4) and lrs[9] == pytest.approx(1e-3)  # linear warm-up to lr
+    assert set(lrs[10:51]) == {1e-3}  # hold until half the steps
+    assert all(a > b for a, b in zip(lrs[50:], lrs[51:])) and lrs[-1] == pytest.approx(1e-5)
+
+
 def test_cosine_schedule_runs_from_lr_to_lr_final():
-    cfg = load_train_config(CONFIGS / "cpu.yaml", ["train.lr_schedule=cosine", "train.lr=1e-3", "train.lr_final=1e-5"])
+    cfg = load_train_config(CONFIGS / "cpu.yaml", ["train.lr_schedule=cosine", "train.lr=1e-3", "train.lr_final=1e-5",
+                                                   "train.warmup_steps=0", "train.decay_start=0"])
     lrs = [lr_at(cfg, s, 101) for s in range(101)]
     assert lrs[0] == pytest.approx(1e-3) and lrs[50] == pytest.approx(0.5 * (1e-3 + 1e-5)) and lrs[-1] == pytest.approx(1e-5)
     assert all(a > b for a, b in zip(lrs, lrs[1:]))
-    constant = load_train_config(CONFIGS / "cpu.yaml")
+    constant = load_train_config(CONFIGS / "cpu.yaml", ["train.lr_schedule=constant", "train.warmup_steps=0"])
     assert {lr_at(constant, s, 101) for s in range(101)} == {constant.train.lr}
 
 
 def test_cli_trains_and_reports_bad_configs_in_one_line(dataset, tmp_path, cli):
     out = tmp_path / "run"
-    sets = [a for s in FAST + ["data.objects=[3]"] for a in ("--set", s)]
+    sets = [a for s in FAST + ["data.objects=[3]", "train.share_objects=false"] for a in ("--set", s)]
     proc = cli("train", CONFIGS / "cpu-imos.yaml", "--dataset", dataset, "--out", out, *sets)
     assert proc.returncode == 0, proc.stderr
     assert "obj_000003" in proc.stdout and "done" in proc.stdout

@@ -55,6 +55,34 @@ def test_lecun_init_keeps_selu_activations_normalised():
     assert 5e6 < count_parameters(model) < 2e7
 
 
+@pytest.mark.parametrize("norm,activation", [("none", "relu"), ("batch", "relu"), ("group", "selu")])
+def test_norm_and_activation_options_build_and_start_near_constant(norm, activation):
+    torch.manual_seed(0)
+    cfg = ModelConfig(**{**TINY.__dict__, "norm": norm, "activation": activation, "output_init": 0.01})
+    model = build_model(cfg, "csl", 2, [50.0, 50.0])
+    kinds = {type(m).__name__ for m in model.modules()}
+    assert ({"none": set(), "batch": {"BatchNorm2d"}, "group": {"GroupNorm"}}[norm] <= kinds)
+    assert ("ReLU" if activation == "relu" else "SELU") in kinds
+    out = model(torch.randn(2, 1, 32, 32), torch.tensor([0, 1]))
+    # Output layers at 0.01 x their init scale: star within a few mm of its bias (0) at step 0, where
+    # the full-scale init gives per-pixel noise of tens of mm.
+    full = build_model(ModelConfig(**{**TINY.__dict__, "norm": norm, "activation": activation}), "csl", 2, [50.0, 50.0])
+    small, big = out["star"].std().item(), full(torch.randn(2, 1, 32, 32), torch.tensor([0, 1]))["star"].std().item()
+    assert small < 0.05 * big
+    # He init for ReLU (std sqrt(2 / fan_in)), LeCun for SELU.
+    conv = next(m for m in model.encoder.modules() if isinstance(m, torch.nn.Conv2d) and m.kernel_size == (3, 3))
+    fan_in = conv.in_channels * 9
+    gain = math.sqrt(2.0) if activation == "relu" else 1.0
+    assert abs(conv.weight.std().item() * math.sqrt(fan_in) / gain - 1.0) < 0.15
+
+
+def test_bf16_autocast_keeps_the_outputs_in_fp32():
+    model = build_model(TINY, "csl", 1, [50.0])
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = model(torch.randn(2, 1, 32, 32))
+    assert all(v.dtype == torch.float32 for v in out.values())
+
+
 # ------------------------------------------------------------------------------------------------
 # Losses
 
@@ -181,6 +209,31 @@ def test_nearest_resampling_never_blends_across_the_mask():
     assert valid.any() and all((np.abs(pool - v).sum(1) == 0).any() for v in sampled)
 
 
+def test_batched_augmentation_equals_one_crop_at_a_time():
+    rng = np.random.default_rng(7)
+    imgs = rng.uniform(0, 255, (5, 16, 16, 3)).astype(np.float32)
+    cfg = AugmentConfig()
+    batch = D.augment_batch(imgs, [np.random.default_rng([1, k]) for k in range(5)], cfg)
+    one = np.stack([D.augment(imgs[k], np.random.default_rng([1, k]), cfg) for k in range(5)])
+    assert batch.shape == (5, 16, 16) and np.allclose(batch, one, atol=1e-4)
+    # Contrast folded into the gray weights equals contrast on the colours, then gray.
+    c = np.array([0.8, 1.1, 1.2], dtype=np.float32)
+    off = AugmentConfig(contrast=[1.0, 1.0], noise_std=0.0, brightness=0.0)
+    x = imgs[0]
+    ref = D.to_gray((x - x.mean((0, 1))) * c + x.mean((0, 1)))
+
+    class Fixed:  # a generator that draws the per-channel factors c
+        def random(self):
+            return 0.0
+
+        def uniform(self, lo, hi, size=None):
+            return c if size == 3 else np.float32(0.0)
+
+    got = D.augment(x, Fixed(), AugmentConfig(per_channel_prob=1.0, noise_std=0.0, brightness=0.0))
+    assert np.allclose(got, np.clip(ref, 0, 255), atol=1e-3)
+    assert np.allclose(D.augment(x, np.random.default_rng(0), off), D.to_gray(x), atol=1e-3)
+
+
 def test_augmentation_ranges_and_determinism():
     rng = np.random.default_rng(6)
     img = rng.uniform(0, 255, (16, 16, 3)).astype(np.float32)
@@ -189,7 +242,7 @@ def test_augmentation_ranges_and_determinism():
     c = D.augment(img, np.random.default_rng([0, 2]), AugmentConfig())
     assert np.array_equal(a, b) and not np.array_equal(a, c) and a.min() >= 0 and a.max() <= 255
     off = AugmentConfig(contrast=[1.0, 1.0], noise_std=0.0, brightness=0.0)
-    assert np.allclose(D.augment(img, rng, off), img, atol=1e-4)
+    assert np.allclose(D.augment(img, rng, off), D.to_gray(img), atol=1e-3)
 
 
 def test_sample_stream_is_independent_of_sharding_and_fresh_each_epoch(tmp_path):

@@ -13,7 +13,7 @@ from rich.table import Table
 
 from ..config import load_train_config
 from . import app
-from ._common import console, err_console, handle_errors
+from ._common import console, err_console, handle_errors, warn
 
 
 @app.command("train")
@@ -22,6 +22,9 @@ def train_cmd(
     config: Path = typer.Argument(..., help="YAML config (see configs/*.yaml; every key is commented there)."),
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="Run folder (overrides the config's 'out')."),
     dataset: Optional[Path] = typer.Option(None, "--dataset", help="BOP dataset root (overrides data.dataset)."),
+    minutes: Optional[float] = typer.Option(None, "--minutes", help="Train for about this many minutes in all "
+                                            "(train.minutes): the step count is fixed from the speed of the first "
+                                            "steps and kept on --resume."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in the out folder where it stopped."),
     overrides: Optional[List[str]] = typer.Option(None, "--set", help="Override a key, e.g. --set train.batch_size=8 "
                                                   "(repeatable; the value is read as YAML)."),
@@ -29,41 +32,79 @@ def train_cmd(
     """Train the csl network (or the plain/pmos/imos baseline) on a BOP split with encoded maps.
 
     One network per object by default (train.share_objects: true for one shared network). The run
-    folder gets the resolved config.yaml, run.json, and per network checkpoint.pt and metrics.jsonl
-    (JSON lines). Rerun with --resume after an interruption to continue exactly where the last
-    checkpoint left off. Under `torchrun --nproc_per_node N` it trains with DistributedDataParallel
-    (gloo on the CPU, nccl on GPUs); CUDA is used when present (train.device).
+    folder gets the resolved config.yaml, run.json, and per network checkpoint.pt, metrics.jsonl
+    (JSON lines) and curves.png. With val.every > 0 a held-out validation (segmentation IoU,
+    coordinate error against the best constant output, AR_MSSD/AR_MSPD from GT boxes) is scored
+    at step 0, every val.every steps and at the end; the summary says whether the network beat
+    the constant. data.cache: true cuts the training crops once into a memory-mapped cache
+    (DATASET/cslpose-cache) that later runs reuse. Rerun with --resume after an interruption to
+    continue exactly where the last checkpoint left off. Under `torchrun --nproc_per_node N` it
+    trains with DistributedDataParallel (gloo on the CPU, nccl on GPUs); CUDA is used when
+    present (train.device).
     """
     sets = list(overrides or [])
     if out is not None:
         sets.append(f"out={out}")
     if dataset is not None:
         sets.append(f"data.dataset={dataset}")
+    if minutes is not None:
+        sets.append(f"train.minutes={minutes}")
     cfg = load_train_config(config, sets)
     from ..nn.train import train  # torch is imported only once the config is valid
+    from ..validate import Validator, beaten_constant
 
+    validator = Validator(cfg) if cfg.val.every > 0 else None
     main = int(os.environ.get("RANK", "0")) == 0
-    columns = [TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-               TextColumn("loss {task.fields[loss]:.4f}"), TextColumn("{task.fields[ips]:.1f} img/s"),
+    columns = [TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
                TimeElapsedColumn(), TimeRemainingColumn()]
     tasks: dict[str, int] = {}
+    vals: dict[str, str] = {}
     with Progress(*columns, console=err_console, disable=not (main and sys.stderr.isatty())) as bar:
 
         def progress(ev: dict) -> None:
             name = ev["network"]
+            label = f"{name} ({ev['index'] + 1}/{ev['count']})"
+            if "cache" in ev:
+                done, total = ev["cache"]
+                key = f"{name}/cache"
+                if key not in tasks:
+                    tasks[key] = bar.add_task(f"{label} caching crops", total=total, info="")
+                bar.update(tasks[key], completed=done)
+                return
             if name not in tasks:
-                tasks[name] = bar.add_task(f"{name} ({ev['index'] + 1}/{ev['count']})", total=ev["total"],
-                                           completed=ev["step"] - 1, loss=0.0, ips=0.0)
-            bar.update(tasks[name], completed=ev["step"], loss=ev["loss"], ips=ev["images_per_s"],
-                       description=f"{name} ({ev['index'] + 1}/{ev['count']}) phase {ev['phase']}")
+                tasks[name] = bar.add_task(label, total=ev["total"], completed=ev["step"] - 1, info="")
+            if ev.get("val"):
+                vals[name] = _val_text(ev["val"])
+            info = f"loss {ev['loss']:.4f}  {ev['images_per_s']:.0f} img/s" + (f"  val {vals[name]}" if name in vals else "")
+            bar.update(tasks[name], completed=ev["step"], total=ev["total"], info=info,
+                       description=f"{label} phase {ev['phase']}")
 
-        results = train(cfg, resume=resume, progress=progress)
+        results = train(cfg, resume=resume, progress=progress, validate=validator)
     if not main:
         return
     table = Table(title=f"{cfg.train.method} training in {cfg.out}")
-    for col in ("network", "objects", "steps", "status"):
+    for col in ("network", "objects", "steps", "status", *(["held-out validation"] if validator else [])):
         table.add_column(col)
     for r in results:
         table.add_row(r.name, ",".join(map(str, r.obj_ids)), f"{r.step}/{r.total_steps}",
-                      "done" if r.finished else "stopped")
+                      "done" if r.finished else "stopped", *([_val_text(r.val) if r.val else "-"] if validator else []))
     console.print(table)
+    for r in results:
+        if r.finished and beaten_constant(r.val) is False:
+            warn(f"{r.name}: the held-out coordinate error is not below the best constant output's "
+                 f"({_val_text(r.val)}): the network has not learned yet; train longer (--resume cannot extend "
+                 "a finished run: start a new one with more steps or minutes)")
+
+
+def _val_text(val: dict) -> str:
+    """One line of validation figures: coordinate error / constant, seg IoU, AR."""
+    if not val.get("instances"):
+        return "no held-out instances of these objects"
+    parts = []
+    for key in ("star_ratio", "xyz_ratio"):
+        if key in val:
+            parts.append(f"{key.split('_')[0]} {val[key]:.2f}x const")
+    parts.append(f"IoU {val['seg_iou']:.2f}")
+    if "ar_pose" in val:
+        parts.append(f"AR(mssd,mspd) {val['ar_pose']:.3f}")
+    return ", ".join(parts)

@@ -1,4 +1,9 @@
-"""The csl network: a DenseNet-like encoder/decoder with skip connections (SELU, LeCun-normal init).
+"""The csl network: a DenseNet-like encoder/decoder with skip connections.
+
+Every convolution is followed by ``model.norm`` (none, batch or group normalisation) and
+``model.activation`` (SELU with LeCun-normal init, as the authors; or ReLU with He-normal init).
+The 1 x 1 output convolutions start at ``model.output_init`` times that scale (0.01: near-constant
+outputs at step 0 instead of per-pixel noise of about one object radius).
 
 Input: ``image (B, 1, S, S)`` float32, a normalised grayscale crop (see ``data.normalise``), S a
 multiple of 16. Outputs at half resolution ``(B, C, S/2, S/2)``, one tensor per head:
@@ -33,9 +38,10 @@ def heads_for(method: str) -> dict[str, int]:
     return dict(CSL_HEADS if method == "csl" else BASELINE_HEADS)
 
 
-def _lecun_normal_(module: nn.Module) -> None:
-    """LeCun-normal weights (std = 1 / sqrt(fan_in)), the initialisation SELU's self-normalisation
-    assumes; zero biases. For a transposed conv the fan-in is in_channels * (k / stride)^2."""
+def _init_weights_(module: nn.Module, gain: float) -> None:
+    """Normal weights with std = gain / sqrt(fan_in): LeCun-normal (gain 1), the initialisation SELU's
+    self-normalisation assumes, or He-normal (gain sqrt 2) for ReLU; zero biases. For a transposed
+    conv the fan-in is in_channels * (k / stride)^2."""
     for m in module.modules():
         if isinstance(m, nn.Conv2d):
             fan_in = m.in_channels // m.groups * m.kernel_size[0] * m.kernel_size[1]
@@ -43,25 +49,37 @@ def _lecun_normal_(module: nn.Module) -> None:
             fan_in = m.in_channels * max(1, m.kernel_size[0] // m.stride[0]) * max(1, m.kernel_size[1] // m.stride[1])
         else:
             continue
-        nn.init.normal_(m.weight, 0.0, 1.0 / math.sqrt(fan_in))
+        nn.init.normal_(m.weight, 0.0, gain / math.sqrt(fan_in))
         if m.bias is not None:
             nn.init.zeros_(m.bias)
 
 
-def _conv(c_in: int, c_out: int, k: int, stride: int = 1) -> nn.Sequential:
-    return nn.Sequential(nn.Conv2d(c_in, c_out, k, stride=stride, padding=k // 2), nn.SELU())
+def _norm_act(cfg: ModelConfig, c: int) -> list[nn.Module]:
+    """The normalisation (if any) and activation that follow a convolution with ``c`` outputs."""
+    layers: list[nn.Module] = []
+    if cfg.norm == "batch":
+        layers.append(nn.BatchNorm2d(c))
+    elif cfg.norm == "group":
+        layers.append(nn.GroupNorm(math.gcd(c, 8), c))
+    layers.append(nn.SELU() if cfg.activation == "selu" else nn.ReLU(inplace=True))
+    return layers
+
+
+def _conv(cfg: ModelConfig, c_in: int, c_out: int, k: int, stride: int = 1) -> nn.Sequential:
+    conv = nn.Conv2d(c_in, c_out, k, stride=stride, padding=k // 2, bias=cfg.norm == "none")
+    return nn.Sequential(conv, *_norm_act(cfg, c_out))
 
 
 class DenseBlock(nn.Module):
     """``layers`` dense layers (1 x 1 bottleneck to 4 g, then 3 x 3 to g), each concatenated to its
     input: (B, c, H, W) -> (B, c + layers * g, H, W)."""
 
-    def __init__(self, c_in: int, layers: int, growth: int):
+    def __init__(self, cfg: ModelConfig, c_in: int, layers: int, growth: int):
         super().__init__()
         self.layers = nn.ModuleList()
         c = c_in
         for _ in range(layers):
-            self.layers.append(nn.Sequential(_conv(c, 4 * growth, 1), _conv(4 * growth, growth, 3)))
+            self.layers.append(nn.Sequential(_conv(cfg, c, 4 * growth, 1), _conv(cfg, 4 * growth, growth, 3)))
             c += growth
         self.out_channels = c
 
@@ -81,8 +99,8 @@ class Encoder(nn.Module):
         self.channels: list[int] = []
         c = 1
         for i, (w, n, g) in enumerate(zip(cfg.widths, cfg.dense_layers, cfg.growth)):
-            block = DenseBlock(w, n, g)
-            self.levels.append(nn.Sequential(_conv(c, w, 5 if i == 0 else 3, stride=2), block))
+            block = DenseBlock(cfg, w, n, g)
+            self.levels.append(nn.Sequential(_conv(cfg, c, w, 5 if i == 0 else 3, stride=2), block))
             c = block.out_channels
             self.channels.append(c)
 
@@ -104,8 +122,9 @@ class Decoder(nn.Module):
         self.blocks = nn.ModuleList()
         c = enc_channels[-1]
         for d, (w, n, g) in enumerate(zip(cfg.decoder_widths, cfg.decoder_layers, cfg.decoder_growth)):
-            self.ups.append(nn.Sequential(nn.ConvTranspose2d(c, w, 2, stride=2), nn.SELU()))
-            block = DenseBlock(w + enc_channels[2 - d], n, g)
+            up = nn.ConvTranspose2d(c, w, 2, stride=2, bias=cfg.norm == "none")
+            self.ups.append(nn.Sequential(up, *_norm_act(cfg, w)))
+            block = DenseBlock(cfg, w + enc_channels[2 - d], n, g)
             self.blocks.append(block)
             c = block.out_channels
         self.out_channels = c
@@ -139,8 +158,11 @@ class CslNet(nn.Module):
         for h in names:
             dec = self.decoders[h] if h in self.decoders else self.decoders["shared"]
             self.outputs[h] = nn.Conv2d(dec.out_channels, self.heads[h] * self.n_objects, 1)
-        _lecun_normal_(self)
+        _init_weights_(self, 1.0 if cfg.activation == "selu" else math.sqrt(2.0))
         with torch.no_grad():
+            for h in names:
+                if h in COORD_HEADS or h == "seg":
+                    self.outputs[h].weight.mul_(cfg.output_init)
             # Start the uncertainty heads at a broad, valid information, W = 0.1 I (sigma 10 px) and
             # s = 0.02 (sigma 50 mm), so that the residuals of a pretrained star head lie under the
             # per-pixel NLL cap (a capped pixel gives no gradient).
@@ -167,7 +189,9 @@ class CslNet(nn.Module):
         for h, c in self.heads.items():
             if heads is not None and h not in heads:
                 continue
-            y = self.outputs[h](shared if shared is not None else self.decoders[h](feats))
+            feat = shared if shared is not None else self.decoders[h](feats)
+            with torch.autocast(image.device.type, enabled=False):  # outputs in fp32 under bf16 autocast
+                y = self.outputs[h](feat.float())
             if self.n_objects > 1:
                 y = y.view(B, self.n_objects, c, *y.shape[-2:])[torch.arange(B, device=y.device), obj_index]
             if h in COORD_HEADS:

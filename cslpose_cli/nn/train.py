@@ -15,10 +15,21 @@ every ``checkpoint_every`` steps and at the end (with ``NAME/curves.png``, the t
 redrawn at most once a minute); a resumed run reloads model, optimizer, step and
 RNG states and continues the deterministic sample stream, so it ends with the weights of an
 uninterrupted run.
+
+Training by time (``train.minutes``): before the first step, a copy of the network trains a few
+steps on the run's first batches and is thrown away; the step count that fills the budget (with
+the validations it implies) follows from their speed, is split into the phases in the ratio of
+``pretrain : finetune``, and is written to run.json, so a resumed run keeps it. The budget is
+shared equally by the networks of a run and starts once the crop cache is ready.
+
+Validation (``validate``, see :mod:`cslpose_cli.validate`) runs at step 0, every ``val.every``
+steps and at the end, on rank 0, with the network in eval mode; its figures go into
+metrics.jsonl as lines ``{"step", "val": {...}}`` and to the progress callback.
 """
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import os
@@ -34,7 +45,8 @@ import torch
 from ..config import TrainRunConfig, load_yaml, save_config, to_dict, train_config_from_dict
 from ..errors import ConfigError
 from ..fileio import write_text_atomic
-from .curves import plot_training
+from .cache import open_or_build
+from .curves import plot_training, read_metrics
 from .data import CropDataset, coord_scales, index_instances, make_loader, object_symmetries
 from .losses import SymmetryTable, compute_losses
 from .model import CslNet, build_model, count_parameters
@@ -42,10 +54,14 @@ from .run import (checkpoint_path, metrics_path, network_name, read_checkpoint, 
                   write_run_info)
 
 #: Keys that may differ between a run's saved config and the config it is resumed with.
-RESUMABLE_CHANGES = {"data.workers", "data.prefetch", "train.device", "train.threads", "train.log_every",
-                     "train.checkpoint_every", "train.finetune"}
+RESUMABLE_CHANGES = {"data.workers", "data.prefetch", "data.cache", "data.cache_dir", "train.device",
+                     "train.threads", "train.log_every", "train.checkpoint_every", "train.finetune"}
+#: Steps of the thrown-away copy that measures the speed for ``train.minutes`` (the first are not timed).
+SPEED_STEPS, SPEED_WARMUP = 25, 5
 
 Progress = Callable[[dict], None]
+#: validate(network name, model (eval mode), obj_ids, step) -> {metric: value}
+Validate = Callable[[str, torch.nn.Module, list, int], dict]
 #: NAME/curves.png is redrawn at a checkpoint when it is older than this (and always at the end).
 CURVES_EVERY_S = 60.0
 
@@ -118,12 +134,29 @@ def phase_steps(cfg: TrainRunConfig, epoch_len: int, world: int) -> tuple[int, i
 
 
 def lr_at(cfg: TrainRunConfig, step: int, total: int) -> float:
-    """The learning rate of the update that follows ``step`` updates (0-based) of ``total``. The
+    """The learning rate of the update that follows ``step`` updates (0-based) of ``total``: a linear
+    warm-up over ``warmup_steps``, then ``lr``; with the cosine schedule it decays from ``lr`` to
+    ``lr_final`` between ``decay_start x total`` (or the end of the warm-up) and the last step. The
     schedule is a pure function of the step, so a resumed run needs no scheduler state."""
     t = cfg.train
-    if t.lr_schedule == "constant" or total <= 1:
+    if step < t.warmup_steps:
+        return t.lr * (step + 1) / t.warmup_steps
+    start = max(t.warmup_steps, int(t.decay_start * total))
+    if t.lr_schedule == "constant" or total - 1 <= start:
         return t.lr
-    return t.lr_final + 0.5 * (t.lr - t.lr_final) * (1.0 + math.cos(math.pi * step / (total - 1)))
+    frac = min(1.0, max(0.0, (step - start) / (total - 1 - start)))
+    return t.lr_final + 0.5 * (t.lr - t.lr_final) * (1.0 + math.cos(math.pi * frac))
+
+
+def resolve_precision(precision: str, device: torch.device) -> str:
+    """fp32 or bf16: ``auto`` is bf16 on a GPU that supports it and on a CPU with native bf16
+    (AVX512-BF16 or AMX), where oneDNN's bf16 convolutions are about 1.5x faster than fp32."""
+    if precision != "auto":
+        return precision
+    if device.type == "cuda":
+        return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
+    native = any(getattr(torch.cpu, f, lambda: False)() for f in ("_is_avx512_bf16_supported", "_is_amx_tile_supported"))
+    return "bf16" if native else "fp32"
 
 
 def _rng_state() -> dict:
@@ -146,10 +179,14 @@ def _set_rng_state(state: dict) -> None:
 
 
 def _truncate_metrics(path: Path, step: int) -> None:
-    """Keep the metrics lines up to ``step`` (a resumed run rewrites what came after its checkpoint)."""
+    """Keep the metrics lines up to ``step`` (a resumed run rewrites what came after its checkpoint;
+    a run that starts at step 0 keeps nothing)."""
     if not path.is_file():
         return
     keep = []
+    if step == 0:
+        write_text_atomic(path, "")
+        return
     for line in path.read_text(encoding="utf-8").splitlines():
         try:
             if json.loads(line).get("step", 0) <= step:
@@ -169,29 +206,34 @@ class TrainedNetwork:
     step: int
     total_steps: int
     finished: bool
+    val: dict | None = None  # the last validation's figures
 
 
 class StopTraining(Exception):
     """Raised by a progress callback to stop after the current step (tests use it to simulate a kill)."""
 
 
-def train(cfg: TrainRunConfig, *, resume: bool = False, progress: Progress | None = None) -> list[TrainedNetwork]:
+def train(cfg: TrainRunConfig, *, resume: bool = False, progress: Progress | None = None,
+          validate: Validate | None = None) -> list[TrainedNetwork]:
     """Train every network of the config; returns them. Writes the run folder ``cfg.out`` (rank 0).
 
     resume: continue the checkpoints in ``cfg.out`` (the config must match the saved one except
     for RESUMABLE_CHANGES); without it, an existing run there is an error.
     progress: called on rank 0 after every step with {"network", "index", "count", "step", "total",
-    "phase", "loss", "images_per_s"}.
+    "phase", "loss", "images_per_s", "val"} (val: the latest validation, or None), and while the
+    crop cache is built with {"network", "cache": (done, total)}.
+    validate: the held-out validation (see the module docstring); None = none.
     """
     dist = setup_distributed(cfg.train.device)
     try:
-        return _train_all(cfg, dist, resume, progress)
+        return _train_all(cfg, dist, resume, progress, validate)
     finally:
         if dist.created_group:
             torch.distributed.destroy_process_group()
 
 
-def _train_all(cfg: TrainRunConfig, dist: Dist, resume: bool, progress: Progress | None) -> list[TrainedNetwork]:
+def _train_all(cfg: TrainRunConfig, dist: Dist, resume: bool, progress: Progress | None,
+               validate: Validate | None) -> list[TrainedNetwork]:
     if cfg.train.threads > 0:
         torch.set_num_threads(cfg.train.threads)
     elif dist.world > 1 and dist.device.type == "cpu":
@@ -202,7 +244,8 @@ def _train_all(cfg: TrainRunConfig, dist: Dist, resume: bool, progress: Progress
 
     out = Path(cfg.out)
     method = cfg.train.method
-    instances = index_instances(cfg.data, method)
+    holdout = cfg.val.holdout if cfg.val.every > 0 and not cfg.val.split else 0.0
+    instances = index_instances(cfg.data, method, holdout=holdout, part="train")
     specs = object_symmetries(cfg.data, instances)
     obj_ids = sorted(specs)
     if cfg.model.coord_scale_mm > 0:
@@ -221,140 +264,292 @@ def _train_all(cfg: TrainRunConfig, dist: Dist, resume: bool, progress: Progress
         _check_resume_config(load_yaml(saved_cfg), cfg, saved_cfg)
     if dist.world > 1:
         torch.distributed.barrier()  # every rank has checked the folder before rank 0 writes to it
+    precision = resolve_precision(cfg.train.precision, dist.device)
+    budgets = _read_budgets(out) if resume else {}
     if dist.main:
         out.mkdir(parents=True, exist_ok=True)
         if not saved_cfg.is_file():
             save_config(cfg, saved_cfg)
-        write_run_info(out, {
-            "method": method, "share_objects": cfg.train.share_objects, "input_size": cfg.crop.input_size,
-            "output_size": cfg.crop.input_size // 2,
-            "networks": [{"name": n, "objects": g, "symmetries": {str(o): spec_to_dict(specs[o]) for o in g},
-                          "coord_scale_mm": [scales[o] for o in g]} for n, g in zip(names, groups)]})
+        write_run_info(out, _run_info(cfg, method, precision, names, groups, specs, scales, budgets))
     if dist.world > 1:
         torch.distributed.barrier()
 
     results = []
     for index, (name, group) in enumerate(zip(names, groups)):
         insts = [i for i in instances if i.obj_id in set(group)]
-        results.append(_train_network(cfg, dist, name, index, len(groups), group, insts, specs, scales, resume,
-                                      progress))
+        net = _Network(cfg, dist, name, index, len(groups), group, insts, specs, scales, precision, progress, validate)
+        budget = budgets.get(name)
+        results.append(net.run(resume, budget, lambda b, n=name: _record_budget(out, n, b, budgets, cfg, method,
+                                                                                precision, names, groups, specs,
+                                                                                scales, dist)))
     return results
 
 
-def _train_network(cfg: TrainRunConfig, dist: Dist, name: str, index: int, count: int, obj_ids: list[int], instances,
-                   specs, scales, resume: bool, progress: Progress | None) -> TrainedNetwork:
-    out = Path(cfg.out)
-    method = cfg.train.method
-    ckpt_file, metrics_file = checkpoint_path(out, name), metrics_path(out, name)
-    torch.manual_seed(cfg.train.seed)
-    model = build_model(cfg.model, method, len(obj_ids), [scales[o] for o in obj_ids]).to(dist.device)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.train.lr, amsgrad=cfg.train.amsgrad)
-    ds = CropDataset(instances, obj_ids, specs, method, cfg.data, cfg.crop, cfg.augment, cfg.train.seed)
-    pre, total, per_epoch = phase_steps(cfg, len(ds), dist.world)
+def _run_info(cfg, method, precision, names, groups, specs, scales, budgets) -> dict:
+    nets = []
+    for n, g in zip(names, groups):
+        entry = {"name": n, "objects": g, "symmetries": {str(o): spec_to_dict(specs[o]) for o in g},
+                 "coord_scale_mm": [scales[o] for o in g]}
+        if n in budgets:
+            entry["budget"] = budgets[n]
+        nets.append(entry)
+    return {"method": method, "share_objects": cfg.train.share_objects, "input_size": cfg.crop.input_size,
+            "output_size": cfg.crop.input_size // 2, "precision": precision, "networks": nets}
 
-    step = 0
-    if resume and ckpt_file.is_file():
-        ckpt = read_checkpoint(ckpt_file, map_location=dist.device)
-        model.load_state_dict(ckpt["model"])
-        opt.load_state_dict(ckpt["optimizer"])
-        step = int(ckpt["step"])
-        _set_rng_state(ckpt["rng"])
-        if step >= total:
-            return TrainedNetwork(name, obj_ids, model, step, total, True)
+
+def _read_budgets(out: Path) -> dict:
+    """The step budgets that ``train.minutes`` fixed, per network name, from an existing run.json."""
+    p = out / "run.json"
+    if not p.is_file():
+        return {}
+    try:
+        info = json.loads(p.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError):
+        return {}
+    return {n["name"]: n["budget"] for n in info.get("networks", []) if "budget" in n}
+
+
+def _record_budget(out, name, budget, budgets, cfg, method, precision, names, groups, specs, scales, dist) -> None:
+    budgets[name] = budget
     if dist.main:
-        _truncate_metrics(metrics_file, step)
-    if dist.world > 1:
-        torch.distributed.barrier()
+        write_run_info(out, _run_info(cfg, method, precision, names, groups, specs, scales, budgets))
 
-    table = SymmetryTable.build([specs[o] for o in obj_ids], cfg.train.continuous_samples).to(dist.device)
 
-    def wrap(phase: int) -> torch.nn.Module:
-        """DDP around the model; phase 1 skips the uncertainty heads, so DDP must look for unused
-        parameters then (and only then: the search costs a graph traversal per step)."""
-        if dist.world == 1:
-            return model
-        return torch.nn.parallel.DistributedDataParallel(
-            model, device_ids=[dist.device.index] if dist.device.type == "cuda" else None,
-            find_unused_parameters=phase == 1)
+class _Network:
+    """One network's training: model, optimizer, data, the step function, validation, checkpoints."""
 
-    net_phase = 1 if step < pre else 2
-    net = wrap(net_phase)
-    coord_heads = ["seg", "star", "dash"] if method == "csl" else ["seg", "xyz"]
-    n_params = count_parameters(model)
+    def __init__(self, cfg: TrainRunConfig, dist: Dist, name: str, index: int, count: int, obj_ids: list[int],
+                 instances, specs, scales, precision: str, progress: Progress | None, validate: Validate | None):
+        self.cfg, self.dist, self.name, self.index, self.count = cfg, dist, name, index, count
+        self.obj_ids, self.specs, self.scales = obj_ids, specs, scales
+        self.precision, self.progress, self.validate = precision, progress, validate
+        self.method = cfg.train.method
+        out = Path(cfg.out)
+        self.ckpt_file, self.metrics_file = checkpoint_path(out, name), metrics_path(out, name)
+        torch.manual_seed(cfg.train.seed)
+        self.model = build_model(cfg.model, self.method, len(obj_ids), [scales[o] for o in obj_ids])
+        self.model = self.model.to(dist.device).to(memory_format=torch.channels_last)
+        self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.train.lr, amsgrad=cfg.train.amsgrad)
+        self.ds = CropDataset(instances, obj_ids, specs, self.method, cfg.data, cfg.crop, cfg.augment, cfg.train.seed)
+        self.table = SymmetryTable.build([specs[o] for o in obj_ids], cfg.train.continuous_samples).to(dist.device)
+        self.coord_heads = ["seg", "star", "dash"] if self.method == "csl" else ["seg", "xyz"]
+        self.last_val: dict | None = None
+        self.t_start, self.elapsed_before = time.perf_counter(), 0.0
 
-    last_plot = [time.monotonic()]
+    # -- pieces ------------------------------------------------------------------------------
 
-    def checkpoint(at: int) -> None:
+    def _open_cache(self) -> None:
+        cfg, dist = self.cfg, self.dist
+        if not cfg.data.cache:
+            return
+
+        def report(done: int, total: int) -> None:
+            if self.progress is not None:
+                self.progress({"network": self.name, "index": self.index, "count": self.count, "cache": (done, total)})
+
         if dist.main:
-            if at >= total or time.monotonic() - last_plot[0] > CURVES_EVERY_S:
-                plot_training(metrics_file, metrics_file.parent / "curves.png", f"{name} ({method})")
-                last_plot[0] = time.monotonic()
-            save_checkpoint(ckpt_file, {
-                "schema": "cslpose.checkpoint/1", "name": name, "step": at, "total_steps": total,
-                "pretrain_steps": pre, "finished": at >= total, "method": method, "obj_ids": obj_ids,
-                "symmetries": {str(o): spec_to_dict(specs[o]) for o in obj_ids},
-                "coord_scale_mm": [float(scales[o]) for o in obj_ids], "config": to_dict(cfg),
-                "model": model.state_dict(), "optimizer": opt.state_dict(), "rng": _rng_state(),
-                "world_size": dist.world, "parameters": n_params, "torch_version": str(torch.__version__)})
+            self.ds.cache = open_or_build(self.ds, cfg.data.dataset, cfg.data.split, cfg.data.cache_dir or None, report)
         if dist.world > 1:
             torch.distributed.barrier()
+            if not dist.main:
+                self.ds.cache = open_or_build(self.ds, cfg.data.dataset, cfg.data.split, cfg.data.cache_dir or None)
 
-    loader = make_loader(ds, cfg.data, cfg.train.batch_size, step, total, dist.rank, dist.world)
-    model.train()
-    acc: dict[str, float] = {}
-    acc_n, wait_s, busy_s, ips = 0, 0.0, 0.0, 0.0
-    t_last = time.perf_counter()
-    it = iter(loader)
-    while step < total:
-        t0 = time.perf_counter()
-        batch = next(it)
-        t1 = time.perf_counter()
-        batch = {k: v.to(dist.device, non_blocking=True) for k, v in batch.items()}
+    def _step(self, net: torch.nn.Module, model: CslNet, opt, batch: dict, step: int, pre: int, total: int) -> dict:
+        """One optimizer update; returns the detached losses."""
+        dev = self.dist.device
+        batch = {k: v.to(dev, non_blocking=True) for k, v in batch.items()}
+        image = batch["image"].contiguous(memory_format=torch.channels_last)
         phase = 1 if step < pre else 2
-        if phase != net_phase:
-            net, net_phase = wrap(phase), phase
-        outputs = net(batch["image"], batch["obj_index"], None if phase >= 2 else coord_heads)
+        with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=self.precision == "bf16"):
+            outputs = net(image, batch["obj_index"], None if phase >= 2 else self.coord_heads)
         scale = model.coord_scale_mm[batch["obj_index"]]
-        losses = compute_losses(outputs, batch, method, phase, table, cfg.loss, scale)
-        lr = lr_at(cfg, step, total)
+        losses = compute_losses(outputs, batch, self.method, phase, self.table, self.cfg.loss, scale)
+        lr = lr_at(self.cfg, step, total)
         for group in opt.param_groups:
             group["lr"] = lr
         opt.zero_grad(set_to_none=True)
         losses["loss"].backward()
         opt.step()
-        step += 1
-        t2 = time.perf_counter()
-        wait_s += t1 - t0
-        busy_s += t2 - t0
-        dt = t2 - t_last
-        t_last = t2
-        n_img = cfg.train.batch_size * dist.world
-        ips = n_img / dt if ips == 0 else 0.9 * ips + 0.1 * n_img / dt
-        for k, v in losses.items():
-            acc[k] = acc.get(k, 0.0) + float(v.detach())
-        acc_n += 1
-        if step % cfg.train.log_every == 0 or step == total:
-            means = {k: v / acc_n for k, v in acc.items()}
+        return losses
+
+    def _measure_speed(self) -> tuple[float, float]:
+        """Seconds per step of phase 1 and of phase 2, timed on a thrown-away copy of the network
+        that trains on the run's first batches (loading included)."""
+        model = copy.deepcopy(self.model)
+        opt = torch.optim.Adam(model.parameters(), lr=self.cfg.train.lr, amsgrad=self.cfg.train.amsgrad)
+        model.train()
+        seconds = []
+        for pre in (SPEED_STEPS, 0):  # phase 1 (every step before pre), then phase 2
+            loader = make_loader(self.ds, self.cfg.data, self.cfg.train.batch_size, 0, SPEED_STEPS, self.dist.rank,
+                                 self.dist.world)
+            t0 = time.perf_counter()
+            for k, batch in enumerate(loader):
+                if k == SPEED_WARMUP:
+                    t0 = time.perf_counter()
+                self._step(model, model, opt, batch, 0, pre, SPEED_STEPS)
+            seconds.append((time.perf_counter() - t0) / (SPEED_STEPS - SPEED_WARMUP))
+        return seconds[0], seconds[1]
+
+    def _run_validation(self, step: int) -> None:
+        if self.validate is None or not self.dist.main:
+            return
+        elapsed = time.perf_counter() - self.t_start
+        t0 = time.perf_counter()
+        self.model.eval()
+        try:
+            with torch.no_grad():
+                res = self.validate(self.name, self.model, self.obj_ids, step)
+        finally:
+            self.model.train()
+        res["seconds"] = round(time.perf_counter() - t0, 2)
+        res["elapsed_s"] = round(elapsed + self.elapsed_before, 1)  # training wall time so far (resumed runs: summed)
+        self.last_val = res
+        self._append_metrics({"step": step, "val": res})
+
+    def _append_metrics(self, line: dict) -> None:
+        self.metrics_file.parent.mkdir(parents=True, exist_ok=True)
+        with open(self.metrics_file, "a", encoding="utf-8") as f:
+            f.write(json.dumps(line) + "\n")
+
+    def _budget(self, t_start: float) -> dict:
+        """Fix the step count of ``train.minutes`` from the measured speed (see the module docstring)."""
+        t = self.cfg.train
+        s1, s2 = self._measure_speed()
+        f1 = t.pretrain / (t.pretrain + t.finetune)
+        val_s = self.last_val["seconds"] if self.last_val else 0.0
+        every = self.cfg.val.every if self.validate is not None else 0
+        per_step = f1 * s1 + (1 - f1) * s2 + (val_s / every if every else 0.0)
+        left = t.minutes * 60.0 / self.count - (time.perf_counter() - t_start) - val_s
+        total = max(1, int(left / per_step))
+        if self.dist.world > 1:  # every rank takes rank 0's count
+            n = torch.tensor([total], dtype=torch.long, device=self.dist.device)
+            torch.distributed.broadcast(n, 0)
+            total = int(n.item())
+        return {"minutes": round(t.minutes / self.count, 4), "steps": total, "pretrain_steps": int(round(total * f1)),
+                "seconds_per_step": [round(s1, 5), round(s2, 5)], "validation_seconds": val_s}
+
+    # -- the loop ----------------------------------------------------------------------------
+
+    def run(self, resume: bool, budget: dict | None, record_budget: Callable[[dict], None]) -> TrainedNetwork:
+        cfg, dist, model, opt = self.cfg, self.dist, self.model, self.opt
+        step = 0
+        if resume and self.ckpt_file.is_file():
+            ckpt = read_checkpoint(self.ckpt_file, map_location=dist.device)
+            model.load_state_dict(ckpt["model"])
+            opt.load_state_dict(ckpt["optimizer"])
+            step = int(ckpt["step"])
+            _set_rng_state(ckpt["rng"])
+            vals = [r["val"] for r in read_metrics(self.metrics_file) if "val" in r and r["step"] <= step] \
+                if self.metrics_file.is_file() else []
+            self.last_val = vals[-1] if vals else None
+            if ckpt.get("finished"):
+                return TrainedNetwork(self.name, self.obj_ids, model, step, int(ckpt["total_steps"]), True,
+                                      self.last_val)
+        if dist.main:
+            _truncate_metrics(self.metrics_file, step)
+        if dist.world > 1:
+            torch.distributed.barrier()
+        self._open_cache()
+        t_start = self.t_start = time.perf_counter()
+        self.elapsed_before = self.last_val["elapsed_s"] if self.last_val and "elapsed_s" in self.last_val else 0.0
+        if step == 0:
+            self._run_validation(0)
             if dist.world > 1:
-                keys = sorted(means)
-                vec = torch.tensor([means[k] for k in keys], dtype=torch.float64, device=dist.device)
-                torch.distributed.all_reduce(vec)
-                means = dict(zip(keys, (vec / dist.world).tolist()))
+                torch.distributed.barrier()
+        if cfg.train.minutes > 0:
+            if budget is None:
+                budget = self._budget(t_start)
+                record_budget(budget)
+            pre, total = budget["pretrain_steps"], budget["steps"]
+            per_epoch = len(self.ds) / (cfg.train.batch_size * dist.world)
+        else:
+            pre, total, per_epoch = phase_steps(cfg, len(self.ds), dist.world)
+        if step >= total:
+            return TrainedNetwork(self.name, self.obj_ids, model, step, total, True)
+
+        def wrap(phase: int) -> torch.nn.Module:
+            """DDP around the model; phase 1 skips the uncertainty heads, so DDP must look for unused
+            parameters then (and only then: the search costs a graph traversal per step)."""
+            if dist.world == 1:
+                return model
+            return torch.nn.parallel.DistributedDataParallel(
+                model, device_ids=[dist.device.index] if dist.device.type == "cuda" else None,
+                find_unused_parameters=phase == 1)
+
+        net_phase = 1 if step < pre else 2
+        net = wrap(net_phase)
+        n_params = count_parameters(model)
+        last_plot = [time.monotonic()]
+        title = f"{self.name} ({self.method})"
+
+        def checkpoint(at: int) -> None:
             if dist.main:
-                line = {"step": step, "epoch": round(step / per_epoch, 4), "phase": phase,
-                        **{k: round(v, 6) for k, v in sorted(means.items())}, "lr": lr,
-                        "images_per_s": round(ips, 2), "loader_frac": round(wait_s / max(busy_s, 1e-9), 4),
-                        "world_size": dist.world}
-                metrics_file.parent.mkdir(parents=True, exist_ok=True)
-                with open(metrics_file, "a", encoding="utf-8") as f:
-                    f.write(json.dumps(line) + "\n")
-            acc, acc_n, wait_s, busy_s = {}, 0, 0.0, 0.0
-        if step % cfg.train.checkpoint_every == 0 or step == total:
-            checkpoint(step)
-        if dist.main and progress is not None:
-            progress({"network": name, "index": index, "count": count, "step": step, "total": total,
-                      "phase": phase, "loss": float(losses["loss"].detach()), "images_per_s": ips})
-    return TrainedNetwork(name, obj_ids, model, step, total, step >= total)
+                if at >= total or time.monotonic() - last_plot[0] > CURVES_EVERY_S:
+                    plot_training(self.metrics_file, self.metrics_file.parent / "curves.png", title)
+                    last_plot[0] = time.monotonic()
+                save_checkpoint(self.ckpt_file, {
+                    "schema": "cslpose.checkpoint/1", "name": self.name, "step": at, "total_steps": total,
+                    "pretrain_steps": pre, "finished": at >= total, "method": self.method, "obj_ids": self.obj_ids,
+                    "symmetries": {str(o): spec_to_dict(self.specs[o]) for o in self.obj_ids},
+                    "coord_scale_mm": [float(self.scales[o]) for o in self.obj_ids], "config": to_dict(cfg),
+                    "model": model.state_dict(), "optimizer": opt.state_dict(), "rng": _rng_state(),
+                    "world_size": dist.world, "parameters": n_params, "torch_version": str(torch.__version__)})
+            if dist.world > 1:
+                torch.distributed.barrier()
+
+        loader = make_loader(self.ds, cfg.data, cfg.train.batch_size, step, total, dist.rank, dist.world)
+        model.train()
+        acc: dict[str, float] = {}
+        acc_n, wait_s, busy_s, ips = 0, 0.0, 0.0, 0.0
+        t_last = time.perf_counter()
+        it = iter(loader)
+        while step < total:
+            t0 = time.perf_counter()
+            batch = next(it)
+            t1 = time.perf_counter()
+            phase = 1 if step < pre else 2
+            if phase != net_phase:
+                net, net_phase = wrap(phase), phase
+            losses = self._step(net, model, opt, batch, step, pre, total)
+            lr = lr_at(cfg, step, total)
+            step += 1
+            t2 = time.perf_counter()
+            wait_s += t1 - t0
+            busy_s += t2 - t0
+            dt = t2 - t_last
+            t_last = t2
+            n_img = cfg.train.batch_size * dist.world
+            ips = n_img / dt if ips == 0 else 0.9 * ips + 0.1 * n_img / dt
+            for k, v in losses.items():
+                if k != "loss":
+                    acc[k] = acc.get(k, 0.0) + float(v)
+            acc["loss"] = acc.get("loss", 0.0) + float(losses["loss"].detach())
+            acc_n += 1
+            if step % cfg.train.log_every == 0 or step == total:
+                means = {k: v / acc_n for k, v in acc.items()}
+                if dist.world > 1:
+                    keys = sorted(means)
+                    vec = torch.tensor([means[k] for k in keys], dtype=torch.float64, device=dist.device)
+                    torch.distributed.all_reduce(vec)
+                    means = dict(zip(keys, (vec / dist.world).tolist()))
+                if dist.main:
+                    self._append_metrics({
+                        "step": step, "epoch": round(step / per_epoch, 4), "phase": phase,
+                        **{k: round(v, 6) for k, v in sorted(means.items())}, "lr": lr, "images_per_s": round(ips, 2),
+                        "loader_frac": round(wait_s / max(busy_s, 1e-9), 4), "world_size": dist.world})
+                acc, acc_n, wait_s, busy_s = {}, 0, 0.0, 0.0
+            if cfg.val.every > 0 and (step % cfg.val.every == 0 or step == total):
+                self._run_validation(step)
+                if dist.world > 1:
+                    torch.distributed.barrier()
+                t_last = time.perf_counter()
+            if step % cfg.train.checkpoint_every == 0 or step == total:
+                checkpoint(step)
+            if dist.main and self.progress is not None:
+                self.progress({"network": self.name, "index": self.index, "count": self.count, "step": step,
+                               "total": total, "phase": phase, "loss": float(losses["loss"].detach()),
+                               "images_per_s": ips, "val": self.last_val})
+        return TrainedNetwork(self.name, self.obj_ids, model, step, total, step >= total, self.last_val)
 
 
 def saved_config(run_dir: str | Path) -> TrainRunConfig:

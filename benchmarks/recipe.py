@@ -1,0 +1,188 @@
+"""The CPU training recipe, one choice at a time: held-out quality at equal wall time.
+
+Every variant is `configs/cpu.yaml` (the recipe) with one change (`--set` overrides), trained for
+the same `--minutes` on the 6-DoF benchmark's data (objects 1, 2, 4; `benchmarks/sixdof.py`
+builds them) and validated on its `val_synth` split every `val.every` steps. The figures are the
+last validation's: star error as a fraction of the best constant output's (`star_ratio`, below 1 =
+better than a constant), dash ratio, segmentation IoU, and AR_MSSD/AR_MSPD of poses from GT boxes
+(`ar_pose`, RGB). `before` is the recipe this project trained with before (the committed 6-DoF
+benchmark's settings). Writes docs/results/recipe.md, docs/results/recipe.json and
+docs/images/recipe-curves.png.
+
+    .venv/bin/python benchmarks/recipe.py                      # every variant (~80 min on 2 cores)
+    .venv/bin/python benchmarks/recipe.py --only recipe,before --minutes 3
+    .venv/bin/python benchmarks/recipe.py --report-only
+
+Two runs go side by side (`--parallel 2`), each with one torch thread, so both get the same share of
+the machine; a rerun skips finished runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+from pathlib import Path
+
+from sixdof import ROOT, _command_lines, _finished, _row, cslpose_parallel, prepare_data
+
+#: name -> (what changes, --set overrides of configs/cpu.yaml)
+VARIANTS: dict[str, tuple[str, list[str]]] = {
+    "recipe": ("configs/cpu.yaml as committed", []),
+    "before": ("the earlier recipe: SELU, full-scale output init, amodal box, visib > 0.1, lr 1e-3 cosine from "
+               "step 0 to 1e-5, fp32, a fresh crop per sample read from the images",
+               ["model.activation=selu", "model.output_init=1.0", "crop.box=obj", "data.min_visib_fract=0.1",
+                "train.lr=0.001", "train.warmup_steps=0", "train.decay_start=0.0", "train.lr_final=0.00001",
+                "train.precision=fp32", "data.cache=false", "data.crop_variants=0"]),
+    "selu": ("SELU + LeCun init instead of ReLU + He init", ["model.activation=selu"]),
+    "batchnorm": ("BatchNorm after every conv", ["model.norm=batch"]),
+    "output-init-1": ("output layers at full scale (no x 0.01)", ["model.output_init=1.0"]),
+    "amodal-box": ("crops around the amodal box (bbox_obj) instead of the visible one", ["crop.box=obj"]),
+    "visib-0.1": ("instances with visib_fract > 0.1 instead of 0.3", ["data.min_visib_fract=0.1"]),
+    "lr-1e-3": ("lr 1e-3 instead of 3e-3", ["train.lr=0.001"]),
+    "decay-from-start": ("cosine decay from the end of the warm-up (no hold)", ["train.decay_start=0.0"]),
+    "fp32": ("fp32 instead of bf16 autocast", ["train.precision=fp32"]),
+    "fresh-crops": ("a fresh crop per sample, read from the images (no cache, no fixed variants)",
+                    ["data.cache=false", "data.crop_variants=0"]),
+    "variants-2": ("2 crop variants per instance instead of 8", ["data.crop_variants=2"]),
+    "per-object": ("one network per object (the budget split between them)", ["train.share_objects=false"]),
+    "wider": ("a 2x wider network", ["model.widths=[32,64,96,128]", "model.growth=[16,16,32,32]",
+                                     "model.decoder_widths=[96,64,32]", "model.decoder_growth=[32,16,16]"]),
+    "l1": ("l1 coordinate loss instead of l2", ["loss.coord=l1"]),
+    "batch-32": ("batch 32 instead of 16", ["train.batch_size=32"]),
+}
+KEYS = ("star_ratio", "dash_ratio", "seg_iou", "ar_mssd", "ar_mspd", "ar_pose")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--work", type=Path, default=ROOT / "bench-sixdof")
+    ap.add_argument("--minutes", type=float, default=10.0)
+    ap.add_argument("--only", default="", help="comma-separated variant names (default: all)")
+    ap.add_argument("--parallel", type=int, default=2)
+    ap.add_argument("--val-every", type=int, default=1000)
+    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "results" / "recipe.md")
+    ap.add_argument("--report-only", action="store_true")
+    args = ap.parse_args()
+    names = [n for n in args.only.split(",") if n] or list(VARIANTS)
+    unknown = sorted(set(names) - set(VARIANTS))
+    if unknown:
+        raise SystemExit(f"unknown variants {unknown}; known: {', '.join(VARIANTS)}")
+    work, data = args.work.resolve(), args.work.resolve() / "data"
+    log = work / "recipe-commands.jsonl"
+    work.mkdir(parents=True, exist_ok=True)
+    if not args.report_only:
+        prepare_data(data, log)
+        todo = []
+        for name in names:
+            run = run_dir(work, name, args.minutes)
+            if _finished(run):
+                continue
+            sets = ["data.objects=[1,2,4]", "val.split=val_synth", f"val.every={args.val_every}",
+                    *(["train.threads=1"] if args.parallel > 1 else []), *VARIANTS[name][1]]
+            todo.append(["train", ROOT / "configs" / "cpu.yaml", "--out", run, "--dataset", data, "--minutes",
+                         args.minutes, *(x for kv in sets for x in ("--set", kv)),
+                         *(["--resume"] if (run / "run.json").exists() else [])])
+        cslpose_parallel(todo, log, args.parallel)
+    write_report(args, work, log, names)
+
+
+def run_dir(work: Path, name: str, minutes: float) -> Path:
+    return work / "recipe" / f"{name}-{minutes:g}min"
+
+
+def curves(run: Path) -> list[dict]:
+    """The validation lines of every network of a run (several for per-object networks)."""
+    info = json.loads((run / "run.json").read_text())
+    out = []
+    for net in info["networks"]:
+        path = run / net["name"] / "metrics.jsonl"
+        if path.is_file():
+            out.append([dict(json.loads(x)["val"], step=json.loads(x)["step"]) for x in path.read_text().splitlines()
+                        if x.strip() and "val" in json.loads(x)])
+    return out
+
+
+def summarise(run: Path) -> dict | None:
+    """The last validation (instance-weighted mean over the run's networks) and the steps."""
+    if not (run / "run.json").is_file():
+        return None
+    nets = [c for c in curves(run) if c]
+    if not nets:
+        return None
+    last = [c[-1] for c in nets]
+    n = sum(v["instances"] for v in last)
+    res = {k: round(sum(v[k] * v["instances"] for v in last) / n, 4) for k in KEYS if all(k in v for v in last)}
+    res["steps"] = sum(v["step"] for v in last)
+    res["minutes"] = round(sum(v.get("elapsed_s", 0) for v in last) / 60, 1)
+    return res
+
+
+def write_report(args, work: Path, log: Path, names: list[str]) -> None:
+    rows = []
+    for name in VARIANTS:
+        s = summarise(run_dir(work, name, args.minutes))
+        if s is not None:
+            rows.append({"variant": name, "change": VARIANTS[name][0], "overrides": VARIANTS[name][1], **s})
+    json_path = args.out.with_suffix(".json")
+    json_path.write_text(json.dumps(rows, indent=1) + "\n")
+    head = ["variant", "change", "steps", "star / const", "dash / const", "seg IoU", "AR_MSSD", "AR_MSPD"]
+    table = [_row(head), _row(["---"] * len(head))]
+    for r in rows:
+        table.append(_row([f"`{r['variant']}`", r["change"], r["steps"], *(r.get(k, "") for k in KEYS[:5])]))
+    picture = ROOT / "docs" / "images" / "recipe-curves.png"
+    _plot(work, args.minutes, [r["variant"] for r in rows], picture)
+    lines = ["# The CPU training recipe: one change at a time, at equal wall time", "",
+             f"Each variant is `configs/cpu.yaml` with one change, trained for {args.minutes:g} minutes "
+             f"(`cslpose train --minutes {args.minutes:g}`) on the 6-DoF benchmark's data (built-in objects 1, 2, 4; "
+             "2,000 training images), one network shared by the objects, two runs side by side with one torch "
+             "thread each. Figures of the last held-out validation (300 instances of `val_synth`, GT boxes with a "
+             "5 % jitter): star and dash error as a fraction of the best constant output's (below 1 = better than "
+             "a constant), segmentation IoU, AR_MSSD and AR_MSPD of RGB poses. Steps differ at equal time because "
+             "the variants differ in speed. Figures also in `docs/results/recipe.json`.", "", *table, "",
+             "![held-out star error / constant against training minutes](../images/recipe-curves.png)", "",
+             "## Machine and commands", "",
+             f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}. Reproduce: "
+             "`.venv/bin/python benchmarks/recipe.py`, which ran:", "", "```", *_command_lines(log), "```", ""]
+    from sixdof import ANALYSIS_MARK
+
+    old = args.out.read_text(encoding="utf-8") if args.out.is_file() else ""
+    lines += [ANALYSIS_MARK, old.split(ANALYSIS_MARK, 1)[1].lstrip("\n") if ANALYSIS_MARK in old else ""]
+    args.out.write_text("\n".join(lines))
+    print("\n".join(table))
+    print(f"-> {args.out}, {json_path}, {picture}")
+
+
+def _plot(work: Path, minutes: float, names: list[str], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4))
+    for name in names:
+        nets = curves(run_dir(work, name, minutes))
+        if len(nets) != 1:
+            continue  # per-object runs have one curve per network
+        c = nets[0]
+        t = [v.get("elapsed_s", 0) / 60 for v in c]
+        style = {"lw": 2.2, "color": "k"} if name == "recipe" else {"lw": 1.0}
+        axes[0].plot(t, [v["star_ratio"] for v in c], label=name, **style)
+        axes[1].plot(t, [v.get("ar_pose", float("nan")) for v in c], label=name, **style)
+    axes[0].axhline(1.0, color="k", ls=":", lw=0.8)
+    axes[0].set_ylim(0, 1.4)
+    axes[0].set_title("held-out star error / best constant's")
+    axes[1].set_title("held-out (AR_MSSD + AR_MSPD) / 2, RGB, GT boxes")
+    for ax in axes:
+        ax.set_xlabel("training minutes (one core each)")
+        ax.grid(alpha=0.3)
+    axes[1].legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    main()

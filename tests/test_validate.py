@@ -1,0 +1,91 @@
+"""Held-out validation: a run that learns beats the best constant output, one that cannot does not."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from cslpose_cli.config import DataConfig, load_train_config
+from cslpose_cli.nn import data as D
+from cslpose_cli.nn.train import train
+from cslpose_cli.validate import Validator, beaten_constant
+
+torch.set_num_threads(1)
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+#: Training crops that are exactly the validation crops (GT visible box, scale 1, no jitter, no
+#: augmentation), validated on the training split itself: a network that learns must beat a constant.
+MEMORISE = ["data.objects=[4]", "data.min_visib_fract=0.3", "crop.scale_std=0", "crop.shift_std=0", "val.jitter=0",
+            "augment.enabled=false", "data.crop_variants=1", "val.split=train_synth", "train.batch_size=4",
+            "train.unit=steps", "train.threads=1", "data.workers=0", "train.warmup_steps=20", "train.decay_start=0.6",
+            "train.log_every=10"]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    """8 images of 128 x 96 of the built-in objects, rendered and encoded by the real commands."""
+    from conftest import run_cli
+
+    root = tmp_path_factory.mktemp("val") / "ds"
+    run_cli("models", "builtin", root, check=True)
+    run_cli("render-gt", root / "models", "--out", root, "-n", "8", "--size", "128x96", "--distance", "250-350",
+            "-j", "1", check=True)
+    run_cli("encode", root, "--split", "train_synth", "-j", "1", check=True)
+    return root
+
+
+def test_held_out_images_are_left_out_of_training(dataset):
+    data = DataConfig(dataset=str(dataset), min_visib_fract=0.0)
+    every = D.index_instances(data, "csl")
+    train_part = D.index_instances(data, "csl", holdout=0.25, part="train")
+    val_part = D.index_instances(data, "csl", holdout=0.25, part="val")
+    key = lambda i: (i.scene_id, i.im_id, i.gt_id)  # noqa: E731
+    assert {i.im_id for i in val_part} == {6, 7}  # the last quarter of the scene's images
+    assert set(map(key, train_part)) | set(map(key, val_part)) == set(map(key, every))
+    assert not set(map(key, train_part)) & set(map(key, val_part))
+
+
+def test_a_run_that_learns_beats_the_constant_and_one_that_cannot_does_not(dataset, tmp_path, cli):
+    base = [a for kv in MEMORISE for a in ("--set", kv)]
+    ok = cli("train", CONFIGS / "cpu.yaml", "--dataset", dataset, "--out", tmp_path / "ok", *base,
+             "--set", "train.pretrain=200", "--set", "train.finetune=20", "--set", "val.every=110")
+    assert ok.returncode == 0, ok.stderr
+    lines = [json.loads(x) for x in (tmp_path / "ok" / "shared" / "metrics.jsonl").read_text().splitlines()]
+    vals = [(x["step"], x["val"]) for x in lines if "val" in x]
+    assert [s for s, _ in vals] == [0, 110, 220]  # step 0, every val.every, the end
+    first, last = vals[0][1], vals[-1][1]
+    assert first["star_ratio"] > 1.0 and last["star_ratio"] < 0.5, (first, last)
+    assert last["seg_iou"] > first["seg_iou"] and last["instances"] > 0
+    assert 0.0 <= last["ar_mssd"] <= 1.0 and 0.0 <= last["ar_mspd"] <= 1.0
+    assert "not below the best constant" not in ok.stderr and "x const" in ok.stdout
+    assert (tmp_path / "ok" / "shared" / "curves.png").stat().st_size > 1000
+
+    stuck = cli("train", CONFIGS / "cpu.yaml", "--dataset", dataset, "--out", tmp_path / "stuck", *base,
+                "--set", "train.pretrain=4", "--set", "train.finetune=0", "--set", "val.every=2",
+                "--set", "train.lr=1e-12")
+    assert stuck.returncode == 0, stuck.stderr
+    last = [json.loads(x) for x in (tmp_path / "stuck" / "shared" / "metrics.jsonl").read_text().splitlines()][-1]
+    assert last["val"]["star_ratio"] >= 1.0 and beaten_constant(last["val"]) is False
+    assert "shared: the held-out coordinate error is not below the best constant output's" in stuck.stderr
+
+
+@pytest.mark.parametrize("method", ["pmos", "plain"])
+def test_baselines_are_scored_to_their_targets(dataset, tmp_path, method):
+    cfg = load_train_config(CONFIGS / f"cpu-{method}.yaml", [f"data.dataset={dataset}", f"out={tmp_path / 'r'}",
+                                                             *MEMORISE, "train.pretrain=2", "train.finetune=0",
+                                                             "val.every=2", "val.pose=false"])
+    (net,) = train(cfg, validate=Validator(cfg))
+    assert set(net.val) >= {"xyz", "xyz_const", "xyz_ratio", "seg_iou"} and "ar_mssd" not in net.val
+    assert np.isfinite(net.val["xyz_ratio"])
+
+
+def test_no_held_out_instance_is_reported_not_fatal(dataset, tmp_path):
+    cfg = load_train_config(CONFIGS / "cpu.yaml", [f"data.dataset={dataset}", f"out={tmp_path / 'r'}", *MEMORISE,
+                                                   "train.pretrain=1", "train.finetune=0", "val.every=1",
+                                                   "val.split=''", "val.holdout=0.01"])
+    (net,) = train(cfg, validate=Validator(cfg))  # 1 % of 8 images is none
+    assert net.val == {"instances": 0, "seconds": net.val["seconds"], "elapsed_s": net.val["elapsed_s"]}
+    assert beaten_constant(net.val) is None
