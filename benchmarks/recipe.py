@@ -9,7 +9,7 @@ better than a constant), dash ratio, segmentation IoU, and AR_MSSD/AR_MSPD of po
 benchmark's settings). Writes docs/results/recipe.md, docs/results/recipe.json and
 docs/images/recipe-curves.png.
 
-    .venv/bin/python benchmarks/recipe.py                      # every variant (~80 min on 2 cores)
+    .venv/bin/python benchmarks/recipe.py                      # every variant (~105 min on 2 cores)
     .venv/bin/python benchmarks/recipe.py --only recipe,before --minutes 3
     .venv/bin/python benchmarks/recipe.py --report-only
 
@@ -30,17 +30,20 @@ from sixdof import ROOT, _command_lines, _finished, _row, cslpose_parallel, prep
 #: name -> (what changes, --set overrides of configs/cpu.yaml)
 VARIANTS: dict[str, tuple[str, list[str]]] = {
     "recipe": ("configs/cpu.yaml as committed", []),
-    "before": ("the earlier recipe: SELU, full-scale output init, amodal box, visib > 0.1, lr 1e-3 cosine from "
-               "step 0 to 1e-5, fp32, a fresh crop per sample read from the images",
-               ["model.activation=selu", "model.output_init=1.0", "crop.box=obj", "data.min_visib_fract=0.1",
-                "train.lr=0.001", "train.warmup_steps=0", "train.decay_start=0.0", "train.lr_final=0.00001",
-                "train.precision=fp32", "data.cache=false", "data.crop_variants=0"]),
-    "selu": ("SELU + LeCun init instead of ReLU + He init", ["model.activation=selu"]),
-    "batchnorm": ("BatchNorm after every conv", ["model.norm=batch"]),
+    "before": ("the earlier recipe: SELU without normalisation, full-scale output init, amodal box, visib > 0.1, "
+               "lr 1e-3 cosine from step 0 to 1e-5, fp32, a fresh crop per sample read from the images",
+               ["model.norm=none", "model.activation=selu", "model.output_init=1.0", "crop.box=obj",
+                "data.min_visib_fract=0.1", "train.lr=0.001", "train.warmup_steps=0", "train.decay_start=0.0",
+                "train.lr_final=0.00001", "train.precision=fp32", "data.cache=false", "data.crop_variants=0"]),
+    "no-norm": ("no normalisation (ReLU alone)", ["model.norm=none"]),
+    "selu-no-norm": ("SELU + LeCun init, no normalisation (the authors' network)",
+                     ["model.norm=none", "model.activation=selu"]),
+    "groupnorm": ("GroupNorm instead of BatchNorm", ["model.norm=group"]),
     "output-init-1": ("output layers at full scale (no x 0.01)", ["model.output_init=1.0"]),
     "amodal-box": ("crops around the amodal box (bbox_obj) instead of the visible one", ["crop.box=obj"]),
     "visib-0.1": ("instances with visib_fract > 0.1 instead of 0.3", ["data.min_visib_fract=0.1"]),
     "lr-1e-3": ("lr 1e-3 instead of 3e-3", ["train.lr=0.001"]),
+    "lr-1e-2": ("lr 1e-2 instead of 3e-3", ["train.lr=0.01"]),
     "decay-from-start": ("cosine decay from the end of the warm-up (no hold)", ["train.decay_start=0.0"]),
     "fp32": ("fp32 instead of bf16 autocast", ["train.precision=fp32"]),
     "fresh-crops": ("a fresh crop per sample, read from the images (no cache, no fixed variants)",
@@ -51,6 +54,9 @@ VARIANTS: dict[str, tuple[str, list[str]]] = {
                                      "model.decoder_widths=[96,64,32]", "model.decoder_growth=[32,16,16]"]),
     "l1": ("l1 coordinate loss instead of l2", ["loss.coord=l1"]),
     "batch-32": ("batch 32 instead of 16", ["train.batch_size=32"]),
+    "no-augment": ("no photometric augmentation", ["augment.enabled=false"]),
+    "late-phase-2": ("phase 2 (the uncertainty NLLs) in the last 20 % of the steps instead of 60 %",
+                     ["train.pretrain=8000", "train.finetune=2000"]),
 }
 KEYS = ("star_ratio", "dash_ratio", "seg_iou", "ar_mssd", "ar_mspd", "ar_pose")
 

@@ -46,7 +46,7 @@ model:
   decoder_growth: [16, 8, 8]      # growth per decoder level
   decoders: shared                # separate = one decoder per head (as the authors); shared = one trunk (cheaper)
   coord_scale_mm: 0               # mm per unit of the coordinate outputs; 0 = the object's radius from the data
-  norm: none                      # normalisation after every conv: none, batch or group
+  norm: batch                     # normalisation after every conv: batch, group or none
   activation: relu                # relu (He init) or selu (LeCun init, as the authors)
   output_init: 0.01               # initial scale of the seg/coordinate output layers (1 = full: per-pixel noise at step 0)
 

@@ -1,10 +1,11 @@
-# cslpose train configs/demo.yaml -- the network `cslpose demo` ships: the cpu preset with ONE network
-# shared by the six built-in objects (one small file to ship). `cslpose demo --train` retrains it:
-#   cslpose models builtin data/demo && cslpose render-gt data/demo/models --out data/demo -n 1500 --size 400x300
-#   cslpose encode data/demo --split train_synth && cslpose train configs/demo.yaml
+# cslpose train configs/demo.yaml -- the network `cslpose demo` ships: the cpu preset (configs/cpu.yaml, its
+# recipe measured in docs/results/recipe.md) with ONE network shared by the six built-in objects, trained
+# for 60 minutes. `cslpose demo --train` retrains it; by hand:
+#   cslpose models builtin data/demo && cslpose render-gt data/demo/models --out data/demo -n 1500 --size 400x300 --distance 450-850
+#   cslpose encode data/demo --split train_synth && cslpose train configs/demo.yaml --minutes 60
 # Any key can be overridden on the command line: --set train.batch_size=8 --set data.objects=[1,2]
 
-out: runs/demo                    # run folder: config.yaml, run.json, NAME/checkpoint.pt, NAME/metrics.jsonl
+out: runs/demo                    # run folder: config.yaml, run.json, NAME/checkpoint.pt, NAME/metrics.jsonl, NAME/curves.png
 
 data:
   dataset: data/demo              # BOP dataset root (holds SPLIT/); relative to the current folder
@@ -12,14 +13,19 @@ data:
   objects: null                   # object ids to train, e.g. [1, 2]; null = every object in the split
   models_info: ""                 # models_info.json for the symmetries; "" = read them from the csl/ maps' headers
   image: auto                     # auto (rgb/ if present, else gray/), rgb or gray
-  min_visib_fract: 0.1            # use instances whose visible fraction is above this
-  crops_per_instance: 1           # crops per instance per epoch (the paper used 10), each drawn afresh
-  workers: 1                      # DataLoader worker processes (0 = load in the training process)
+  min_visib_fract: 0.3            # use instances whose visible fraction is above this
+  crops_per_instance: 1           # crops per instance per epoch (the paper used 10)
+  crop_variants: 8                # fixed random crops per instance, used in turn (0 = a fresh crop every time)
+  cache: true                     # cut the variants once into DATASET/cslpose-cache (memory-mapped; reused by later runs)
+  cache_dir: ""                   # where caches live; "" = DATASET/cslpose-cache
+  workers: 0                      # DataLoader worker processes; 0 = batches prepared in a thread of the trainer
+                                  # (from the cache that is faster here than a worker process)
   prefetch: 4                     # batches each worker prepares ahead
 
 crop:
   input_size: 64                  # network input side in pixels (multiple of 16); outputs are half of it
-  scale_mean: 1.0                 # crop side = s * max(w, h) of the amodal box, s ~ max(N(mean, std), min)
+  box: visib                      # centre crops on the visible box (what a detector sees) or the amodal one (obj)
+  scale_mean: 1.0                 # crop side = s * max(w, h) of the box, s ~ max(N(mean, std), min)
   scale_std: 0.2
   scale_min: 0.6
   shift_std: 0.1                  # crop centre jitter per axis ~ N(0, shift_std * side)
@@ -40,6 +46,9 @@ model:
   decoder_growth: [16, 8, 8]      # growth per decoder level
   decoders: shared                # separate = one decoder per head (as the authors); shared = one trunk (cheaper)
   coord_scale_mm: 0               # mm per unit of the coordinate outputs; 0 = the object's radius from the data
+  norm: batch                     # normalisation after every conv: batch, group or none
+  activation: relu                # relu (He init) or selu (LeCun init, as the authors)
+  output_init: 0.01               # initial scale of the seg/coordinate output layers (1 = full: per-pixel noise at step 0)
 
 loss:
   coord: l2                       # l2 (squared error, as the authors' 6-DoF code) or l1 (absolute, as the toy study)
@@ -54,18 +63,29 @@ train:
   method: csl                     # csl, or a baseline on plain object points: plain, pmos, imos
   share_objects: true             # one network for all objects (false = one per object, as the paper)
   batch_size: 16                  # images per step and per process (torchrun: x the number of processes)
-  lr: 0.001                       # Adam learning rate (paper: 1e-4; 1e-3 learns the short CPU schedule faster)
-  lr_schedule: constant           # constant, or cosine: decay from lr to lr_final over all steps
-  lr_final: 0.0                   # lr of the last step (cosine only)
+  lr: 0.003                       # Adam learning rate (after the warm-up)
+  lr_schedule: cosine             # constant, or cosine: decay from lr to lr_final from decay_start on
+  lr_final: 0.00003               # lr of the last step (cosine only)
+  warmup_steps: 200               # linear lr warm-up
+  decay_start: 0.5                # the cosine decay starts after this fraction of the steps (hold before it)
   amsgrad: true                   # Adam's amsgrad variant (as the authors)
+  minutes: 60                     # train this long (steps fixed from the measured speed); or --minutes N
   unit: steps                     # unit of pretrain and finetune: epochs or steps
-  pretrain: 400                   # phase 1: segmentation + coordinates (paper: 2 epochs; here ~1 epoch of 1500 images)
-  finetune: 4600                  # phase 2: + the uncertainty NLLs (paper: 10 epochs; here ~11.6, to train on a CPU)
+  pretrain: 4000                  # phase 1: segmentation + coordinates (with minutes: the phases' ratio)
+  finetune: 6000                  # phase 2: + the uncertainty NLLs
   continuous_samples: 36          # angles sampling a continuous symmetry for the pmos/imos minimum
+  precision: auto                 # auto: bf16 autocast where the CPU (AVX512-BF16/AMX) or GPU has it, else fp32
   seed: 0                         # seed of initialisation, crops and augmentation
   device: auto                    # auto (CUDA when present), cpu, cuda or cuda:N
-  threads: 1                      # torch CPU threads per process (0 = torch's default); 1 leaves a core to the
-                                  # loader: 2 OpenMP threads + a worker on 2 shared cores ran 20x slower
+  threads: 0                      # torch CPU threads per process (0 = torch's default: every core)
   log_every: 10                   # steps between lines of metrics.jsonl
-  checkpoint_every: 200           # steps between checkpoints (and one at the end)
+  checkpoint_every: 500           # steps between checkpoints (and one at the end)
   deterministic: true             # deterministic cuDNN kernels (reproducible on a GPU; a little slower)
+
+val:
+  every: 1000                     # steps between held-out validations (also at step 0 and the end); 0 = none
+  split: ""                       # split to validate on (encoded like data.split); "" = held-out images of data.split
+  holdout: 0.1                    # with split "": the last 10 % of each scene's images are held out of training
+  instances: 300                  # validation instances (a fixed, seeded subset)
+  jitter: 0.05                    # GT visible boxes jittered as `cslpose gt-detections --jitter`
+  pose: true                      # also estimate poses and score AR_MSSD, AR_MSPD (needs DATASET/models)

@@ -14,13 +14,17 @@ data:
   models_info: ""                 # models_info.json for the symmetries; "" = read them from the csl/ maps' headers
   image: auto                     # auto (rgb/ if present, else gray/), rgb or gray
   min_visib_fract: 0.1            # use instances whose visible fraction is above this
-  crops_per_instance: 10          # crops per instance per epoch (the paper used 10), each drawn afresh
+  crops_per_instance: 10          # crops per instance per epoch (the paper used 10)
+  crop_variants: 0                # fixed random crops per instance, used in turn (0 = a fresh crop every time)
+  cache: false                    # cut the variants once into a memory-mapped cache (needs crop_variants > 0)
+  cache_dir: ""                   # where caches live; "" = DATASET/cslpose-cache
   workers: 8                      # DataLoader worker processes (0 = load in the training process)
   prefetch: 4                     # batches each worker prepares ahead
 
 crop:
   input_size: 112                 # network input side in pixels (multiple of 16); outputs are half of it
-  scale_mean: 1.0                 # crop side = s * max(w, h) of the amodal box, s ~ max(N(mean, std), min)
+  box: obj                        # centre crops on the amodal box (as the authors) or the visible one (visib)
+  scale_mean: 1.0                 # crop side = s * max(w, h) of the box, s ~ max(N(mean, std), min)
   scale_std: 0.2
   scale_min: 0.6
   shift_std: 0.1                  # crop centre jitter per axis ~ N(0, shift_std * side)
@@ -41,6 +45,9 @@ model:
   decoder_growth: [48, 32, 16]    # growth per decoder level
   decoders: separate              # separate = one decoder per head (as the authors); shared = one trunk (cheaper)
   coord_scale_mm: 0               # mm per unit of the coordinate outputs; 0 = the object's radius from the data
+  norm: none                      # normalisation after every conv: none (as the authors), batch or group
+  activation: selu                # selu (LeCun init, as the authors) or relu (He init)
+  output_init: 1.0                # initial scale of the seg/coordinate output layers (configs/cpu.yaml: 0.01)
 
 loss:
   coord: l2                       # l2 (squared error, as the authors' 6-DoF code) or l1 (absolute, as the toy study)
@@ -58,14 +65,26 @@ train:
   lr: 0.0001                      # Adam learning rate
   lr_schedule: constant           # constant, or cosine: decay from lr to lr_final over all steps
   lr_final: 0.0                   # lr of the last step (cosine only)
+  warmup_steps: 0                 # linear lr warm-up
+  decay_start: 0.0                # the cosine decay starts after this fraction of the steps
   amsgrad: true                   # Adam's amsgrad variant (as the authors)
   unit: epochs                    # unit of pretrain and finetune: epochs or steps
   pretrain: 2                     # phase 1: segmentation + coordinates (paper: 2 epochs)
   finetune: 10                    # phase 2: + the uncertainty NLLs (paper: 10 epochs)
+  minutes: 0                      # > 0: train this long (steps fixed from the measured speed); or --minutes N
   continuous_samples: 36          # angles sampling a continuous symmetry for the pmos/imos minimum
+  precision: auto                 # auto: bf16 autocast where the GPU (or CPU) has it, else fp32; or fp32, bf16
   seed: 0                         # seed of initialisation, crops and augmentation
   device: auto                    # auto (CUDA when present), cpu, cuda or cuda:N
   threads: 0                      # torch CPU threads per process; 0 = torch's default (cores / processes under torchrun)
   log_every: 10                   # steps between lines of metrics.jsonl
   checkpoint_every: 1000          # steps between checkpoints (and one at the end)
   deterministic: true             # deterministic cuDNN kernels (reproducible on a GPU; a little slower)
+
+val:
+  every: 5000                     # steps between held-out validations (also at step 0 and the end); 0 = none
+  split: ""                       # split to validate on (encoded like data.split); "" = held-out images of data.split
+  holdout: 0.05                   # with split "": the last 5 % of each scene's images are held out of training
+  instances: 500                  # validation instances (a fixed, seeded subset)
+  jitter: 0.05                    # GT visible boxes jittered as `cslpose gt-detections --jitter`
+  pose: true                      # also estimate poses and score AR_MSSD, AR_MSPD (needs DATASET/models)

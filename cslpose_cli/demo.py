@@ -25,15 +25,16 @@ DISTANCE = "450-850"
 @dataclass
 class DemoOptions:
     """out: output folder; train: retrain from scratch first; test_images: images in the test split;
-    train_images / train_steps: size of the training split and of the training (with --train; the
-    defaults are those of the shipped network); jitter: relative noise of the GT detection boxes;
-    seed: test split seed."""
+    train_images / train_minutes: size of the training split and training time (with --train; the
+    defaults are those of the shipped network); train_steps > 0: train this many steps instead of
+    minutes; jitter: relative noise of the GT detection boxes; seed: test split seed."""
 
     out: Path
     train: bool = False
     test_images: int = 10
     train_images: int = 1500
-    train_steps: int = 5000
+    train_minutes: float = 60.0
+    train_steps: int = 0
     jitter: float = 0.05
     seed: int = 1000
     workers: int = 0
@@ -52,9 +53,7 @@ def demo_commands(opt: DemoOptions) -> list[tuple[str, list[str]]]:
                                   "--seed", 1, *j]),
             ("its star/dash maps", ["encode", data, "--split", "train_synth", *j]),
             ("the network, from scratch", ["train", SHIPPED_RUN / "config.yaml", "--out", run, "--dataset", data,
-                                           "--set", "data.split=train_synth", "--set", "train.unit=steps",
-                                           "--set", f"train.pretrain={opt.train_steps * 2 // 5}",
-                                           "--set", f"train.finetune={opt.train_steps - opt.train_steps * 2 // 5}"]),
+                                           "--set", "data.split=train_synth", *_budget(opt)]),
         ]
     dets = data / "test_detections.json"
     infer = ["infer", "--dataset", data, "--split", "test", "--detections", dets, "--model", run]
@@ -70,6 +69,15 @@ def demo_commands(opt: DemoOptions) -> list[tuple[str, list[str]]]:
                         "--plot"]),
     ]
     return [(what, [str(a) for a in args]) for what, args in cmds]
+
+
+def _budget(opt: DemoOptions) -> list[str]:
+    """The training budget options: minutes, or steps (split 2 : 3 between the phases)."""
+    if opt.train_steps <= 0:
+        return ["--minutes", str(opt.train_minutes)]
+    pre = opt.train_steps * 2 // 5
+    return ["--set", "train.minutes=0", "--set", "train.unit=steps", "--set", f"train.pretrain={pre}",
+            "--set", f"train.finetune={opt.train_steps - pre}"]
 
 
 def result_files(opt: DemoOptions) -> list[Path]:

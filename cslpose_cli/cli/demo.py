@@ -24,8 +24,10 @@ def demo_cmd(
     test_images: int = typer.Option(10, "--test-images", min=1, help="Images in the test split."),
     train_images: int = typer.Option(1500, "--train-images", min=10, help="With --train: training images "
                                      "(the shipped network saw 1500)."),
-    train_steps: int = typer.Option(5000, "--train-steps", min=2, help="With --train: training steps of 16 crops "
-                                    "(the shipped network: 5000)."),
+    train_minutes: float = typer.Option(60.0, "--train-minutes", min=0.1, help="With --train: training time "
+                                        "(the shipped network: 60 minutes on the 2-core development machine)."),
+    train_steps: int = typer.Option(0, "--train-steps", min=0, help="With --train: train this many steps of 16 "
+                                    "crops instead of --train-minutes."),
     workers: int = typer.Option(0, "--workers", "-j", help="Worker processes for rendering (0 = one per core)."),
 ) -> None:
     """Run the whole pipeline on the built-in objects and print the BOP scores.
@@ -41,7 +43,7 @@ def demo_cmd(
     from ..evaluation.report import output_paths
 
     opt = DemoOptions(out=out, train=train, test_images=test_images, train_images=train_images,
-                      train_steps=train_steps, workers=workers)
+                      train_minutes=train_minutes, train_steps=train_steps, workers=workers)
     cli = get_command(app)
     t_start = time.perf_counter()
     steps = demo_commands(opt)

@@ -54,7 +54,7 @@ from .run import (checkpoint_path, metrics_path, network_name, read_checkpoint, 
                   write_run_info)
 
 #: Keys that may differ between a run's saved config and the config it is resumed with.
-RESUMABLE_CHANGES = {"data.workers", "data.prefetch", "data.cache", "data.cache_dir", "train.device",
+RESUMABLE_CHANGES = {"out", "data.workers", "data.prefetch", "data.cache", "data.cache_dir", "train.device",
                      "train.threads", "train.log_every", "train.checkpoint_every", "train.finetune"}
 #: Steps of the thrown-away copy that measures the speed for ``train.minutes`` (the first are not timed).
 SPEED_STEPS, SPEED_WARMUP = 25, 5
@@ -266,35 +266,30 @@ def _train_all(cfg: TrainRunConfig, dist: Dist, resume: bool, progress: Progress
         torch.distributed.barrier()  # every rank has checked the folder before rank 0 writes to it
     precision = resolve_precision(cfg.train.precision, dist.device)
     budgets = _read_budgets(out) if resume else {}
+    info = {"method": method, "share_objects": cfg.train.share_objects, "input_size": cfg.crop.input_size,
+            "output_size": cfg.crop.input_size // 2, "precision": precision,
+            "networks": [{"name": n, "objects": g, "symmetries": {str(o): spec_to_dict(specs[o]) for o in g},
+                          "coord_scale_mm": [scales[o] for o in g], **({"budget": budgets[n]} if n in budgets else {})}
+                         for n, g in zip(names, groups)]}
     if dist.main:
         out.mkdir(parents=True, exist_ok=True)
         if not saved_cfg.is_file():
             save_config(cfg, saved_cfg)
-        write_run_info(out, _run_info(cfg, method, precision, names, groups, specs, scales, budgets))
+        write_run_info(out, info)
     if dist.world > 1:
         torch.distributed.barrier()
 
+    def record_budget(entry: dict, budget: dict) -> None:
+        entry["budget"] = budget
+        if dist.main:
+            write_run_info(out, info)
+
     results = []
-    for index, (name, group) in enumerate(zip(names, groups)):
+    for index, (name, group, entry) in enumerate(zip(names, groups, info["networks"])):
         insts = [i for i in instances if i.obj_id in set(group)]
         net = _Network(cfg, dist, name, index, len(groups), group, insts, specs, scales, precision, progress, validate)
-        budget = budgets.get(name)
-        results.append(net.run(resume, budget, lambda b, n=name: _record_budget(out, n, b, budgets, cfg, method,
-                                                                                precision, names, groups, specs,
-                                                                                scales, dist)))
+        results.append(net.run(resume, entry.get("budget"), lambda b, e=entry: record_budget(e, b)))
     return results
-
-
-def _run_info(cfg, method, precision, names, groups, specs, scales, budgets) -> dict:
-    nets = []
-    for n, g in zip(names, groups):
-        entry = {"name": n, "objects": g, "symmetries": {str(o): spec_to_dict(specs[o]) for o in g},
-                 "coord_scale_mm": [scales[o] for o in g]}
-        if n in budgets:
-            entry["budget"] = budgets[n]
-        nets.append(entry)
-    return {"method": method, "share_objects": cfg.train.share_objects, "input_size": cfg.crop.input_size,
-            "output_size": cfg.crop.input_size // 2, "precision": precision, "networks": nets}
 
 
 def _read_budgets(out: Path) -> dict:
@@ -307,12 +302,6 @@ def _read_budgets(out: Path) -> dict:
     except (OSError, json.JSONDecodeError):
         return {}
     return {n["name"]: n["budget"] for n in info.get("networks", []) if "budget" in n}
-
-
-def _record_budget(out, name, budget, budgets, cfg, method, precision, names, groups, specs, scales, dist) -> None:
-    budgets[name] = budget
-    if dist.main:
-        write_run_info(out, _run_info(cfg, method, precision, names, groups, specs, scales, budgets))
 
 
 class _Network:
