@@ -1,12 +1,12 @@
 """The CPU training recipe, one choice at a time: held-out quality at equal wall time.
 
-Every variant is `configs/cpu.yaml` (the recipe) with one change (`--set` overrides), trained for
-the same `--minutes` on the 6-DoF benchmark's data (objects 1, 2, 4; `benchmarks/sixdof.py`
+Every variant is the base recipe (`configs/cpu.yaml` with `BASE` applied) with one change (`--set`
+overrides), trained for the same `--minutes` on the 6-DoF benchmark's data (objects 1, 2, 4; `benchmarks/sixdof.py`
 builds them) and validated on its `val_synth` split every `val.every` steps. The figures are the
 last validation's: star error as a fraction of the best constant output's (`star_ratio`, below 1 =
 better than a constant), dash ratio, segmentation IoU, and AR_MSSD/AR_MSPD of poses from GT boxes
 (`ar_pose`, RGB). `before` is the recipe this project trained with before (the committed 6-DoF
-benchmark's settings). Writes docs/results/recipe.md, docs/results/recipe.json and
+benchmark's settings); `final` is `configs/cpu.yaml`, the base with the changes that helped. Writes docs/results/recipe.md, docs/results/recipe.json and
 docs/images/recipe-curves.png.
 
     .venv/bin/python benchmarks/recipe.py                      # every variant (~105 min on 2 cores)
@@ -27,9 +27,15 @@ from pathlib import Path
 
 from sixdof import ROOT, _command_lines, _finished, _row, cslpose_parallel, prepare_data
 
-#: name -> (what changes, --set overrides of configs/cpu.yaml)
+#: The base recipe of the one-at-a-time comparisons: configs/cpu.yaml with the three changes that the
+#: comparisons singled out (a 2x wider network, l1, global context) taken back.
+BASE = ["model.widths=[16,32,48,64]", "model.growth=[8,8,16,16]", "model.decoder_widths=[48,32,16]",
+        "model.decoder_growth=[16,8,8]", "loss.coord=l2", "model.context=none"]
+#: name -> (what changes, --set overrides of the base recipe); "final" is configs/cpu.yaml itself.
 VARIANTS: dict[str, tuple[str, list[str]]] = {
-    "recipe": ("configs/cpu.yaml as committed", []),
+    "final": ("configs/cpu.yaml as committed: the base with wider, l1 and context", []),
+    "recipe": ("the base recipe (BatchNorm + ReLU, output init x 0.01, visible box, visib > 0.3, lr 3e-3 with "
+               "warm-up, hold and cosine decay, bf16, 8 cached crop variants)", []),
     "before": ("the earlier recipe: SELU without normalisation, full-scale output init, amodal box, visib > 0.1, "
                "lr 1e-3 cosine from step 0 to 1e-5, fp32, a fresh crop per sample read from the images",
                ["model.norm=none", "model.activation=selu", "model.output_init=1.0", "crop.box=obj",
@@ -55,6 +61,9 @@ VARIANTS: dict[str, tuple[str, list[str]]] = {
     "l1": ("l1 coordinate loss instead of l2", ["loss.coord=l1"]),
     "batch-32": ("batch 32 instead of 16", ["train.batch_size=32"]),
     "no-augment": ("no photometric augmentation", ["augment.enabled=false"]),
+    "context": ("a global-context vector (pooled deepest features, 1 x 1 convs) added at the bottleneck",
+                ["model.context=add"]),
+    "film": ("global context as a per-channel gain and offset of the decoder output (FiLM)", ["model.context=film"]),
     "late-phase-2": ("phase 2 (the uncertainty NLLs) in the last 20 % of the steps instead of 60 %",
                      ["train.pretrain=8000", "train.finetune=2000"]),
 }
@@ -86,7 +95,8 @@ def main() -> None:
             if _finished(run):
                 continue
             sets = ["data.objects=[1,2,4]", "val.split=val_synth", f"val.every={args.val_every}",
-                    *(["train.threads=1"] if args.parallel > 1 else []), *VARIANTS[name][1]]
+                    *(["train.threads=1"] if args.parallel > 1 else []), *([] if name == "final" else BASE),
+                    *VARIANTS[name][1]]
             todo.append(["train", ROOT / "configs" / "cpu.yaml", "--out", run, "--dataset", data, "--minutes",
                          args.minutes, *(x for kv in sets for x in ("--set", kv)),
                          *(["--resume"] if (run / "run.json").exists() else [])])

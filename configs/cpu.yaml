@@ -1,4 +1,4 @@
-# cslpose train configs/cpu.yaml -- csl sized for a 2-core CPU (64 px crops, a ~0.2 M-parameter
+# cslpose train configs/cpu.yaml -- csl sized for a 2-core CPU (64 px crops, a ~0.8 M-parameter
 # network with one shared decoder), with the recipe measured in docs/results/recipe.md. For a quick
 # run on the built-in objects:
 #   cslpose models builtin data/models && cslpose render-gt data/models --out data/builtin
@@ -38,20 +38,22 @@ augment:
   brightness: 25.6                # brightness offset ~ U(-b, b) (0..255 scale)
 
 model:
-  widths: [16, 32, 48, 64]        # channels of the strided conv of each encoder level (1/2, 1/4, 1/8, 1/16)
+  widths: [32, 64, 96, 128]       # channels of the strided conv of each encoder level (1/2, 1/4, 1/8, 1/16)
   dense_layers: [1, 1, 2, 2]      # dense layers (1x1 then 3x3 conv, concatenated) per encoder level
-  growth: [8, 8, 16, 16]          # channels each dense layer adds, per encoder level
-  decoder_widths: [48, 32, 16]    # channels after each 2x upsampling (1/8, 1/4, 1/2 = output)
+  growth: [16, 16, 32, 32]        # channels each dense layer adds, per encoder level
+  decoder_widths: [96, 64, 32]    # channels after each 2x upsampling (1/8, 1/4, 1/2 = output)
   decoder_layers: [1, 1, 1]       # dense layers per decoder level (after concatenating the skip)
-  decoder_growth: [16, 8, 8]      # growth per decoder level
+  decoder_growth: [32, 16, 16]    # growth per decoder level
   decoders: shared                # separate = one decoder per head (as the authors); shared = one trunk (cheaper)
   coord_scale_mm: 0               # mm per unit of the coordinate outputs; 0 = the object's radius from the data
   norm: batch                     # normalisation after every conv: batch, group or none
   activation: relu                # relu (He init) or selu (LeCun init, as the authors)
   output_init: 0.01               # initial scale of the seg/coordinate output layers (1 = full: per-pixel noise at step 0)
+  context: add                    # global context of the whole crop: none, add (at the bottleneck) or film
+                                  # (gain and offset of the decoder output per channel)
 
 loss:
-  coord: l2                       # l2 (squared error, as the authors' 6-DoF code) or l1 (absolute, as the toy study)
+  coord: l1                       # l1 (absolute, as the toy study) or l2 (squared error, as the authors' 6-DoF code)
   seg_weight: 1.0                 # weight of the segmentation BCE
   coord_weight: 1.0               # weight of star + dash (csl) or of the object points (baselines)
   nll_weight: 0.1                 # weight of the reprojection NLL (phase 2)

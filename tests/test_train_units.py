@@ -21,10 +21,11 @@ TINY = ModelConfig(widths=[8, 8, 16, 16], dense_layers=[1, 1, 1, 1], growth=[4, 
                    decoder_layers=[1, 1, 1], decoder_growth=[4, 4, 4])
 
 
-@pytest.mark.parametrize("decoders", ["separate", "shared"])
+@pytest.mark.parametrize("decoders,context", [("separate", "none"), ("shared", "none"), ("shared", "film"),
+                                              ("separate", "film"), ("shared", "add")])
 @pytest.mark.parametrize("method,n_obj", [("csl", 1), ("pmos", 1), ("csl", 3)])
-def test_model_heads_at_half_resolution(decoders, method, n_obj):
-    cfg = ModelConfig(**{**TINY.__dict__, "decoders": decoders})
+def test_model_heads_at_half_resolution(decoders, context, method, n_obj):
+    cfg = ModelConfig(**{**TINY.__dict__, "decoders": decoders, "context": context})
     model = build_model(cfg, method, n_obj, [50.0 + 10 * k for k in range(n_obj)])
     out = model(torch.randn(2, 1, 32, 32), torch.tensor([0, n_obj - 1]))
     want = {"seg": 1, "w": 4, "depth_w": 1, **({"star": 3, "dash": 3} if method == "csl" else {"xyz": 3})}
@@ -74,6 +75,21 @@ def test_norm_and_activation_options_build_and_start_near_constant(norm, activat
     fan_in = conv.in_channels * 9
     gain = math.sqrt(2.0) if activation == "relu" else 1.0
     assert abs(conv.weight.std().item() * math.sqrt(fan_in) / gain - 1.0) < 0.15
+
+
+@pytest.mark.parametrize("context", ["add", "film"])
+def test_global_context_starts_as_none_and_then_acts(context):
+    torch.manual_seed(0)
+    plain = build_model(ModelConfig(**{**TINY.__dict__, "norm": "batch", "activation": "relu"}), "csl", 1, [50.0])
+    torch.manual_seed(0)
+    model = build_model(ModelConfig(**{**TINY.__dict__, "norm": "batch", "activation": "relu", "context": context}),
+                        "csl", 1, [50.0])
+    model.load_state_dict({**model.state_dict(), **plain.state_dict()})  # same weights but the context branch
+    x = torch.randn(2, 1, 32, 32)
+    assert torch.allclose(model(x)["star"], plain(x)["star"], atol=1e-6)  # zero-initialised: no effect at step 0
+    with torch.no_grad():
+        model.context[-1].weight.normal_()
+    assert not torch.allclose(model(x)["star"], plain(x)["star"], atol=1e-3)
 
 
 def test_bf16_autocast_keeps_the_outputs_in_fp32():

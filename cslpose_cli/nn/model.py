@@ -148,6 +148,7 @@ class CslNet(nn.Module):
         super().__init__()
         self.heads = dict(heads)
         self.n_objects = int(n_objects)
+        self.cfg_context = cfg.context
         self.encoder = Encoder(cfg)
         names = list(self.heads)
         if cfg.decoders == "separate":
@@ -158,8 +159,20 @@ class CslNet(nn.Module):
         for h in names:
             dec = self.decoders[h] if h in self.decoders else self.decoders["shared"]
             self.outputs[h] = nn.Conv2d(dec.out_channels, self.heads[h] * self.n_objects, 1)
+        # Global context (the object's rotation is a property of the whole crop): the mean of the
+        # deepest features through two 1 x 1 convs, added back at the bottleneck ("add"), or giving
+        # a per-channel gain and offset of every decoder's output features ("film": a linear map of
+        # the local features that depends on the whole crop, as star = rotation(n theta) . local).
+        c = self.encoder.channels[-1]
+        self.context = None
+        if cfg.context != "none":
+            out_c = c if cfg.context == "add" else 2 * sum(d.out_channels for d in self.decoders.values())
+            self.context = nn.Sequential(nn.AdaptiveAvgPool2d(1), nn.Conv2d(c, c, 1), nn.ReLU(inplace=True),
+                                         nn.Conv2d(c, out_c, 1))
         _init_weights_(self, 1.0 if cfg.activation == "selu" else math.sqrt(2.0))
         with torch.no_grad():
+            if self.context is not None:  # start as no context at all
+                nn.init.zeros_(self.context[-1].weight)
             for h in names:
                 if h in COORD_HEADS or h == "seg":
                     self.outputs[h].weight.mul_(cfg.output_init)
@@ -181,7 +194,23 @@ class CslNet(nn.Module):
         """image (B, 1, S, S) float32; obj_index (B,) int64 into the network's objects (None = 0);
         heads: the heads to compute (None = all) -> {head: (B, C_head, S/2, S/2)} (coordinates in mm)."""
         feats = self.encoder(image)
-        shared = self.decoders["shared"](feats) if "shared" in self.decoders else None
+        film: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
+        if self.context is not None:
+            g = self.context(feats[-1])
+            if self.cfg_context == "add":
+                feats[-1] = feats[-1] + g
+            else:
+                for name, part in zip(self.decoders, torch.split(g, [2 * d.out_channels for d in self.decoders.values()], 1)):
+                    gain, offset = part.chunk(2, dim=1)
+                    film[name] = (1.0 + gain, offset)
+
+        def decode(name: str) -> torch.Tensor:
+            y = self.decoders[name](feats)
+            if name in film:
+                y = y * film[name][0] + film[name][1]
+            return y
+
+        shared = decode("shared") if "shared" in self.decoders else None
         B = image.shape[0]
         if obj_index is None:
             obj_index = torch.zeros(B, dtype=torch.long, device=image.device)
@@ -189,7 +218,7 @@ class CslNet(nn.Module):
         for h, c in self.heads.items():
             if heads is not None and h not in heads:
                 continue
-            feat = shared if shared is not None else self.decoders[h](feats)
+            feat = shared if shared is not None else decode(h)
             with torch.autocast(image.device.type, enabled=False):  # outputs in fp32 under bf16 autocast
                 y = self.outputs[h](feat.float())
             if self.n_objects > 1:
