@@ -40,10 +40,12 @@ def make_data(root: Path, images: int) -> Path:
     return root
 
 
-#: The settings this project trained with before the CPU recipe (configs/cpu.yaml of December 2026).
-EARLIER = ["model.norm=none", "model.activation=selu", "model.output_init=1.0", "crop.box=obj",
-           "data.min_visib_fract=0.1", "train.precision=fp32", "data.cache=false", "data.crop_variants=0",
-           "data.workers=2", "train.threads=1"]
+#: The network this project trained before the CPU recipe (configs/cpu.yaml of December 2026).
+EARLIER_NET = ["model.widths=[16,32,48,64]", "model.growth=[8,8,16,16]", "model.decoder_widths=[48,32,16]",
+               "model.decoder_growth=[16,8,8]", "model.norm=none", "model.activation=selu", "model.context=none"]
+#: ... and its data path and precision.
+EARLIER = [*EARLIER_NET, "model.output_init=1.0", "crop.box=obj", "data.min_visib_fract=0.1", "loss.coord=l2",
+           "train.precision=fp32", "data.cache=false", "data.crop_variants=0", "data.workers=2", "train.threads=1"]
 
 
 def _tree_rss(pid: int, key: str = "VmRSS:") -> int:
@@ -77,14 +79,12 @@ class PeakSampler(threading.Thread):
             time.sleep(self.period)
 
 
-#: --compare: label -> overrides of the preset. Rows 1-3 are the same network (SELU, no normalisation).
+#: --compare: label -> overrides of the preset. Rows 1-3 are the same network (the earlier one).
 COMPARE = {
     "earlier preset (SELU, fp32, 2 loader workers, 1 torch thread, crops cut from the images)": EARLIER,
-    "same network, crop cache + loading thread + 2 torch threads": [
-        "model.norm=none", "model.activation=selu", "model.output_init=1.0", "train.precision=fp32"],
-    "same network, + bf16 autocast": ["model.norm=none", "model.activation=selu", "model.output_init=1.0",
-                                      "train.precision=bf16"],
-    "preset (BatchNorm + ReLU, bf16, cache, 2 threads)": [],
+    "same network, crop cache + loading thread + 2 torch threads": [*EARLIER_NET, "train.precision=fp32"],
+    "same network, + bf16 autocast": [*EARLIER_NET, "train.precision=bf16"],
+    "preset (2x wider, BatchNorm + ReLU, context, bf16, cache, 2 threads)": [],
     "preset, 1 torch thread": ["train.threads=1"],
 }
 

@@ -27,13 +27,18 @@ from pathlib import Path
 
 from sixdof import ROOT, _command_lines, _finished, _row, cslpose_parallel, prepare_data
 
-#: The base recipe of the one-at-a-time comparisons: configs/cpu.yaml with the three changes that the
-#: comparisons singled out (a 2x wider network, l1, global context) taken back.
-BASE = ["model.widths=[16,32,48,64]", "model.growth=[8,8,16,16]", "model.decoder_widths=[48,32,16]",
-        "model.decoder_growth=[16,8,8]", "loss.coord=l2", "model.context=none"]
-#: name -> (what changes, --set overrides of the base recipe); "final" is configs/cpu.yaml itself.
+#: The base recipe of the one-at-a-time comparisons: configs/cpu.yaml with the four changes that the
+#: comparisons singled out (one network per object, a 2x wider network, l1, global context) taken back.
+BASE = ["train.share_objects=true", "model.widths=[16,32,48,64]", "model.growth=[8,8,16,16]",
+        "model.decoder_widths=[48,32,16]", "model.decoder_growth=[16,8,8]", "loss.coord=l2", "model.context=none"]
+NARROW = BASE[1:5]
+#: name -> (what changes, --set overrides of the base recipe); "final" is configs/cpu.yaml itself, and
+#: the other "final-..." variants change it (not the base).
 VARIANTS: dict[str, tuple[str, list[str]]] = {
-    "final": ("configs/cpu.yaml as committed: the base with wider, l1 and context", []),
+    "final": ("configs/cpu.yaml as committed: the base with one network per object, 2x wider, l1 and context", []),
+    "final-narrow": ("final with the base network's widths (as configs/demo.yaml)", NARROW),
+    "final-shared": ("final-narrow with one network for all objects", [*NARROW, "train.share_objects=true"]),
+    "final-coords": ("final-narrow with CoordConv (model.coords)", [*NARROW, "model.coords=true"]),
     "recipe": ("the base recipe (BatchNorm + ReLU, output init x 0.01, visible box, visib > 0.3, lr 3e-3 with "
                "warm-up, hold and cosine decay, bf16, 8 cached crop variants)", []),
     "before": ("the earlier recipe: SELU without normalisation, full-scale output init, amodal box, visib > 0.1, "
@@ -64,6 +69,9 @@ VARIANTS: dict[str, tuple[str, list[str]]] = {
     "context": ("a global-context vector (pooled deepest features, 1 x 1 convs) added at the bottleneck",
                 ["model.context=add"]),
     "film": ("global context as a per-channel gain and offset of the decoder output (FiLM)", ["model.context=film"]),
+    "coords": ("each pixel's crop position as two extra channels at the input and before the outputs (CoordConv)",
+               ["model.coords=true"]),
+    "seed-1": ("the base recipe with another seed (the run-to-run spread)", ["train.seed=1"]),
     "late-phase-2": ("phase 2 (the uncertainty NLLs) in the last 20 % of the steps instead of 60 %",
                      ["train.pretrain=8000", "train.finetune=2000"]),
 }
@@ -95,7 +103,7 @@ def main() -> None:
             if _finished(run):
                 continue
             sets = ["data.objects=[1,2,4]", "val.split=val_synth", f"val.every={args.val_every}",
-                    *(["train.threads=1"] if args.parallel > 1 else []), *([] if name == "final" else BASE),
+                    *(["train.threads=1"] if args.parallel > 1 else []), *([] if name.startswith("final") else BASE),
                     *VARIANTS[name][1]]
             todo.append(["train", ROOT / "configs" / "cpu.yaml", "--out", run, "--dataset", data, "--minutes",
                          args.minutes, *(x for kv in sets for x in ("--set", kv)),
@@ -110,6 +118,8 @@ def run_dir(work: Path, name: str, minutes: float) -> Path:
 
 def curves(run: Path) -> list[dict]:
     """The validation lines of every network of a run (several for per-object networks)."""
+    if not (run / "run.json").is_file():
+        return []
     info = json.loads((run / "run.json").read_text())
     out = []
     for net in info["networks"]:
@@ -148,7 +158,7 @@ def write_report(args, work: Path, log: Path, names: list[str]) -> None:
     for r in rows:
         table.append(_row([f"`{r['variant']}`", r["change"], r["steps"], *(r.get(k, "") for k in KEYS[:5])]))
     picture = ROOT / "docs" / "images" / "recipe-curves.png"
-    _plot(work, args.minutes, [r["variant"] for r in rows], picture)
+    _plot(work, args.minutes, rows, picture)
     lines = ["# The CPU training recipe: one change at a time, at equal wall time", "",
              f"Each variant is `configs/cpu.yaml` with one change, trained for {args.minutes:g} minutes "
              f"(`cslpose train --minutes {args.minutes:g}`) on the 6-DoF benchmark's data (built-in objects 1, 2, 4; "
@@ -157,7 +167,7 @@ def write_report(args, work: Path, log: Path, names: list[str]) -> None:
              "5 % jitter): star and dash error as a fraction of the best constant output's (below 1 = better than "
              "a constant), segmentation IoU, AR_MSSD and AR_MSPD of RGB poses. Steps differ at equal time because "
              "the variants differ in speed. Figures also in `docs/results/recipe.json`.", "", *table, "",
-             "![held-out star error / constant against training minutes](../images/recipe-curves.png)", "",
+             "![held-out star error against training minutes, and every variant after the budget](../images/recipe-curves.png)", "",
              "## Machine and commands", "",
              f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}. Reproduce: "
              "`.venv/bin/python benchmarks/recipe.py`, which ran:", "", "```", *_command_lines(log), "```", ""]
@@ -170,30 +180,38 @@ def write_report(args, work: Path, log: Path, names: list[str]) -> None:
     print(f"-> {args.out}, {json_path}, {picture}")
 
 
-def _plot(work: Path, minutes: float, names: list[str], path: Path) -> None:
+def _plot(work: Path, minutes: float, rows: list[dict], path: Path) -> None:
+    """Left: held-out star error / constant against minutes for before, recipe (the base) and final.
+    Right: every variant's last star ratio and pose AR as bars, best star ratio first."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4))
-    for name in names:
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(13, 0.28 * len(rows) + 2.2), gridspec_kw={"width_ratios": [1, 1.3]})
+    for name, colour in (("before", "tab:gray"), ("recipe", "tab:blue"), ("final", "k")):
         nets = curves(run_dir(work, name, minutes))
-        if len(nets) != 1:
-            continue  # per-object runs have one curve per network
-        c = nets[0]
-        t = [v.get("elapsed_s", 0) / 60 for v in c]
-        style = {"lw": 2.2, "color": "k"} if name == "recipe" else {"lw": 1.0}
-        axes[0].plot(t, [v["star_ratio"] for v in c], label=name, **style)
-        axes[1].plot(t, [v.get("ar_pose", float("nan")) for v in c], label=name, **style)
-    axes[0].axhline(1.0, color="k", ls=":", lw=0.8)
-    axes[0].set_ylim(0, 1.4)
-    axes[0].set_title("held-out star error / best constant's")
-    axes[1].set_title("held-out (AR_MSSD + AR_MSPD) / 2, RGB, GT boxes")
-    for ax in axes:
-        ax.set_xlabel("training minutes (one core each)")
-        ax.grid(alpha=0.3)
-    axes[1].legend(fontsize=7, ncol=2)
+        if len(nets) == 1:
+            c = nets[0]
+            ax.plot([v.get("elapsed_s", 0) / 60 for v in c], [v["star_ratio"] for v in c], marker=".", color=colour,
+                    label=name)
+    ax.axhline(1.0, color="k", ls=":", lw=0.8)
+    ax.set_ylim(0, 1.4)
+    ax.set_xlabel("training minutes (one core each)")
+    ax.set_title("held-out star error / best constant's")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    rows = sorted(rows, key=lambda r: -r.get("star_ratio", 9))
+    y = range(len(rows))
+    bx.barh([k - 0.2 for k in y], [r.get("star_ratio", 0) for r in rows], height=0.4, color="tab:blue",
+            label="star / constant (lower is better)")
+    bx.barh([k + 0.2 for k in y], [r.get("ar_pose", 0) for r in rows], height=0.4, color="tab:orange",
+            label="(AR_MSSD + AR_MSPD) / 2 (higher is better)")
+    bx.set_yticks(list(y), [r["variant"] for r in rows], fontsize=8)
+    bx.axvline(1.0, color="k", ls=":", lw=0.8)
+    bx.set_title(f"after {minutes:g} minutes, held-out")
+    bx.legend(fontsize=7, loc="lower right")
+    bx.grid(alpha=0.3, axis="x")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=90)

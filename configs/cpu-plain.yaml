@@ -49,6 +49,7 @@ model:
   norm: batch                     # normalisation after every conv: batch, group or none
   activation: relu                # relu (He init) or selu (LeCun init, as the authors)
   output_init: 0.01               # initial scale of the seg/coordinate output layers (1 = full: per-pixel noise at step 0)
+  coords: false                   # give the network each pixel's crop position (CoordConv) at its input and outputs
   context: add                    # global context of the whole crop: none, add (at the bottleneck) or film
                                   # (gain and offset of the decoder output per channel)
 
@@ -63,7 +64,8 @@ loss:
 
 train:
   method: plain                    # csl, or a baseline on plain object points: plain, pmos, imos
-  share_objects: true             # one network for all objects (false = one per object, as the paper)
+  share_objects: false            # one network per object, as the paper (true = one for all objects); with
+                                  # --minutes the objects share the time
   batch_size: 16                  # images per step and per process (torchrun: x the number of processes)
   lr: 0.003                       # Adam learning rate (after the warm-up)
   lr_schedule: cosine             # constant, or cosine: decay from lr to lr_final from decay_start on

@@ -48,6 +48,7 @@ model:
   norm: none                      # normalisation after every conv: none (as the authors), batch or group
   activation: selu                # selu (LeCun init, as the authors) or relu (He init)
   output_init: 1.0                # initial scale of the seg/coordinate output layers (configs/cpu.yaml: 0.01)
+  coords: false                   # give the network each pixel's crop position (CoordConv) at its input and outputs
   context: none                   # global context of the whole crop: none, add (at the bottleneck) or film
                                   # (gain and offset of the decoder output per channel)
 

@@ -93,6 +93,7 @@ class ModelConfig:
     norm: Literal["none", "batch", "group"] = _f("none", help="normalisation after every convolution")
     activation: Literal["selu", "relu"] = _f("selu", help="selu (LeCun init, as the authors) or relu (He init)")
     output_init: float = _f(1.0, lo=0.0, help="scale of the seg/coordinate output layers' initial weights")
+    coords: bool = _f(False, help="give the network each pixel's crop position (CoordConv) at its input and outputs")
     context: Literal["none", "add", "film"] = _f(
         "none", help="global context from the pooled deepest features: added at the bottleneck, or as a "
         "per-channel gain and offset (FiLM) of the decoder output")

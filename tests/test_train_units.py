@@ -21,11 +21,12 @@ TINY = ModelConfig(widths=[8, 8, 16, 16], dense_layers=[1, 1, 1, 1], growth=[4, 
                    decoder_layers=[1, 1, 1], decoder_growth=[4, 4, 4])
 
 
-@pytest.mark.parametrize("decoders,context", [("separate", "none"), ("shared", "none"), ("shared", "film"),
-                                              ("separate", "film"), ("shared", "add")])
+@pytest.mark.parametrize("decoders,context,coords", [("separate", "none", False), ("shared", "none", False),
+                                                     ("shared", "film", True), ("separate", "film", False),
+                                                     ("shared", "add", True)])
 @pytest.mark.parametrize("method,n_obj", [("csl", 1), ("pmos", 1), ("csl", 3)])
-def test_model_heads_at_half_resolution(decoders, context, method, n_obj):
-    cfg = ModelConfig(**{**TINY.__dict__, "decoders": decoders, "context": context})
+def test_model_heads_at_half_resolution(decoders, context, coords, method, n_obj):
+    cfg = ModelConfig(**{**TINY.__dict__, "decoders": decoders, "context": context, "coords": coords})
     model = build_model(cfg, method, n_obj, [50.0 + 10 * k for k in range(n_obj)])
     out = model(torch.randn(2, 1, 32, 32), torch.tensor([0, n_obj - 1]))
     want = {"seg": 1, "w": 4, "depth_w": 1, **({"star": 3, "dash": 3} if method == "csl" else {"xyz": 3})}

@@ -97,7 +97,7 @@ class Encoder(nn.Module):
         super().__init__()
         self.levels = nn.ModuleList()
         self.channels: list[int] = []
-        c = 1
+        c = 3 if cfg.coords else 1
         for i, (w, n, g) in enumerate(zip(cfg.widths, cfg.dense_layers, cfg.growth)):
             block = DenseBlock(cfg, w, n, g)
             self.levels.append(nn.Sequential(_conv(cfg, c, w, 5 if i == 0 else 3, stride=2), block))
@@ -136,6 +136,15 @@ class Decoder(nn.Module):
         return x
 
 
+def _coord_grid(x: torch.Tensor) -> torch.Tensor:
+    """(B, C, H, W) -> (B, 2, H, W): the crop position of every pixel, x then y, in -1..1."""
+    B, _, H, W = x.shape
+    ys = torch.linspace(-1.0, 1.0, H, device=x.device, dtype=x.dtype)
+    xs = torch.linspace(-1.0, 1.0, W, device=x.device, dtype=x.dtype)
+    gy, gx = torch.meshgrid(ys, xs, indexing="ij")
+    return torch.stack([gx, gy]).unsqueeze(0).expand(B, 2, H, W).contiguous(memory_format=torch.channels_last)
+
+
 class CslNet(nn.Module):
     """Encoder, one decoder per head (``decoders: separate``, as the authors) or one shared decoder,
     and a linear 1 x 1 output per head (and per object when ``n_objects > 1``).
@@ -156,9 +165,10 @@ class CslNet(nn.Module):
         else:
             self.decoders = nn.ModuleDict({"shared": Decoder(cfg, self.encoder.channels)})
         self.outputs = nn.ModuleDict()
+        self.coords = cfg.coords
         for h in names:
             dec = self.decoders[h] if h in self.decoders else self.decoders["shared"]
-            self.outputs[h] = nn.Conv2d(dec.out_channels, self.heads[h] * self.n_objects, 1)
+            self.outputs[h] = nn.Conv2d(dec.out_channels + (2 if cfg.coords else 0), self.heads[h] * self.n_objects, 1)
         # Global context (the object's rotation is a property of the whole crop): the mean of the
         # deepest features through two 1 x 1 convs, added back at the bottleneck ("add"), or giving
         # a per-channel gain and offset of every decoder's output features ("film": a linear map of
@@ -193,6 +203,8 @@ class CslNet(nn.Module):
                 heads: list[str] | None = None) -> dict[str, torch.Tensor]:
         """image (B, 1, S, S) float32; obj_index (B,) int64 into the network's objects (None = 0);
         heads: the heads to compute (None = all) -> {head: (B, C_head, S/2, S/2)} (coordinates in mm)."""
+        if self.coords:
+            image = torch.cat([image, _coord_grid(image)], dim=1)
         feats = self.encoder(image)
         film: dict[str, tuple[torch.Tensor, torch.Tensor]] = {}
         if self.context is not None:
@@ -219,6 +231,8 @@ class CslNet(nn.Module):
             if heads is not None and h not in heads:
                 continue
             feat = shared if shared is not None else decode(h)
+            if self.coords:
+                feat = torch.cat([feat, _coord_grid(feat)], dim=1)
             with torch.autocast(image.device.type, enabled=False):  # outputs in fp32 under bf16 autocast
                 y = self.outputs[h](feat.float())
             if self.n_objects > 1:

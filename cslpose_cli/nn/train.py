@@ -424,8 +424,12 @@ class _Network:
         step = 0
         if resume and self.ckpt_file.is_file():
             ckpt = read_checkpoint(self.ckpt_file, map_location=dist.device)
+            if not ckpt["optimizer"] and not ckpt["finished"]:
+                raise ConfigError("this checkpoint has no optimizer state (a shipped network); it cannot be resumed",
+                                  path=self.ckpt_file)
             model.load_state_dict(ckpt["model"])
-            opt.load_state_dict(ckpt["optimizer"])
+            if ckpt["optimizer"]:
+                opt.load_state_dict(ckpt["optimizer"])
             step = int(ckpt["step"])
             _set_rng_state(ckpt["rng"])
             vals = [r["val"] for r in read_metrics(self.metrics_file) if "val" in r and r["step"] <= step] \

@@ -1,0 +1,51 @@
+"""Copy a `cslpose train` run into the package as the demo's shipped network (cslpose_cli/data/demo-run).
+
+    .venv/bin/python scripts/ship_demo_run.py RUN
+
+Keeps config.yaml, run.json and per network checkpoint.pt, metrics.jsonl and curves.png; the
+checkpoints lose their optimizer state (three times the weights' size, needed only to resume), so
+the shipped run loads for inference and export but cannot be resumed. Refuses an unfinished run.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+from pathlib import Path
+
+import torch
+
+from cslpose_cli.nn.run import read_checkpoint, save_checkpoint
+
+TARGET = Path(__file__).resolve().parents[1] / "cslpose_cli" / "data" / "demo-run"
+
+
+def main() -> None:
+    if len(sys.argv) != 2:
+        raise SystemExit(__doc__)
+    run = Path(sys.argv[1])
+    info = json.loads((run / "run.json").read_text())
+    tmp = TARGET.with_name("demo-run.tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    for name in ("config.yaml", "run.json"):
+        shutil.copy2(run / name, tmp / name)
+    for net in info["networks"]:
+        ckpt = read_checkpoint(run / net["name"] / "checkpoint.pt")
+        if not ckpt["finished"]:
+            raise SystemExit(f"{run / net['name']}: training has not finished (step {ckpt['step']})")
+        ckpt["optimizer"] = {}
+        (tmp / net["name"]).mkdir()
+        save_checkpoint(tmp / net["name"] / "checkpoint.pt", ckpt)
+        for name in ("metrics.jsonl", "curves.png"):
+            if (run / net["name"] / name).is_file():
+                shutil.copy2(run / net["name"] / name, tmp / net["name"] / name)
+    shutil.rmtree(TARGET, ignore_errors=True)
+    tmp.rename(TARGET)
+    size = sum(p.stat().st_size for p in TARGET.rglob("*") if p.is_file())
+    print(f"-> {TARGET} ({size / 2**20:.1f} MB, torch {torch.__version__})")
+
+
+if __name__ == "__main__":
+    main()
