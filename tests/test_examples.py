@@ -19,8 +19,8 @@ TINY = {
     "UNITS": "m", "CONFIG": str(REPO / "configs" / "cpu.yaml"), "TRAIN_IMAGES": "6", "TEST_IMAGES": "3", "JOBS": "1",
     "RENDER_ARGS": "--size 200x150 --distance 300-400",
     "TRAIN_ARGS": "--set train.unit=steps --set train.pretrain=1 --set train.finetune=1 --set train.batch_size=2 "
-                  "--set data.workers=0 --set train.share_objects=true",
-}
+                  "--set data.workers=0 --set train.share_objects=true --set model.output_init=1",
+}  # output_init=1: full-scale output layers, so that a 2-step network segments something to draw
 
 
 def run(script: str, *args, env_extra: dict | None = None, cwd: Path | None = None) -> subprocess.CompletedProcess:

@@ -20,7 +20,8 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 TINY_TRAIN = (" --set train.unit=steps --set train.pretrain=1 --set train.finetune=1 --set train.batch_size=2"
-              " --set data.workers=0 --set train.log_every=1")
+              " --set data.workers=0 --set train.log_every=1 --set model.output_init=1")
+# output_init=1: full-scale output layers, so that a 2-step network segments something (poses, overlays)
 TINY_RENDER = " --size 200x150 --distance 300-400 -j 1"
 #: (pattern, replacement, expected number of matches) per page
 GUIDE = [

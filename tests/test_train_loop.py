@@ -21,7 +21,7 @@ torch.set_num_threads(1)  # 2 OpenMP threads on the shared 2-core machine were m
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
 PRESETS = sorted(p.name for p in CONFIGS.glob("*.yaml"))
 FAST = ["train.unit=steps", "train.pretrain=1", "train.finetune=1", "train.batch_size=2", "data.workers=0",
-        "train.log_every=1", "train.threads=1"]
+        "train.log_every=1", "train.threads=1", "train.minutes=0"]
 
 
 @pytest.fixture(scope="module")
@@ -151,7 +151,7 @@ def test_resume_after_an_interruption_gives_the_same_weights(dataset, tmp_path):
 
 
 def test_minutes_fix_the_step_count_once_and_resume_keeps_it(dataset, tmp_path):
-    over = ["train.minutes=0.04", "train.pretrain=1", "train.finetune=3", "train.checkpoint_every=2",
+    over = ["train.minutes=0.15", "train.pretrain=1", "train.finetune=3", "train.checkpoint_every=2",
             "data.objects=[2]", "val.every=0", "train.lr_schedule=cosine", "train.decay_start=0.5"]
 
     def kill_at_3(ev):
@@ -162,7 +162,7 @@ def test_minutes_fix_the_step_count_once_and_resume_keeps_it(dataset, tmp_path):
     with pytest.raises(StopTraining):
         train(cfg, progress=kill_at_3)
     budget = json.loads((tmp_path / "a" / "run.json").read_text())["networks"][0]["budget"]
-    assert budget["minutes"] == pytest.approx(0.04) and budget["steps"] > 3
+    assert budget["minutes"] == pytest.approx(0.15) and budget["steps"] > 3
     assert budget["pretrain_steps"] == round(budget["steps"] / 4) and min(budget["seconds_per_step"]) > 0
     resumed = train(cfg, resume=True)[0]  # the step count is not measured again
     assert resumed.finished and resumed.step == resumed.total_steps == budget["steps"]

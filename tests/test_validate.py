@@ -53,7 +53,7 @@ def test_a_run_that_learns_beats_the_constant_and_one_that_cannot_does_not(datas
     ok = cli("train", CONFIGS / "cpu.yaml", "--dataset", dataset, "--out", tmp_path / "ok", *base,
              "--set", "train.pretrain=200", "--set", "train.finetune=20", "--set", "val.every=110")
     assert ok.returncode == 0, ok.stderr
-    lines = [json.loads(x) for x in (tmp_path / "ok" / "shared" / "metrics.jsonl").read_text().splitlines()]
+    lines = [json.loads(x) for x in (tmp_path / "ok" / "obj_000004" / "metrics.jsonl").read_text().splitlines()]
     vals = [(x["step"], x["val"]) for x in lines if "val" in x]
     assert [s for s, _ in vals] == [0, 110, 220]  # step 0, every val.every, the end
     first, last = vals[0][1], vals[-1][1]
@@ -61,15 +61,15 @@ def test_a_run_that_learns_beats_the_constant_and_one_that_cannot_does_not(datas
     assert last["seg_iou"] > first["seg_iou"] and last["instances"] > 0
     assert 0.0 <= last["ar_mssd"] <= 1.0 and 0.0 <= last["ar_mspd"] <= 1.0
     assert "not below the best constant" not in ok.stderr and "x const" in ok.stdout
-    assert (tmp_path / "ok" / "shared" / "curves.png").stat().st_size > 1000
+    assert (tmp_path / "ok" / "obj_000004" / "curves.png").stat().st_size > 1000
 
     stuck = cli("train", CONFIGS / "cpu.yaml", "--dataset", dataset, "--out", tmp_path / "stuck", *base,
                 "--set", "train.pretrain=4", "--set", "train.finetune=0", "--set", "val.every=2",
                 "--set", "train.lr=1e-12")
     assert stuck.returncode == 0, stuck.stderr
-    last = [json.loads(x) for x in (tmp_path / "stuck" / "shared" / "metrics.jsonl").read_text().splitlines()][-1]
+    last = [json.loads(x) for x in (tmp_path / "stuck" / "obj_000004" / "metrics.jsonl").read_text().splitlines()][-1]
     assert last["val"]["star_ratio"] >= 1.0 and beaten_constant(last["val"]) is False
-    assert "shared: the held-out coordinate error is not below the best constant output's" in stuck.stderr
+    assert "obj_000004: the held-out coordinate error is not below the best constant output's" in stuck.stderr
 
 
 @pytest.mark.parametrize("method", ["pmos", "plain"])

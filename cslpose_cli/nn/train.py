@@ -476,6 +476,9 @@ class _Network:
         title = f"{self.name} ({self.method})"
 
         def checkpoint(at: int) -> None:
+            if dist.world > 1:  # BatchNorm statistics: every rank takes rank 0's (DDP does so before each forward)
+                for buf in model.buffers():
+                    torch.distributed.broadcast(buf, 0)
             if dist.main:
                 if at >= total or time.monotonic() - last_plot[0] > CURVES_EVERY_S:
                     plot_training(self.metrics_file, self.metrics_file.parent / "curves.png", title)
