@@ -109,7 +109,7 @@ def measure(config: str, overrides: list[str], args, ddp: int = 0) -> dict:
             subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={ddp}", "-m", "cslpose_cli", "train", config,
                             *(x for kv in [*sets, "train.threads=1"] for x in ("--set", kv))], check=True,
                            stdout=subprocess.DEVNULL, env={**os.environ, "OMP_NUM_THREADS": "1"})
-            name = "shared" if cfg.train.share_objects else f"obj_{int(args.objects.strip('[]')):06d}"
+            name = json.loads((Path(cfg.out) / "run.json").read_text())["networks"][0]["name"]
             params = None
         else:
             from cslpose_cli.nn.train import train

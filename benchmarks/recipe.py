@@ -25,7 +25,7 @@ import os
 import platform
 from pathlib import Path
 
-from sixdof import ROOT, _command_lines, _finished, _row, cslpose_parallel, prepare_data
+from sixdof import ANALYSIS_MARK, ROOT, _command_lines, _finished, _row, cslpose_parallel, last_validation, prepare_data
 
 #: The base recipe of the one-at-a-time comparisons: configs/cpu.yaml with the four changes that the
 #: comparisons singled out (one network per object, a 2x wider network, l1, global context) taken back.
@@ -116,7 +116,7 @@ def run_dir(work: Path, name: str, minutes: float) -> Path:
     return work / "recipe" / f"{name}-{minutes:g}min"
 
 
-def curves(run: Path) -> list[dict]:
+def curves(run: Path) -> list[list[dict]]:
     """The validation lines of every network of a run (several for per-object networks)."""
     if not (run / "run.json").is_file():
         return []
@@ -125,59 +125,67 @@ def curves(run: Path) -> list[dict]:
     for net in info["networks"]:
         path = run / net["name"] / "metrics.jsonl"
         if path.is_file():
-            out.append([dict(json.loads(x)["val"], step=json.loads(x)["step"]) for x in path.read_text().splitlines()
-                        if x.strip() and "val" in json.loads(x)])
+            lines = [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
+            out.append([dict(x["val"], step=x["step"]) for x in lines if "val" in x])
     return out
 
 
 def summarise(run: Path) -> dict | None:
-    """The last validation (instance-weighted mean over the run's networks) and the steps."""
-    if not (run / "run.json").is_file():
-        return None
-    nets = [c for c in curves(run) if c]
-    if not nets:
-        return None
-    last = [c[-1] for c in nets]
-    n = sum(v["instances"] for v in last)
-    res = {k: round(sum(v[k] * v["instances"] for v in last) / n, 4) for k in KEYS if all(k in v for v in last)}
-    res["steps"] = sum(v["step"] for v in last)
-    res["minutes"] = round(sum(v.get("elapsed_s", 0) for v in last) / 60, 1)
-    return res
+    """The last validation's figures of KEYS, the steps and the minutes (see sixdof.last_validation)."""
+    v = last_validation(run)
+    return None if v is None else {"steps": v["steps"], "minutes": v["minutes"], **{k: v[k] for k in KEYS if k in v}}
 
 
 def write_report(args, work: Path, log: Path, names: list[str]) -> None:
+    json_path = args.out.with_suffix(".json")
+    # A variant whose run folder is not here (another machine, a lost work folder) keeps its row of
+    # the previous report.
+    earlier = {r["variant"]: r for r in json.loads(json_path.read_text())} if json_path.is_file() else {}
     rows = []
     for name in VARIANTS:
         s = summarise(run_dir(work, name, args.minutes))
         if s is not None:
             rows.append({"variant": name, "change": VARIANTS[name][0], "overrides": VARIANTS[name][1], **s})
-    json_path = args.out.with_suffix(".json")
+        elif name in earlier:
+            rows.append(earlier[name])
     json_path.write_text(json.dumps(rows, indent=1) + "\n")
     head = ["variant", "change", "steps", "star / const", "dash / const", "seg IoU", "AR_MSSD", "AR_MSPD"]
     table = [_row(head), _row(["---"] * len(head))]
     for r in rows:
         table.append(_row([f"`{r['variant']}`", r["change"], r["steps"], *(r.get(k, "") for k in KEYS[:5])]))
     picture = ROOT / "docs" / "images" / "recipe-curves.png"
-    _plot(work, args.minutes, rows, picture)
+    if all(curves(run_dir(work, n, args.minutes)) for n in ("before", "recipe")):
+        _plot(work, args.minutes, rows, picture)
+    else:
+        print(f"the runs 'before' and 'recipe' are not here: {picture} is left as it is")
+    old = args.out.read_text(encoding="utf-8") if args.out.is_file() else ""
     lines = ["# The CPU training recipe: one change at a time, at equal wall time", "",
-             f"Each variant is `configs/cpu.yaml` with one change, trained for {args.minutes:g} minutes "
+             f"Each variant is the base recipe (`configs/cpu.yaml` with `BASE` of `benchmarks/recipe.py`: one network "
+             "shared by the objects, the narrow widths, l2, no context) with one change, or (`final...`) "
+             f"`configs/cpu.yaml` itself with one change, trained for {args.minutes:g} minutes "
              f"(`cslpose train --minutes {args.minutes:g}`) on the 6-DoF benchmark's data (built-in objects 1, 2, 4; "
-             "2,000 training images), one network shared by the objects, two runs side by side with one torch "
-             "thread each. Figures of the last held-out validation (300 instances of `val_synth`, GT boxes with a "
+             "2,000 training images), two runs side by side with one torch thread each. Per-object runs: "
+             "steps summed over the networks, figures weighted by their validation instances. Figures of the last held-out validation (300 instances of `val_synth`, GT boxes with a "
              "5 % jitter): star and dash error as a fraction of the best constant output's (below 1 = better than "
              "a constant), segmentation IoU, AR_MSSD and AR_MSPD of RGB poses. Steps differ at equal time because "
              "the variants differ in speed. Figures also in `docs/results/recipe.json`.", "", *table, "",
              "![held-out star error against training minutes, and every variant after the budget](../images/recipe-curves.png)", "",
              "## Machine and commands", "",
              f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}. Reproduce: "
-             "`.venv/bin/python benchmarks/recipe.py`, which ran:", "", "```", *_command_lines(log), "```", ""]
-    from sixdof import ANALYSIS_MARK
-
-    old = args.out.read_text(encoding="utf-8") if args.out.is_file() else ""
+             "`.venv/bin/python benchmarks/recipe.py`, which ran:", "", "```", *_commands(args.out, log), "```", ""]
     lines += [ANALYSIS_MARK, old.split(ANALYSIS_MARK, 1)[1].lstrip("\n") if ANALYSIS_MARK in old else ""]
     args.out.write_text("\n".join(lines))
     print("\n".join(table))
     print(f"-> {args.out}, {json_path}, {picture}")
+
+
+def _commands(report: Path, log: Path) -> list[str]:
+    """The command lines of the previous report (runs made before this work folder) and then the
+    logged ones that it does not list yet."""
+    old = report.read_text(encoding="utf-8").split("```") if report.is_file() else []
+    listed = [x for x in old[1].splitlines() if x.strip()] if len(old) > 2 else []
+    seen = {x.split("   # ")[0] for x in listed}
+    return listed + [x for x in _command_lines(log) if x.split("   # ")[0] not in seen]
 
 
 def _plot(work: Path, minutes: float, rows: list[dict], path: Path) -> None:
@@ -191,10 +199,9 @@ def _plot(work: Path, minutes: float, rows: list[dict], path: Path) -> None:
     fig, (ax, bx) = plt.subplots(1, 2, figsize=(13, 0.28 * len(rows) + 2.2), gridspec_kw={"width_ratios": [1, 1.3]})
     for name, colour in (("before", "tab:gray"), ("recipe", "tab:blue"), ("final", "k")):
         nets = curves(run_dir(work, name, minutes))
-        if len(nets) == 1:
-            c = nets[0]
+        for k, c in enumerate(nets):  # per-object runs: one curve per network, over its share of the time
             ax.plot([v.get("elapsed_s", 0) / 60 for v in c], [v["star_ratio"] for v in c], marker=".", color=colour,
-                    label=name)
+                    label=name if k == 0 else None, lw=1.5 if len(nets) == 1 else 0.8)
     ax.axhline(1.0, color="k", ls=":", lw=0.8)
     ax.set_ylim(0, 1.4)
     ax.set_xlabel("training minutes (one core each)")

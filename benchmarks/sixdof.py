@@ -185,14 +185,26 @@ def _row(cells) -> str:
     return "| " + " | ".join(str(c) for c in cells) + " |"
 
 
-def _run_facts(run: Path) -> dict:
-    """Steps, measured training wall time and the last held-out validation of a run's first network."""
-    info = json.loads((run / "run.json").read_text())
-    net = info["networks"][0]
-    lines = [json.loads(x) for x in (run / net["name"] / "metrics.jsonl").read_text().splitlines() if x.strip()]
-    vals = [x["val"] for x in lines if "val" in x]
-    return {"steps": net.get("budget", {}).get("steps"), "val": vals[-1] if vals else {},
-            "train_minutes": round(vals[-1].get("elapsed_s", 0) / 60, 1) if vals else None}
+def last_validation(run: Path) -> dict | None:
+    """A run's steps and training minutes (summed over its networks) and its last held-out
+    validation: every figure weighted by the networks' validation instances. None without any."""
+    if not (run / "run.json").is_file():
+        return None
+    steps, seconds, last = 0, 0.0, []
+    for net in json.loads((run / "run.json").read_text())["networks"]:
+        path = run / net["name"] / "metrics.jsonl"
+        lines = [json.loads(x) for x in path.read_text().splitlines() if x.strip()] if path.is_file() else []
+        vals = [(x["step"], x["val"]) for x in lines if "val" in x]
+        if vals and vals[-1][1].get("instances"):
+            steps += vals[-1][0]
+            seconds += vals[-1][1].get("elapsed_s", 0.0)
+            last.append(vals[-1][1])
+    if not last:
+        return None
+    n = sum(v["instances"] for v in last)
+    keys = set.intersection(*(set(v) for v in last)) - {"instances", "seconds", "setup_seconds", "elapsed_s"}
+    return {"steps": steps, "minutes": round(seconds / 60, 1), "networks": len(last),
+            **{k: round(sum(v[k] * v["instances"] for v in last) / n, 4) for k in sorted(keys)}}
 
 
 def collect(work: Path, runs) -> list[dict]:
@@ -202,7 +214,7 @@ def collect(work: Path, runs) -> list[dict]:
         run = run_dir(work, m, b)
         if not (run / "run.json").is_file():
             continue
-        facts = _run_facts(run)
+        val = last_validation(run) or {}
         for inp in INPUTS:
             res = work / "results" / f"{m}-{b:g}min-{inp}"
             files = list(res.glob("*_scores_bop19.json")) if res.is_dir() else []
@@ -210,15 +222,15 @@ def collect(work: Path, runs) -> list[dict]:
                 continue
             s = json.loads(files[0].read_text())
             cls = s.get("recall_per_symmetry_class", {})
-            out.append({"method": m, "input": inp, "minutes": b, "steps": facts["steps"],
-                        "train_minutes_measured": facts["train_minutes"],
+            out.append({"method": m, "input": inp, "minutes": b, "steps": val.get("steps"),
+                        "train_minutes_measured": val.get("minutes"),
                         "AR": round(s["bop19_average_recall"], 4), "AR_VSD": round(s["bop19_average_recall_vsd"], 4),
                         "AR_MSSD": round(s["bop19_average_recall_mssd"], 4),
                         "AR_MSPD": round(s["bop19_average_recall_mspd"], 4),
                         "AR_discrete": round(cls.get("discrete", {}).get("ar", float("nan")), 4),
                         "AR_continuous": round(cls.get("continuous", {}).get("ar", float("nan")), 4),
-                        "val_star_or_xyz_ratio": facts["val"].get("star_ratio", facts["val"].get("xyz_ratio")),
-                        "val_seg_iou": facts["val"].get("seg_iou")})
+                        "val_star_or_xyz_ratio": val.get("star_ratio", val.get("xyz_ratio")),
+                        "val_seg_iou": val.get("seg_iou")})
     return out
 
 
@@ -236,12 +248,15 @@ def write_report(args, work: Path, log: Path, runs) -> None:
                                                       "AR_continuous")),
                            r["val_star_or_xyz_ratio"], r["val_seg_iou"]]))
     preset = os.path.relpath(args.preset.resolve(), ROOT)
+    from cslpose_cli.config import load_train_config
+
+    shared = load_train_config(args.preset, args.overrides).train.share_objects
     lines = ["# 6-DoF benchmark: csl against the usual symmetry handling, at equal training budgets", "",
              "Built-in T-LESS-like objects (`cslpose models builtin`), objects "
              f"{args.objects or 'all'} (continuous, 2-fold, 4-fold), {args.train_images} synthetic training images "
              f"(`cslpose render-gt`), {args.test_images} test images with 3-5 objects each, detections = GT visible "
-             f"boxes with a {args.jitter:g} jitter (`cslpose gt-detections`). Every method trains one network shared "
-             f"by the objects with `{preset}` (`train.method` set per method"
+             f"boxes with a {args.jitter:g} jitter (`cslpose gt-detections`). Every method trains "
+             f"{'one network shared by the objects' if shared else 'one network per object'} with `{preset}` (`train.method` set per method"
              + (", " + ", ".join(f"`{kv}`" for kv in args.overrides) if args.overrides else "")
              + f") for the budget in minutes (`cslpose train --minutes`: the step count is fixed from the measured "
              f"speed), {args.parallel} trainings side by side"

@@ -23,6 +23,7 @@ network it takes up to ``val.instances`` instances of its objects from the held-
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -110,7 +111,7 @@ class Validator:
         rng = np.random.default_rng(VAL_SEED)
         if len(insts) > cfg.val.instances:
             insts = [insts[k] for k in np.sort(rng.choice(len(insts), cfg.val.instances, replace=False))]
-        self._specs.update(object_symmetries(data, insts))
+        self._specs.update(object_symmetries(data, insts, cfg.val.split))  # val.split '' = the training split
         S, n = cfg.crop.input_size, cfg.crop.input_size // 2
         rows = []
         for inst in insts:
@@ -143,12 +144,15 @@ class Validator:
     # -- scoring -------------------------------------------------------------------------------
 
     def __call__(self, name: str, model: torch.nn.Module, obj_ids: list[int], step: int) -> dict:
+        t0 = time.perf_counter()
         if self.cfg.val.pose and self._infos is None:
             self._models_dir = models_folder(self.cfg.data.dataset)
             self._infos = bop.read_models_info(self._models_dir / "models_info.json")
+        fresh = name not in self._sets
         vs = self._valset(name, obj_ids)
         if vs is None:
             return {"instances": 0}
+        setup = {"setup_seconds": round(time.perf_counter() - t0, 2)} if fresh else {}  # cutting the crops, once
         device = next(model.parameters()).device
         outs: dict[str, list[np.ndarray]] = {}
         with torch.no_grad():
@@ -168,7 +172,7 @@ class Validator:
             res.update(self._coord_errors(h, pred[h], target, vs, scale))
         if self.cfg.val.pose:
             res.update(self._pose_recalls(pred, seg, vs))
-        return res
+        return {**res, **setup}
 
     def _coord_errors(self, head: str, pred: np.ndarray, target: np.ndarray, vs: ValSet, scale: np.ndarray) -> dict:
         """Masked mean squared error (coordinate-scale units) of ``pred`` and of the best constant."""

@@ -26,15 +26,17 @@ def main() -> None:
         raise SystemExit(__doc__)
     run = Path(sys.argv[1])
     info = json.loads((run / "run.json").read_text())
+    ckpts = {net["name"]: read_checkpoint(run / net["name"] / "checkpoint.pt") for net in info["networks"]}
+    for name, ckpt in ckpts.items():
+        if not ckpt["finished"]:
+            raise SystemExit(f"{run / name}: training has not finished (step {ckpt['step']})")
     tmp = TARGET.with_name("demo-run.tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     for name in ("config.yaml", "run.json"):
         shutil.copy2(run / name, tmp / name)
     for net in info["networks"]:
-        ckpt = read_checkpoint(run / net["name"] / "checkpoint.pt")
-        if not ckpt["finished"]:
-            raise SystemExit(f"{run / net['name']}: training has not finished (step {ckpt['step']})")
+        ckpt = ckpts[net["name"]]
         ckpt["optimizer"] = {}
         (tmp / net["name"]).mkdir()
         save_checkpoint(tmp / net["name"] / "checkpoint.pt", ckpt)

@@ -22,3 +22,14 @@ def run_cli(*args: str, cwd=None, timeout: float = 600, check: bool = False) -> 
 @pytest.fixture
 def cli():
     return run_cli
+
+
+@pytest.fixture(scope="session")
+def rendered8(tmp_path_factory):
+    """8 images of 128 x 96 of the built-in objects, rendered and encoded by the real commands."""
+    root = tmp_path_factory.mktemp("rendered") / "ds"
+    run_cli("models", "builtin", root, check=True)
+    run_cli("render-gt", root / "models", "--out", root, "-n", "8", "--size", "128x96", "--distance", "250-350",
+            "-j", "1", check=True)
+    run_cli("encode", root, "--split", "train_synth", "-j", "1", check=True)
+    return root

@@ -71,6 +71,13 @@ def test_cache_is_reused_and_rebuilt_when_its_inputs_change(tiny, tmp_path):
     st = os.stat(inst.map_path)
     os.utime(inst.map_path, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
     assert open_or_build(_dataset(tiny), str(tiny), "train_synth", root).folder != first.folder
+    # Symmetries from a models_info file (data.models_info): editing it makes the cache stale.
+    info = tmp_path / "models_info.json"
+    info.write_text("{}")  # only its size and time enter the key
+    with_info = open_or_build(_dataset(tiny), str(tiny), "train_synth", root, models_info=str(info))
+    st = os.stat(info)
+    os.utime(info, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))
+    assert open_or_build(_dataset(tiny), str(tiny), "train_synth", root, models_info=str(info)).folder != with_info.folder
 
 
 def test_a_killed_build_leaves_nothing_that_looks_finished(tiny, tmp_path):

@@ -25,16 +25,8 @@ FAST = ["train.unit=steps", "train.pretrain=1", "train.finetune=1", "train.batch
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    """8 images of 128 x 96 of the built-in objects, rendered and encoded by the real commands."""
-    from conftest import run_cli
-
-    root = tmp_path_factory.mktemp("rendered") / "ds"
-    run_cli("models", "builtin", root, check=True)
-    run_cli("render-gt", root / "models", "--out", root, "-n", "8", "--size", "128x96", "--distance", "250-350",
-            "-j", "1", check=True)
-    run_cli("encode", root, "--split", "train_synth", "-j", "1", check=True)
-    return root
+def dataset(rendered8):
+    return rendered8  # conftest.py: 8 rendered and encoded images of the built-in objects
 
 
 def _cfg(preset: str, dataset: Path, out: Path, *extra: str):

@@ -25,16 +25,8 @@ MEMORISE = ["data.objects=[4]", "data.min_visib_fract=0.3", "crop.scale_std=0", 
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    """8 images of 128 x 96 of the built-in objects, rendered and encoded by the real commands."""
-    from conftest import run_cli
-
-    root = tmp_path_factory.mktemp("val") / "ds"
-    run_cli("models", "builtin", root, check=True)
-    run_cli("render-gt", root / "models", "--out", root, "-n", "8", "--size", "128x96", "--distance", "250-350",
-            "-j", "1", check=True)
-    run_cli("encode", root, "--split", "train_synth", "-j", "1", check=True)
-    return root
+def dataset(rendered8):
+    return rendered8  # conftest.py: 8 rendered and encoded images of the built-in objects
 
 
 def test_held_out_images_are_left_out_of_training(dataset):
@@ -89,3 +81,21 @@ def test_no_held_out_instance_is_reported_not_fatal(dataset, tmp_path):
     (net,) = train(cfg, validate=Validator(cfg))  # 1 % of 8 images is none
     assert net.val == {"instances": 0, "seconds": net.val["seconds"], "elapsed_s": net.val["elapsed_s"]}
     assert beaten_constant(net.val) is None
+
+
+def test_a_validation_split_reads_the_symmetries_of_its_own_maps(dataset, tmp_path):
+    from conftest import run_cli
+
+    from cslpose_cli import maps
+
+    # Another split whose (scene, image, gt) ids name other objects than train_synth's do.
+    run_cli("render-gt", dataset / "models", "--out", dataset, "--split", "val_other", "-n", "3", "--size", "128x96",
+            "--distance", "250-350", "--seed", "7", "--objects", "2,5", "-j", "1", check=True)
+    run_cli("encode", dataset, "--split", "val_other", "-j", "1", check=True)
+    data = DataConfig(dataset=str(dataset), min_visib_fract=0.0)
+    insts = D.index_instances(data, "csl", split="val_other")
+    specs = D.object_symmetries(data, insts, "val_other")
+    assert sorted(specs) == sorted({i.obj_id for i in insts})
+    for inst in insts:
+        own = maps.read_encoded(maps.encoded_path(dataset, "val_other", inst.scene_id, inst.im_id, inst.gt_id)).sym
+        assert specs[inst.obj_id].order == own.order and np.allclose(specs[inst.obj_id].axis, own.axis)

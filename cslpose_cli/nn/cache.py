@@ -40,8 +40,9 @@ from ..fileio import write_text_atomic
 CACHE_SCHEMA = "cslpose.crop-cache/1"
 
 
-def cache_fields(ds, dataset: str, split: str) -> dict:
-    """What a cache's content depends on (``ds`` a CropDataset with crop_variants > 0)."""
+def cache_fields(ds, dataset: str, split: str, models_info: str = "") -> dict:
+    """What a cache's content depends on (``ds`` a CropDataset with crop_variants > 0; ``models_info``
+    the file the symmetries come from, if any: else they are in the maps' headers)."""
     def stat(path: str) -> list[int]:
         st = os.stat(path)
         return [st.st_size, st.st_mtime_ns]
@@ -52,7 +53,8 @@ def cache_fields(ds, dataset: str, split: str) -> dict:
             "scale_std": crop.scale_std, "scale_min": crop.scale_min, "shift_std": crop.shift_std,
             "variants": ds.variants, "seed": ds.seed, "train": ds.train,
             "instances": [[i.scene_id, i.im_id, i.gt_id, i.obj_id, *stat(i.image_path), *stat(i.map_path)]
-                          for i in ds.instances]}
+                          for i in ds.instances],
+            **({"models_info": [str(Path(models_info).resolve()), *stat(models_info)]} if models_info else {})}
 
 
 def cache_key(fields: dict) -> str:
@@ -103,15 +105,16 @@ class CropCache:
 
 
 def open_or_build(ds, dataset: str, split: str, root: str | Path | None = None,
-                  progress: Callable[[int, int], None] | None = None) -> CropCache:
+                  progress: Callable[[int, int], None] | None = None, models_info: str = "") -> CropCache:
     """The cache of CropDataset ``ds`` (``ds.variants`` > 0), built first if it does not exist.
 
     root: the caches' folder (default ``DATASET/cslpose-cache``); progress(done, total) is called
-    per instance while building. Returns the opened cache (``ds.cache`` is not set).
+    per instance while building; models_info: as in :func:`cache_fields`. Returns the opened cache
+    (``ds.cache`` is not set).
     """
     if ds.variants <= 0:
         raise ValueError("a crop cache needs crop_variants > 0")  # programming error: config.check refuses it
-    fields = cache_fields(ds, dataset, split)
+    fields = cache_fields(ds, dataset, split, models_info)
     key = cache_key(fields)
     root = Path(root) if root else Path(dataset) / "cslpose-cache"
     folder = root / f"{split}-{key}"

@@ -250,9 +250,10 @@ def index_instances(cfg: DataConfig, method: str, *, split: str | None = None, h
     return out
 
 
-def object_symmetries(cfg: DataConfig, instances: list[Instance]) -> dict[int, SymmetrySpec]:
+def object_symmetries(cfg: DataConfig, instances: list[Instance], split: str = "") -> dict[int, SymmetrySpec]:
     """Each object's SymmetrySpec: from ``data.models_info`` when given, else from the header of its
-    first encoded map (the symmetry that ``encode`` used)."""
+    first encoded map (the symmetry that ``encode`` used) in ``split`` (default ``data.split``), the
+    split the instances come from."""
     objs = sorted({i.obj_id for i in instances})
     if cfg.models_info:
         specs = symmetries_from_models_info(bop.read_models_info(cfg.models_info), path=cfg.models_info)
@@ -263,7 +264,7 @@ def object_symmetries(cfg: DataConfig, instances: list[Instance]) -> dict[int, S
     out = {}
     for o in objs:
         first = next(i for i in instances if i.obj_id == o)
-        p = maps.encoded_path(cfg.dataset, cfg.split, first.scene_id, first.im_id, first.gt_id)
+        p = maps.encoded_path(cfg.dataset, split or cfg.split, first.scene_id, first.im_id, first.gt_id)
         if not p.is_file():
             raise FormatError("no encoded map to read the symmetry from (run cslpose encode, or set "
                               "data.models_info)", path=p)

@@ -337,11 +337,13 @@ class _Network:
                 self.progress({"network": self.name, "index": self.index, "count": self.count, "cache": (done, total)})
 
         if dist.main:
-            self.ds.cache = open_or_build(self.ds, cfg.data.dataset, cfg.data.split, cfg.data.cache_dir or None, report)
+            self.ds.cache = open_or_build(self.ds, cfg.data.dataset, cfg.data.split, cfg.data.cache_dir or None, report,
+                                          cfg.data.models_info)
         if dist.world > 1:
             torch.distributed.barrier()
             if not dist.main:
-                self.ds.cache = open_or_build(self.ds, cfg.data.dataset, cfg.data.split, cfg.data.cache_dir or None)
+                self.ds.cache = open_or_build(self.ds, cfg.data.dataset, cfg.data.split, cfg.data.cache_dir or None,
+                                              models_info=cfg.data.models_info)
 
     def _step(self, net: torch.nn.Module, model: CslNet, opt, batch: dict, step: int, pre: int, total: int) -> dict:
         """One optimizer update; returns the detached losses."""
@@ -405,7 +407,8 @@ class _Network:
         t = self.cfg.train
         s1, s2 = self._measure_speed()
         f1 = t.pretrain / (t.pretrain + t.finetune)
-        val_s = self.last_val["seconds"] if self.last_val else 0.0
+        # A validation's time without the one-off cutting of the validation crops (step 0 did that).
+        val_s = self.last_val["seconds"] - self.last_val.get("setup_seconds", 0.0) if self.last_val else 0.0
         every = self.cfg.val.every if self.validate is not None else 0
         per_step = f1 * s1 + (1 - f1) * s2 + (val_s / every if every else 0.0)
         left = t.minutes * 60.0 / self.count - (time.perf_counter() - t_start) - val_s
@@ -458,7 +461,7 @@ class _Network:
         else:
             pre, total, per_epoch = phase_steps(cfg, len(self.ds), dist.world)
         if step >= total:
-            return TrainedNetwork(self.name, self.obj_ids, model, step, total, True)
+            return TrainedNetwork(self.name, self.obj_ids, model, step, total, True, self.last_val)
 
         def wrap(phase: int) -> torch.nn.Module:
             """DDP around the model; phase 1 skips the uncertainty heads, so DDP must look for unused
