@@ -259,7 +259,7 @@ def write_report(args, work: Path, log: Path, runs) -> None:
              f"{'one network shared by the objects' if shared else 'one network per object'} with `{preset}` (`train.method` set per method"
              + (", " + ", ".join(f"`{kv}`" for kv in args.overrides) if args.overrides else "")
              + f") for the budget in minutes (`cslpose train --minutes`: the step count is fixed from the measured "
-             f"speed), {args.parallel} trainings side by side"
+             f"speed; `steps` summed over a run's networks), {args.parallel} trainings side by side"
              + (" with one torch thread each" if args.parallel > 1 else "") + ". `held-out coord / const` is the "
              "last validation's coordinate error (star for csl, object points for the baselines) as a fraction of "
              "the best constant output's, on `val_synth`. Figures also in `"

@@ -30,5 +30,5 @@ def test_demo_train_from_scratch(cli, tmp_path):
     out = tmp_path / "demo"
     cli("demo", "--train", "--out", out, "--train-images", "12", "--train-steps", "3", "--test-images", "1",
         check=True)
-    assert (out / "run" / "shared" / "checkpoint.pt").exists()
+    assert len(list((out / "run").glob("obj_*/checkpoint.pt"))) == 6  # one network per built-in object
     assert (out / "csl_data-test_scores_bop19.json").exists()

@@ -1,16 +1,20 @@
-out: runs/demo
+out: /work/exp/demo/run
 data:
-  dataset: data/demo
+  dataset: /work/exp/demo/data
   split: train_synth
   objects: null
   models_info: ''
   image: auto
-  min_visib_fract: 0.1
+  min_visib_fract: 0.3
   crops_per_instance: 1
-  workers: 1
+  crop_variants: 8
+  cache: true
+  cache_dir: ''
+  workers: 0
   prefetch: 4
 crop:
   input_size: 64
+  box: visib
   scale_mean: 1.0
   scale_std: 0.2
   scale_min: 0.6
@@ -53,8 +57,13 @@ model:
   - 8
   decoders: shared
   coord_scale_mm: 0.0
+  norm: batch
+  activation: relu
+  output_init: 0.01
+  coords: false
+  context: add
 loss:
-  coord: l2
+  coord: l1
   seg_weight: 1.0
   coord_weight: 1.0
   nll_weight: 0.1
@@ -63,17 +72,30 @@ loss:
   info_eps: 0.0001
 train:
   method: csl
-  share_objects: true
+  share_objects: false
   batch_size: 16
-  lr: 0.001
+  lr: 0.003
+  lr_schedule: cosine
+  lr_final: 3.0e-05
+  warmup_steps: 200
+  decay_start: 0.5
+  minutes: 60.0
+  precision: auto
   amsgrad: true
   unit: steps
-  pretrain: 400.0
-  finetune: 4600.0
+  pretrain: 4000.0
+  finetune: 6000.0
   continuous_samples: 36
   seed: 0
   device: auto
   threads: 1
   log_every: 10
-  checkpoint_every: 200
+  checkpoint_every: 500
   deterministic: true
+val:
+  every: 1000
+  split: ''
+  holdout: 0.1
+  instances: 300
+  jitter: 0.05
+  pose: true
