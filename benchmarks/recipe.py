@@ -25,7 +25,8 @@ import os
 import platform
 from pathlib import Path
 
-from sixdof import ANALYSIS_MARK, ROOT, _command_lines, _finished, _row, cslpose_parallel, last_validation, prepare_data
+from sixdof import (ANALYSIS_MARK, ROOT, _command_lines, _finished, _row, cslpose_parallel, last_validation,
+                    prepare_data)
 
 #: The base recipe of the one-at-a-time comparisons: configs/cpu.yaml with the four changes that the
 #: comparisons singled out (one network per object, a 2x wider network, l1, global context) taken back.
@@ -165,7 +166,8 @@ def write_report(args, work: Path, log: Path, names: list[str]) -> None:
              f"`configs/cpu.yaml` itself with one change, trained for {args.minutes:g} minutes "
              f"(`cslpose train --minutes {args.minutes:g}`) on the 6-DoF benchmark's data (built-in objects 1, 2, 4; "
              "2,000 training images), two runs side by side with one torch thread each. Per-object runs: "
-             "steps summed over the networks, figures weighted by their validation instances. Figures of the last held-out validation (300 instances of `val_synth`, GT boxes with a "
+             "steps summed over the networks, figures weighted by their validation instances. Figures of "
+             "the last held-out validation (300 instances of `val_synth`, GT boxes with a "
              "5 % jitter): star and dash error as a fraction of the best constant output's (below 1 = better than "
              "a constant), segmentation IoU, AR_MSSD and AR_MSPD of RGB poses. Steps differ at equal time because "
              "the variants differ in speed. Figures also in `docs/results/recipe.json`.", "", *table, "",

@@ -256,7 +256,8 @@ def write_report(args, work: Path, log: Path, runs) -> None:
              f"{args.objects or 'all'} (continuous, 2-fold, 4-fold), {args.train_images} synthetic training images "
              f"(`cslpose render-gt`), {args.test_images} test images with 3-5 objects each, detections = GT visible "
              f"boxes with a {args.jitter:g} jitter (`cslpose gt-detections`). Every method trains "
-             f"{'one network shared by the objects' if shared else 'one network per object'} with `{preset}` (`train.method` set per method"
+             f"{'one network shared by the objects' if shared else 'one network per object'} with `{preset}` "
+             "(`train.method` set per method"
              + (", " + ", ".join(f"`{kv}`" for kv in args.overrides) if args.overrides else "")
              + f") for the budget in minutes (`cslpose train --minutes`: the step count is fixed from the measured "
              f"speed; `steps` summed over a run's networks), {args.parallel} trainings side by side"
