@@ -20,7 +20,7 @@ data:
   cache_dir: ""                   # where caches live; "" = DATASET/cslpose-cache
   workers: 0                      # DataLoader worker processes; 0 = batches prepared in a thread of the trainer
                                   # (from the cache that is faster here than a worker process)
-  prefetch: 4                     # batches each worker prepares ahead
+  prefetch: 4                     # batches each loader process prepares ahead (workers > 0; with 0, a thread keeps 2 ready)
 
 crop:
   input_size: 64                  # network input side in pixels (multiple of 16); outputs are half of it

@@ -19,7 +19,7 @@ data:
   cache: false                    # cut the variants once into a memory-mapped cache (needs crop_variants > 0)
   cache_dir: ""                   # where caches live; "" = DATASET/cslpose-cache
   workers: 8                      # DataLoader worker processes (0 = load in the training process)
-  prefetch: 4                     # batches each worker prepares ahead
+  prefetch: 4                     # batches each loader process prepares ahead (workers > 0; with 0, a thread keeps 2 ready)
 
 crop:
   input_size: 112                 # network input side in pixels (multiple of 16); outputs are half of it
