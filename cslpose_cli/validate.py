@@ -111,7 +111,7 @@ class Validator:
         rng = np.random.default_rng(VAL_SEED)
         if len(insts) > cfg.val.instances:
             insts = [insts[k] for k in np.sort(rng.choice(len(insts), cfg.val.instances, replace=False))]
-        self._specs.update(object_symmetries(data, insts, cfg.val.split))  # val.split '' = the training split
+        self._specs.update(object_symmetries(data, insts))
         S, n = cfg.crop.input_size, cfg.crop.input_size // 2
         rows = []
         for inst in insts:

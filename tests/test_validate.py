@@ -94,7 +94,7 @@ def test_a_validation_split_reads_the_symmetries_of_its_own_maps(dataset, tmp_pa
     run_cli("encode", dataset, "--split", "val_other", "-j", "1", check=True)
     data = DataConfig(dataset=str(dataset), min_visib_fract=0.0)
     insts = D.index_instances(data, "csl", split="val_other")
-    specs = D.object_symmetries(data, insts, "val_other")
+    specs = D.object_symmetries(data, insts)
     assert sorted(specs) == sorted({i.obj_id for i in insts})
     for inst in insts:
         own = maps.read_encoded(maps.encoded_path(dataset, "val_other", inst.scene_id, inst.im_id, inst.gt_id)).sym

@@ -65,6 +65,7 @@ class Instance:
     t_m2c: np.ndarray
     image_path: str
     map_path: str
+    split: str  # the split folder the instance comes from
 
 
 # ------------------------------------------------------------------------------------------------
@@ -238,7 +239,7 @@ def index_instances(cfg: DataConfig, method: str, *, split: str | None = None, h
                     missing.append(mp)
                     continue
                 out.append(Instance(scene_id, im_id, gt_id, gt.obj_id, tuple(info.bbox_obj), tuple(info.bbox_visib),
-                                    cams[im_id].K, gt.R_m2c, gt.t_m2c, str(img_path), str(mp)))
+                                    cams[im_id].K, gt.R_m2c, gt.t_m2c, str(img_path), str(mp), split))
     if missing:
         cmd = "cslpose encode" if method == "csl" else "cslpose render-gt"
         raise FormatError(f"{len(missing)} map files missing (write them with {cmd})", path=missing[0])
@@ -250,10 +251,9 @@ def index_instances(cfg: DataConfig, method: str, *, split: str | None = None, h
     return out
 
 
-def object_symmetries(cfg: DataConfig, instances: list[Instance], split: str = "") -> dict[int, SymmetrySpec]:
+def object_symmetries(cfg: DataConfig, instances: list[Instance]) -> dict[int, SymmetrySpec]:
     """Each object's SymmetrySpec: from ``data.models_info`` when given, else from the header of its
-    first encoded map (the symmetry that ``encode`` used) in ``split`` (default ``data.split``), the
-    split the instances come from."""
+    first instance's encoded map (the symmetry that ``encode`` used), in that instance's split."""
     objs = sorted({i.obj_id for i in instances})
     if cfg.models_info:
         specs = symmetries_from_models_info(bop.read_models_info(cfg.models_info), path=cfg.models_info)
@@ -264,7 +264,7 @@ def object_symmetries(cfg: DataConfig, instances: list[Instance], split: str = "
     out = {}
     for o in objs:
         first = next(i for i in instances if i.obj_id == o)
-        p = maps.encoded_path(cfg.dataset, split or cfg.split, first.scene_id, first.im_id, first.gt_id)
+        p = maps.encoded_path(cfg.dataset, first.split, first.scene_id, first.im_id, first.gt_id)
         if not p.is_file():
             raise FormatError("no encoded map to read the symmetry from (run cslpose encode, or set "
                               "data.models_info)", path=p)
