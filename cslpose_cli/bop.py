@@ -580,6 +580,12 @@ def read_image(path: PathLike, *, gray: bool = False) -> np.ndarray:
     return img
 
 
+def image_size(path: PathLike) -> tuple[int, int]:
+    """(width, height) of an image file (decoded: OpenCV has no header-only read)."""
+    img = read_image(path, gray=True)
+    return img.shape[1], img.shape[0]
+
+
 def write_image(path: PathLike, img: np.ndarray, *, jpeg_quality: int = 95) -> None:
     """Write (H, W, 3) uint8 RGB or (H, W) uint8 gray as PNG/JPEG (by suffix)."""
     import cv2

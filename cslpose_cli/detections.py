@@ -30,7 +30,7 @@ def gt_detections(dataset: str | Path, split: str, *, jitter: float = 0.0, min_v
         gts = bop.read_scene_gt(sd / "scene_gt.json")
         infos = bop.read_scene_gt_info(sd / "scene_gt_info.json")
         for im_id in sorted(gts):
-            width, height = size or _image_size(bop.image_path(dataset, split, scene_id, im_id, "rgb"))
+            width, height = size or bop.image_size(bop.image_path(dataset, split, scene_id, im_id, "rgb"))
             for gt, info in zip(gts[im_id], infos.get(im_id, [])):
                 if info.visib_fract < min_visib_fract or info.bbox_visib[2] <= 0:
                     continue
@@ -55,9 +55,3 @@ def jitter_box(bbox, jitter: float, rng: np.random.Generator, width: int, height
     if x1 - x0 < 1 or y1 - y0 < 1:
         return None
     return tuple(float(round(v, 2)) for v in (x0, y0, x1 - x0, y1 - y0))
-
-
-def _image_size(path: Path) -> tuple[int, int]:
-    """(width, height) of an image file (when the dataset has no camera.json)."""
-    img = bop.read_image(path)
-    return img.shape[1], img.shape[0]

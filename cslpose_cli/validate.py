@@ -115,7 +115,7 @@ class Validator:
         S, n = cfg.crop.input_size, cfg.crop.input_size // 2
         rows = []
         for inst in insts:
-            size = _image_size(inst.image_path)
+            size = bop.image_size(inst.image_path)
             box = jitter_box(inst.bbox_visib, cfg.val.jitter, rng, *size) or tuple(inst.bbox_visib)
             center, side = box_center_side(box)
             raw = cut_crops(inst, [(center, side)], self.method, self._specs[inst.obj_id], S, gray=True)[0]
@@ -221,12 +221,6 @@ class Validator:
         ar_mspd = float(np.mean([(e_mspd < th).mean() for th in MSPD_THRESHOLDS]))
         return {"ar_mssd": round(ar_mssd, 4), "ar_mspd": round(ar_mspd, 4),
                 "ar_pose": round((ar_mssd + ar_mspd) / 2, 4), "pose_failed": int(np.isinf(e_mspd).sum())}
-
-
-def _image_size(path: str) -> tuple[int, int]:
-    """(width, height) of an image file (its header only where OpenCV allows; else decoded)."""
-    img = bop.read_image(path, gray=True)
-    return img.shape[1], img.shape[0]
 
 
 def beaten_constant(val: dict | None) -> bool | None:
