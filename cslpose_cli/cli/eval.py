@@ -10,8 +10,42 @@ import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
+from ..errors import FormatError
 from . import app
 from ._common import console, err_console, handle_errors, warn
+
+
+def _eval_detections(path: Path, dataset: Path, split: str, out: Optional[Path]) -> None:
+    """COCO AP of a detections JSON on a split; a table and {stem}_coco.json."""
+    import json
+
+    from .. import bop
+    from ..evaluation.detection import coco_ap, gt_coco
+    from ..fileio import write_text_atomic
+
+    dets = bop.read_detections(path)
+    segm = bool(dets) and all(d.segmentation is not None for d in dets)
+    scores = {"detections_file": str(path), "dataset": str(dataset), "split": split}
+    for kind in ("bbox", "segm") if segm else ("bbox",):
+        scores[kind] = coco_ap(gt_coco(dataset, split, segm=kind == "segm"), dets, segm=kind == "segm")
+    table = Table(title=f"{path.name}: COCO AP of {scores['bbox']['detections']} detections, "
+                        f"{scores['bbox']['instances']} instances")
+    cols = [("bbox", k) for k in ("AP", "AP50", "AP75")] + ([("segm", "AP"), ("segm", "AP50")] if segm else [])
+    table.add_column("")
+    table.add_column("instances", justify="right")
+    for kind, k in cols:
+        table.add_column(f"{k}" if kind == "bbox" else f"mask {k}", justify="right")
+    b = scores["bbox"]
+    table.add_row("[bold]all[/]", str(b["instances"]), *(f"[bold]{scores[kind][k]:.4f}[/]" for kind, k in cols),
+                  end_section=True)
+    for obj, g in b["per_object"].items():
+        table.add_row(f"obj {obj}", str(g["instances"]), *(f"{scores[kind]['per_object'][obj][k]:.4f}"
+                                                          for kind, k in cols))
+    console.print(table)
+    target = (out or path.parent) / f"{path.stem}_coco.json"
+    target.parent.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(target, json.dumps(scores, indent=1))
+    console.print(f"wrote {target}", highlight=False)
 
 
 def _scores_table(title: str, scores: dict) -> Table:
@@ -36,7 +70,10 @@ def _scores_table(title: str, scores: dict) -> Table:
 @app.command("eval")
 @handle_errors
 def eval_cmd(
-    results: List[Path] = typer.Argument(..., help="BOP results CSV files (scene_id,im_id,obj_id,score,R,t,time)."),
+    results: Optional[List[Path]] = typer.Argument(None, help="BOP results CSV files (scene_id,im_id,obj_id,score,R,"
+                                                   "t,time)."),
+    detections: Optional[Path] = typer.Option(None, "--detections", help="Instead: score 2D detections (BOP "
+                                              "default-detection JSON) with COCO AP."),
     dataset: Path = typer.Option(..., "--dataset", "-d", help="BOP dataset folder (models_eval/, "
                                  "test_targets_bop19.json, SPLIT/)."),
     split: str = typer.Option(..., "--split", "-s", help="Split folder of the dataset, e.g. test."),
@@ -54,7 +91,15 @@ def eval_cmd(
     Per results file: a table, and {stem}_scores_bop19.json with the BOP toolkit's keys (bop19_average_recall, _vsd, _mssd, _mspd, bop19_average_time_per_image) plus recall per object, per symmetry class and per threshold.
 
     Targets come from DATASET/test_targets_bop19.json (computed from scene_gt_info when it is absent), models from DATASET/models_eval/, test depth for VSD from SPLIT/SCENE/depth/. See docs/eval.md.
+
+    With --detections DETS.json: COCO AP, AP50 and AP75 of the boxes (and of the masks when every detection has a segmentation), in all and per object, against the split's visible boxes (instances less than 10 % visible are ignored); written to {stem}_coco.json.
     """
+    if detections is not None:
+        if results:
+            raise FormatError("give results CSV files or --detections, not both")
+        return _eval_detections(detections, dataset, split, out)
+    if not results:
+        raise FormatError("give results CSV files to score (or --detections DETS.json); see cslpose eval --help")
     from ..evaluation import EvalConfig, evaluate, load_dataset
     from ..evaluation.report import output_paths, plot_recalls, write_errors_csv, write_scores
     from ..evaluation.workers import default_workers

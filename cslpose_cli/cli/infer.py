@@ -22,6 +22,10 @@ def infer_cmd(
                                                       "Leave out with --dataset."),
     detections: Optional[Path] = typer.Option(None, "--detections", help="Detections JSON in the BOP default "
                                               "form [{scene_id, image_id, category_id, score, bbox, time}]."),
+    detector: Optional[Path] = typer.Option(None, "--detector", help="A detector run folder: detect first, "
+                                            "instead of --detections (writes OUT/NAME_...detections.json)."),
+    det_threshold: float = typer.Option(0.3, "--det-threshold", min=0.0, max=1.0,
+                                        help="With --detector: keep detections scoring at least this."),
     model: Optional[Path] = typer.Option(None, "--model", help="A `cslpose train` run folder."),
     onnx: Optional[Path] = typer.Option(None, "--onnx", help="An `cslpose export` ONNX model instead of --model "
                                         "(needs onnxruntime: pip install 'cslpose[onnx]')."),
@@ -59,6 +63,8 @@ def infer_cmd(
 
     [bold]A split:[/] cslpose infer --dataset DATA --split test --detections dets.json --model RUN
 
+    [bold]Our detector:[/] cslpose infer img.png --detector DET_RUN --K fx,fy,cx,cy --model RUN (or with --dataset)
+
     [bold]Given maps:[/] cslpose infer --dataset DATA --split test --from-maps DATA
 
     Writes OUT/NAME_DATASET-SPLIT.csv (BOP results: the detection score, the time per image),
@@ -83,9 +89,14 @@ def infer_cmd(
         ests, skips = core.collect(track(jobs_iter, "decoding maps"))
         stem = core.results_name(dataset, split, name)[:-4]
     else:
-        if detections is None:
-            raise FormatError("--detections is required (BOP default-detection JSON)")
-        dets = bop.read_detections(detections)
+        if (detections is None) == (detector is None):
+            raise FormatError("give --detections DETS.json (BOP default-detection JSON) or --detector DET_RUN")
+        if detections is not None:
+            dets = bop.read_detections(detections)
+        else:
+            predictor = core.NetworkPredictor(model, onnx=onnx, device=device, threads=threads)
+            dets = _detect_first(detector, set(predictor.obj_ids), image, dataset, split, det_threshold, device,
+                                 out, name)
         if dataset is not None:
             tg = bop.read_targets(targets) if targets is not None else None
             jobs = core.split_jobs(dataset, split, dets, use_depth=use_depth, targets=tg, shard=shard_kn)
@@ -99,7 +110,8 @@ def infer_cmd(
             stem = f"{name}_{image.stem.replace('_', '-')}-image"
         else:
             raise FormatError("give an IMAGE or --dataset DATASET (see cslpose infer --help)")
-        predictor = core.NetworkPredictor(model, onnx=onnx, device=device, threads=threads)  # after the cheap checks
+        if detections is not None:  # after the cheap checks
+            predictor = core.NetworkPredictor(model, onnx=onnx, device=device, threads=threads)
         maps_writer = _maps_writer(out / "maps" / split, predictor) if save_maps else None
         ests, skips = core.collect(core.infer_image(job, predictor, cfg, save_maps=maps_writer(job) if maps_writer
                                                     else None)
@@ -142,6 +154,32 @@ def infer_cmd(
     console.print(f"{len(ests)} poses, {len(skips)} skipped -> {csv_path}")
     if mean_ms:
         console.print("mean per detection: " + ", ".join(f"{k} {v:.1f} ms" for k, v in mean_ms.items()))
+
+
+def _detect_first(detector: Path, served: set[int], image: Optional[Path], dataset: Optional[Path], split: str,
+                  threshold: float, device: Optional[str], out: Path, name: str) -> list[bop.Detection]:
+    """Run the detector on the image or split (only the pose run's objects) and keep its detections
+    in OUT beside the results (NAME_DATASET-SPLIT.detections.json, or NAME_IMAGE-image.detections.json)."""
+    from ..detect.run import load_detector
+    from .detect import run_detector, write_skipped
+
+    det = load_detector(detector, device)
+    objects = served & set(det.categories)
+    if not objects:
+        raise FormatError(f"the detector knows objects {det.categories}, the pose run {sorted(served)}: none in common",
+                          path=detector)
+    dets, skipped = run_detector(det, image=image, dataset=dataset, split=split, threshold=threshold, top_k=100,
+                                 objects=objects)
+    from .. import infer as core
+
+    stem = core.results_name(dataset, split, name)[:-4] if dataset is not None else \
+        f"{name}_{image.stem.replace('_', '-')}-image" if image is not None else name
+    path = out / f"{stem}.detections.json"
+    out.mkdir(parents=True, exist_ok=True)
+    write_skipped(path, skipped, strict=False)
+    bop.write_detections(path, dets)
+    console.print(f"{len(dets)} detections -> {path}", highlight=False)
+    return dets
 
 
 def _maps_writer(root: Path, predictor):

@@ -29,7 +29,10 @@ def train_cmd(
     overrides: Optional[List[str]] = typer.Option(None, "--set", help="Override a key, e.g. --set train.batch_size=8 "
                                                   "(repeatable; the value is read as YAML)."),
 ) -> None:
-    """Train the csl network (or the plain/pmos/imos baseline) on a BOP split with encoded maps.
+    """Train a pose network (csl or a baseline) or the detector from a YAML config.
+
+    A pose config trains on a BOP split with encoded maps; a detector config (task: detect, e.g.
+    configs/detect-cpu.yaml) on any BOP split with scene_gt_info and mask_visib.
 
     One network per object by default (train.share_objects: true for one shared network). The run
     folder gets the resolved config.yaml, run.json, and per network checkpoint.pt, metrics.jsonl
@@ -41,6 +44,10 @@ def train_cmd(
     continue exactly where the last checkpoint left off. Under `torchrun --nproc_per_node N` it
     trains with DistributedDataParallel (gloo on the CPU, nccl on GPUs); CUDA is used when
     present (train.device).
+
+    A detector run (task: detect) gets the same folder layout (OUT/detector/checkpoint.pt,
+    metrics.jsonl, curves.png), --minutes, --resume and a held-out COCO AP validation; run it
+    with `cslpose detect` or `cslpose infer --detector`.
     """
     sets = list(overrides or [])
     if out is not None:
@@ -49,6 +56,11 @@ def train_cmd(
         sets.append(f"data.dataset={dataset}")
     if minutes is not None:
         sets.append(f"train.minutes={minutes}")
+    from ..config import load_yaml
+    from ..detect.config import is_detect_config
+
+    if is_detect_config(load_yaml(config)):
+        return _train_detector(config, sets, resume)
     cfg = load_train_config(config, sets)
     from ..nn.train import train  # torch is imported only once the config is valid
     from ..validate import Validator, beaten_constant
@@ -94,6 +106,32 @@ def train_cmd(
             warn(f"{r.name}: the held-out coordinate error is not below the best constant output's "
                  f"({_val_text(r.val)}): the network has not learned yet; train longer (--resume cannot extend "
                  "a finished run: start a new one with more steps or minutes)")
+
+
+def _train_detector(config: Path, sets: list[str], resume: bool) -> None:
+    """`cslpose train` of a detector config: one network, a progress bar, a summary line."""
+    from ..detect.config import load_detect_config
+
+    cfg = load_detect_config(config, sets)
+    from ..detect.train import train_detector
+
+    columns = [TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
+               TimeElapsedColumn(), TimeRemainingColumn()]
+    with Progress(*columns, console=err_console, disable=not sys.stderr.isatty()) as bar:
+        task: list[int] = []
+
+        def progress(ev: dict) -> None:
+            if not task:
+                task.append(bar.add_task("detector", total=ev["total"], completed=ev["step"] - 1, info=""))
+            val = ev.get("val")
+            info = f"loss {ev['loss']:.3f}  {ev['images_per_s']:.0f} img/s" + (
+                f"  val AP {val['AP']:.3f} AP50 {val['AP50']:.3f}" if val and "AP" in val else "")
+            bar.update(task[0], completed=ev["step"], total=ev["total"], info=info)
+
+        res = train_detector(cfg, resume=resume, progress=progress)
+    val = f", held-out AP {res.val['AP']:.3f}, AP50 {res.val['AP50']:.3f}" if res.val and "AP" in res.val else ""
+    console.print(f"detector: step {res.step}/{res.total_steps} ({'done' if res.finished else 'stopped'}){val} "
+                  f"-> {cfg.out}", highlight=False)
 
 
 def _val_text(val: dict) -> str:

@@ -212,6 +212,10 @@ class Job:
 
     # -- hooks -------------------------------------------------------------------------------
 
+    def new_optimizer(self, params) -> torch.optim.Optimizer:
+        """The job's optimizer over ``params`` (also for the speed measurement's copy)."""
+        raise NotImplementedError
+
     def epoch_len(self) -> int:
         """Samples per epoch (for the epoch column of the metrics)."""
         raise NotImplementedError
@@ -283,7 +287,7 @@ class Job:
         """Seconds per step of phase 1 and of phase 2, timed on a thrown-away copy of the network
         and optimizer that trains on the run's first batches (loading included)."""
         model = copy.deepcopy(self.model)
-        opt = type(self.opt)(model.parameters(), **self.opt.defaults)
+        opt = self.new_optimizer(model.parameters())
         model.train()
         seconds = []
         phases = (SPEED_STEPS, 0) if self.phase1_fraction() < 1.0 else (SPEED_STEPS,)

@@ -174,10 +174,13 @@ class _Network(Job):
         torch.manual_seed(cfg.train.seed)
         self.model = build_model(cfg.model, self.method, len(obj_ids), [scales[o] for o in obj_ids])
         self.model = self.model.to(dist.device).to(memory_format=torch.channels_last)
-        self.opt = torch.optim.Adam(self.model.parameters(), lr=cfg.train.lr, amsgrad=cfg.train.amsgrad)
+        self.opt = self.new_optimizer(self.model.parameters())
         self.ds = CropDataset(instances, obj_ids, specs, self.method, cfg.data, cfg.crop, cfg.augment, cfg.train.seed)
         self.table = SymmetryTable.build([specs[o] for o in obj_ids], cfg.train.continuous_samples).to(dist.device)
         self.coord_heads = ["seg", "star", "dash"] if self.method == "csl" else ["seg", "xyz"]
+
+    def new_optimizer(self, params) -> torch.optim.Optimizer:
+        return torch.optim.Adam(params, lr=self.cfg.train.lr, amsgrad=self.cfg.train.amsgrad)
 
     def epoch_len(self) -> int:
         return len(self.ds)

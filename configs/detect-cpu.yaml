@@ -1,0 +1,55 @@
+# The detector preset for a 2-core CPU: `cslpose train configs/detect-cpu.yaml --dataset D --minutes 30`.
+# A centre-point detector (per-category centre heatmaps, box size and offset, visible masks) trained
+# from scratch on a render-gt split; `cslpose detect` runs it, `cslpose infer --detector` uses it.
+# Every key is listed; docs/detect.md explains the choices and docs/results/detect.md the figures.
+task: detect                 # marks this file as a detector config (cslpose train reads it as one)
+out: runs/detector           # run folder (--out overrides)
+data:
+  dataset: ""                # BOP dataset root (--dataset overrides); the split needs scene_gt_info.json + mask_visib/
+  split: train_synth         # training split
+  objects: null              # object ids to detect; null = every object of the split
+  image: auto                # rgb/ when the scene has it, else gray/ (the detector sees grey images)
+  min_visib_fract: 0.1       # instances at least this visible are objects to find (BOP's target rule)
+  workers: 0                 # loader processes (0 = a loading thread: best on 2 cores)
+  prefetch: 4                # batches each loader process prepares ahead (workers > 0)
+model:
+  input_width: 320           # images are resized to this width (400x300 -> 320x256 with padding)
+  widths: [16, 24, 48, 96, 128]  # encoder channels at 1/2, 1/4, 1/8, 1/16, 1/32
+  blocks: [0, 1, 2, 2, 1]    # residual blocks per encoder level
+  decoder_width: 48          # top-down decoder channels (1/32 -> 1/4)
+  head_width: 32             # channels of each head's 3x3 conv
+  masks: true                # visible masks per category (detections carry a COCO RLE segmentation)
+augment:
+  enabled: true
+  scale: [0.75, 1.3]         # zoom about a random centre
+  contrast: [0.6, 1.4]       # contrast factor
+  brightness: 40.0           # brightness offset U(-b, b), 0..255 scale
+  gamma: [0.7, 1.4]          # gamma
+  noise_std: 8.0             # Gaussian noise sigma
+  blur_prob: 0.3             # probability of a Gaussian blur, sigma U(0.5, 1.5) px
+loss:
+  heat_weight: 1.0           # focal loss of the centre heatmaps
+  size_weight: 1.0           # L1 of log box size
+  offset_weight: 1.0         # L1 of the sub-cell centre offset
+  mask_weight: 1.0           # BCE of the visible masks
+train:
+  batch_size: 8              # images per step
+  steps: 3000                # steps when minutes is 0
+  minutes: 0                 # > 0: train for about this long (--minutes overrides; kept on --resume)
+  lr: 0.002                  # AdamW learning rate after the warm-up
+  lr_schedule: cosine        # cosine decay to lr_final from decay_start on
+  lr_final: 0.00002
+  warmup_steps: 200          # linear warm-up steps
+  decay_start: 0.3           # fraction of the steps before the decay starts
+  weight_decay: 0.0001       # AdamW weight decay
+  precision: auto            # bf16 where the CPU/GPU has it natively, else fp32
+  seed: 0
+  device: auto               # CUDA when present
+  threads: 0                 # torch threads (0 = torch's default: all cores)
+  log_every: 10              # steps between metrics lines
+  checkpoint_every: 250      # steps between checkpoints
+val:
+  every: 1000                # steps between held-out COCO AP validations (0 = none)
+  split: ""                  # validation split; empty = the last images of each training scene
+  holdout: 0.05              # with split empty: the fraction of images held out of training
+  images: 100                # at most this many validation images

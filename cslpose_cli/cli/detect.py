@@ -1,0 +1,104 @@
+"""``cslpose detect``: 2D detections from a trained detector, in the BOP default-detection form."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+from .. import bop
+from ..errors import FormatError
+from . import app
+from ._common import console, handle_errors, track, warn
+
+
+def parse_objects(text: Optional[str]) -> Optional[set[int]]:
+    if not text:
+        return None
+    try:
+        return {int(v) for v in text.split(",") if v.strip()}
+    except ValueError:
+        raise FormatError(f"--objects must be comma-separated object ids, got {text!r}") from None
+
+
+def check_objects(objects: Optional[set[int]], categories: list[int], run: Path) -> None:
+    unknown = sorted(objects - set(categories)) if objects else []
+    if unknown:
+        raise FormatError(f"object(s) {unknown} are not categories of this detector (it knows {categories})",
+                          path=run)
+
+
+def run_detector(detector, *, image: Optional[Path], dataset: Optional[Path], split: str, threshold: float,
+                 top_k: int, objects: Optional[set[int]]) -> tuple[list[bop.Detection], list]:
+    """Detections of one image or a split, and the skipped images (split mode)."""
+    from ..detect.run import detect_image, detect_split, split_images
+
+    if dataset is not None:
+        skipped: list = []
+        per_image = detect_split(detector, dataset, split, threshold=threshold, top_k=top_k, objects=objects,
+                                 skipped=skipped)
+        dets = [d for ds in track(per_image, "detecting", total=len(split_images(dataset, split))) for d in ds]
+        return dets, skipped
+    if image is None:
+        raise FormatError("give an IMAGE or --dataset DATASET (see cslpose detect --help)")
+    return detect_image(detector, bop.read_image(image), threshold=threshold, top_k=top_k, objects=objects), []
+
+
+@app.command("detect")
+@handle_errors
+def detect_cmd(
+    image: Optional[Path] = typer.Argument(None, help="One image (PNG/JPEG). Leave out with --dataset."),
+    model: Path = typer.Option(..., "--model", help="A detector run folder (`cslpose train configs/detect-cpu.yaml`)."),
+    out: Path = typer.Option(Path("detections.json"), "--out", "-o", help="Detections JSON to write."),
+    dataset: Optional[Path] = typer.Option(None, "--dataset", help="A BOP dataset folder: detect in a whole split."),
+    split: str = typer.Option("test", "--split", help="Split of --dataset."),
+    threshold: float = typer.Option(0.05, "--score-threshold", min=0.0, max=1.0,
+                                    help="Keep detections scoring at least this (low values suit COCO AP)."),
+    top_k: int = typer.Option(100, "--top-k", min=1, help="At most this many detections per image."),
+    objects: Optional[str] = typer.Option(None, "--objects", help="Only these comma-separated object ids."),
+    device: Optional[str] = typer.Option(None, "--device", help="torch device (default: cuda when present, else cpu)."),
+    threads: int = typer.Option(0, "--threads", min=0, help="torch CPU threads (0 = torch's default)."),
+    strict: bool = typer.Option(False, "--strict", help="Split mode: fail (exit 1) if any image is skipped."),
+) -> None:
+    """Detect the trained objects: boxes, scores and visible masks, as `infer --detections` reads them.
+
+    [bold]One image:[/] cslpose detect img.png --model DET_RUN --out dets.json
+
+    [bold]A split:[/] cslpose detect --dataset DATA --split test --model DET_RUN --out dets.json
+
+    Writes a JSON list of {scene_id, image_id, category_id, score, bbox [x, y, w, h] px,
+    segmentation (COCO RLE, when the detector predicts masks), time (s per image)}: the BOP
+    default-detection form (scene_id and image_id 0 for a single image). In split mode an image
+    that cannot be read, or whose size is not camera.json's, is skipped and listed in
+    OUT.skipped.json. Score it with `cslpose eval --detections OUT --dataset DATA --split S`.
+    """
+    from ..detect.run import load_detector
+
+    wanted = parse_objects(objects)
+    detector = load_detector(model, device, threads)
+    check_objects(wanted, detector.categories, model)
+    if not detector.finished:
+        warn(f"{model}: the detector's training stopped at step {detector.step} (rerun cslpose train --resume)")
+    dets, skipped = run_detector(detector, image=image, dataset=dataset, split=split, threshold=threshold,
+                                 top_k=top_k, objects=wanted)
+    write_skipped(out, skipped, strict)
+    bop.write_detections(out, dets)
+    images = len({(d.scene_id, d.im_id) for d in dets})
+    console.print(f"{len(dets)} detections in {images} images -> {out}", highlight=False)
+
+
+def write_skipped(out: Path, skipped: list, strict: bool) -> None:
+    """Warn about skipped images, record them in OUT.skipped.json; with ``strict`` fail instead."""
+    if not skipped:
+        return
+    for s in skipped[:10]:
+        warn(f"skipped scene {s.scene_id} image {s.im_id}: {s.reason}")
+    if strict:
+        raise FormatError(f"{len(skipped)} image(s) could not be used (--strict)", path=skipped[0].path)
+    from ..fileio import write_text_atomic
+
+    side = out.with_name(out.stem + ".skipped.json")
+    write_text_atomic(side, json.dumps([s.as_dict() for s in skipped], indent=1))
+    warn(f"{len(skipped)} image(s) skipped, see {side}")

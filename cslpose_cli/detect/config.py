@@ -1,0 +1,145 @@
+"""The detector's training config (``configs/detect-cpu.yaml``), strict like the pose config.
+
+A YAML file with ``task: detect`` at its top is a detector config; ``cslpose train`` reads it with
+:func:`load_detect_config` (unknown keys, wrong types and out-of-range values are one-line errors).
+The ``train`` and ``val`` sections carry the keys the shared loop (:mod:`cslpose_cli.nn.loop`) reads.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal, Optional
+
+from ..config import _f, apply_overrides, from_dict, load_yaml
+from ..errors import ConfigError
+
+
+@dataclass
+class DetectDataConfig:
+    """Training images: a BOP split with scene_gt.json, scene_gt_info.json and mask_visib/ (any render-gt output)."""
+
+    dataset: str = _f("", help="BOP dataset root (holds SPLIT/)")
+    split: str = _f("train_synth", help="split folder under the dataset")
+    objects: Optional[list[int]] = _f(None, help="object ids (categories) to detect; null = every object in the split")
+    image: Literal["auto", "rgb", "gray"] = _f("auto", help="image folder; auto = rgb/ if present else gray/")
+    min_visib_fract: float = _f(0.1, lo=0.0, hi=1.0, help="instances at least this visible are objects to find "
+                                "(BOP's rule for test targets); less visible ones are neither objects nor background")
+    workers: int = _f(0, lo=0, help="DataLoader worker processes (0 = load in a thread of the training process)")
+    prefetch: int = _f(4, lo=1, help="batches each worker prepares ahead (workers > 0)")
+
+
+@dataclass
+class DetectModelConfig:
+    """A centre-point detector (CenterNet-like): strided conv encoder, upsampling decoder to 1/4 of the
+    input, heads for per-category centre heatmaps, box size, sub-cell offset and visible masks."""
+
+    input_width: int = _f(320, lo=32, help="images are resized to this width (height by the aspect ratio, "
+                          "padded to a multiple of 32)")
+    widths: list[int] = _f(factory=lambda: [16, 24, 48, 96, 128], length=5, lo=1,
+                           help="channels of the encoder levels at 1/2, 1/4, 1/8, 1/16, 1/32")
+    blocks: list[int] = _f(factory=lambda: [0, 1, 2, 2, 1], length=5, lo=0,
+                           help="residual 3 x 3 blocks after each level's strided conv")
+    decoder_width: int = _f(48, lo=1, help="channels of the decoder (1/16 -> 1/4)")
+    head_width: int = _f(32, lo=1, help="channels of each head's 3 x 3 conv")
+    masks: bool = _f(True, help="predict per-category visible masks (detections get a COCO RLE segmentation)")
+
+
+@dataclass
+class DetectAugmentConfig:
+    """Augmentation for grey industrial parts, drawn afresh per sample."""
+
+    enabled: bool = _f(True)
+    scale: list[float] = _f(factory=lambda: [0.75, 1.3], length=2, lo=0.1, help="zoom factor U(lo, hi) about a "
+                            "random centre (objects of other sizes than in training)")
+    contrast: list[float] = _f(factory=lambda: [0.6, 1.4], length=2, lo=0.0, help="contrast factor U(lo, hi)")
+    brightness: float = _f(40.0, lo=0.0, help="brightness offset U(-b, b) on the 0..255 scale")
+    gamma: list[float] = _f(factory=lambda: [0.7, 1.4], length=2, lo=0.1, help="gamma U(lo, hi)")
+    noise_std: float = _f(8.0, lo=0.0, help="Gaussian noise sigma (0..255)")
+    blur_prob: float = _f(0.3, lo=0.0, hi=1.0, help="probability of a Gaussian blur (sigma U(0.5, 1.5) px)")
+
+
+@dataclass
+class DetectLossConfig:
+    heat_weight: float = _f(1.0, lo=0.0, help="penalty-reduced focal loss of the centre heatmaps")
+    size_weight: float = _f(1.0, lo=0.0, help="L1 of log box width and height at the centres")
+    offset_weight: float = _f(1.0, lo=0.0, help="L1 of the sub-cell centre offset")
+    mask_weight: float = _f(1.0, lo=0.0, help="binary cross-entropy of the visible masks")
+
+
+@dataclass
+class DetectTrainConfig:
+    batch_size: int = _f(8, lo=1, help="images per step and process")
+    steps: int = _f(3000, lo=1, help="optimizer steps (with minutes = 0)")
+    minutes: float = _f(0.0, lo=0.0, help="train for this many minutes (the step count is fixed from the speed of "
+                        "the first steps and kept on --resume); 0 = steps")
+    lr: float = _f(2e-3, lo=0.0, lo_open=True)
+    lr_schedule: Literal["constant", "cosine"] = _f("cosine", help="constant, or cosine decay to lr_final")
+    lr_final: float = _f(2e-5, lo=0.0)
+    warmup_steps: int = _f(200, lo=0, help="steps of linear lr warm-up")
+    decay_start: float = _f(0.3, lo=0.0, hi=1.0, help="fraction of the steps after which the cosine decay starts")
+    weight_decay: float = _f(1e-4, lo=0.0, help="AdamW weight decay")
+    precision: Literal["auto", "fp32", "bf16"] = _f("auto", help="bf16 autocast where the CPU or GPU has it natively")
+    seed: int = _f(0, lo=0)
+    device: str = _f("auto", help="auto (CUDA when present), cpu, cuda, cuda:N")
+    threads: int = _f(0, lo=0, help="torch CPU threads (0 = torch's default)")
+    log_every: int = _f(10, lo=1, help="steps between metrics.jsonl lines")
+    checkpoint_every: int = _f(250, lo=1, help="steps between checkpoints (also one at the end)")
+
+
+@dataclass
+class DetectValConfig:
+    """Held-out validation: COCO bbox AP / AP50 at step 0, every ``every`` steps and at the end."""
+
+    every: int = _f(500, lo=0, help="steps between validations; 0 = none")
+    split: str = _f("", help="split to validate on; empty = held-out images of data.split")
+    holdout: float = _f(0.05, lo=0.0, hi=0.9, help="with split empty: this fraction of each scene's images "
+                        "(the last ones) is held out of training")
+    images: int = _f(100, lo=1, help="at most this many validation images")
+
+
+@dataclass
+class DetectRunConfig:
+    """A whole detector training config."""
+
+    task: Literal["detect"] = _f("detect", help="marks a detector config for `cslpose train`")
+    out: str = _f("runs/detector", help="run folder")
+    data: DetectDataConfig = field(default_factory=DetectDataConfig)
+    model: DetectModelConfig = field(default_factory=DetectModelConfig)
+    augment: DetectAugmentConfig = field(default_factory=DetectAugmentConfig)
+    loss: DetectLossConfig = field(default_factory=DetectLossConfig)
+    train: DetectTrainConfig = field(default_factory=DetectTrainConfig)
+    val: DetectValConfig = field(default_factory=DetectValConfig)
+
+    def check(self, path: str | None = None) -> "DetectRunConfig":
+        if not self.data.dataset:
+            raise ConfigError("data.dataset is required (the BOP dataset root)", path=path)
+        for key in ("scale", "contrast", "gamma"):
+            lo, hi = getattr(self.augment, key)
+            if lo > hi:
+                raise ConfigError(f"augment.{key} must be [lo, hi] with lo <= hi", path=path)
+        dev = self.train.device
+        if not (dev in ("auto", "cpu", "cuda") or (dev.startswith("cuda:") and dev[5:].isdigit())):
+            raise ConfigError(f"train.device must be auto, cpu, cuda or cuda:N, got {dev!r}", path=path)
+        return self
+
+
+def is_detect_config(data: dict) -> bool:
+    """Whether a loaded YAML mapping is a detector config (``task: detect``)."""
+    return isinstance(data, dict) and data.get("task") == "detect"
+
+
+def load_detect_config(path: str | Path, overrides: list[str] = ()) -> DetectRunConfig:
+    """Load and check a detector config: YAML + ``section.key=value`` overrides; paths made absolute."""
+    where = str(path)
+    data = apply_overrides(load_yaml(path), list(overrides), path=where)
+    cfg = from_dict(DetectRunConfig, data, path=where)
+    if cfg.data.dataset:
+        cfg.data.dataset = str(Path(cfg.data.dataset).expanduser().absolute())
+    cfg.out = str(Path(cfg.out).expanduser().absolute())
+    return cfg.check(where)
+
+
+def detect_config_from_dict(data: dict, *, path: str | None = None) -> DetectRunConfig:
+    """Rebuild a config a run saved (paths kept as written)."""
+    return from_dict(DetectRunConfig, data, path=path).check(path)

@@ -1,0 +1,262 @@
+"""Training the detector on a BOP split (the loop is the pose networks' one: :mod:`cslpose_cli.nn.loop`).
+
+Run folder (``cfg.out``), laid out as a pose run::
+
+    OUT/config.yaml              the resolved config (task: detect)
+    OUT/run.json                 {"schema": "cslpose.detector-run/1", "categories", "image_size",
+                                  "input_size", "networks": [{"name": "detector", "budget"?}]}
+    OUT/detector/checkpoint.pt   the latest checkpoint (schema cslpose.detector-checkpoint/1)
+    OUT/detector/metrics.jsonl   losses every log_every steps; {"step", "val": {AP, AP50, AP75, ...}} lines
+    OUT/detector/curves.png      losses, held-out AP, learning rate
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch.nn import functional as F
+
+from .. import bop
+from ..config import load_yaml, save_config
+from ..errors import ConfigError, FormatError
+from ..fileio import atomic_path
+from ..nn.curves import read_metrics
+from ..nn.data import make_loader
+from ..nn.loop import Job, Outcome, Progress, check_resume_config, lr_at, read_budgets, resolve_precision, \
+    setup_distributed
+from .config import DetectRunConfig, detect_config_from_dict
+from .data import DetectDataset, index_images, split_categories
+from .model import CenterDetector, decode
+
+RUN_SCHEMA = "cslpose.detector-run/1"
+CHECKPOINT_SCHEMA = "cslpose.detector-checkpoint/1"
+NAME = "detector"
+RESUMABLE_CHANGES = {"out", "data.workers", "data.prefetch", "train.device", "train.threads", "train.log_every",
+                     "train.checkpoint_every"}
+
+
+def detection_losses(out: dict, batch: dict, cfg: DetectRunConfig) -> dict:
+    """Focal heatmap loss (CenterNet's penalty-reduced form, per object), L1 of log size and offset at
+    the centres, mask BCE; {"loss" (tensor), "heat", "size", "offset"[, "mask"]} (floats)."""
+    x = out["heat"].float()
+    gt = batch["heat"]
+    pos = gt.eq(1.0).float()
+    log_p, log_1mp = F.logsigmoid(x), F.logsigmoid(-x)
+    p = torch.sigmoid(x)
+    n_pos = pos.sum().clamp(min=1.0)
+    heat = -((1 - p) ** 2 * log_p * pos + p ** 2 * (1 - gt) ** 4 * log_1mp * (1 - pos)).sum() / n_pos
+    b, _, ho, wo = x.shape
+    pred = out["box"].float().view(b, 4, ho * wo).gather(2, batch["ind"][:, None, :].expand(b, 4, -1)).transpose(1, 2)
+    reg = batch["reg_mask"][..., None]
+    n_reg = reg.sum().clamp(min=1.0)
+    size = ((pred[..., :2] - batch["size"]).abs() * reg).sum() / n_reg
+    offset = ((pred[..., 2:] - batch["offset"]).abs() * reg).sum() / n_reg
+    L = cfg.loss
+    total = L.heat_weight * heat + L.size_weight * size + L.offset_weight * offset
+    losses = {"heat": heat, "size": size, "offset": offset}
+    if "mask" in out:
+        mask = F.binary_cross_entropy_with_logits(out["mask"].float(), batch["masks"])
+        total = total + L.mask_weight * mask
+        losses["mask"] = mask
+    return {"loss": total, **{k: float(v.detach()) for k, v in losses.items()}}
+
+
+def read_detector_checkpoint(path: str | Path, map_location="cpu") -> dict:
+    """Read and check a detector checkpoint; FormatError on a bad file."""
+    path = Path(path)
+    if not path.is_file():
+        raise FormatError("checkpoint not found", path=path)
+    try:
+        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as err:  # truncated or corrupt file
+        raise FormatError(f"cannot read checkpoint ({type(err).__name__}: {err})", path=path) from None
+    if not isinstance(ckpt, dict) or ckpt.get("schema") != CHECKPOINT_SCHEMA:
+        got = ckpt.get("schema") if isinstance(ckpt, dict) else type(ckpt).__name__
+        raise FormatError(f"schema is {got!r}, expected {CHECKPOINT_SCHEMA!r}", path=path)
+    missing = [k for k in ("model", "optimizer", "step", "config", "categories", "image_size", "rng", "finished")
+               if k not in ckpt]
+    if missing:
+        raise FormatError(f"checkpoint lacks {missing}", path=path)
+    return ckpt
+
+
+class DetectorJob(Job):
+    """The detector's training: model, AdamW, whole-image samples, the step, held-out COCO AP."""
+
+    def __init__(self, cfg: DetectRunConfig, dist, train_items, val_items, categories: list[int], precision: str,
+                 progress: Progress | None):
+        self.cfg, self.dist, self.name, self.precision, self.progress = cfg, dist, NAME, precision, progress
+        out = Path(cfg.out)
+        self.ckpt_file, self.metrics_file = out / NAME / "checkpoint.pt", out / NAME / "metrics.jsonl"
+        self.categories = categories
+        torch.manual_seed(cfg.train.seed)
+        self.model = CenterDetector(cfg.model, len(categories)).to(dist.device)
+        self.opt = self.new_optimizer(self.model.parameters())
+        mk = lambda items, train: DetectDataset(items, categories, cfg.data, cfg.model.input_width,  # noqa: E731
+                                                cfg.augment, cfg.train.seed, train=train, masks=cfg.model.masks)
+        self.ds = mk(train_items, True)
+        self.val_ds = mk(val_items, False) if val_items else None
+        self.has_validation = self.val_ds is not None and cfg.val.every > 0
+
+    def new_optimizer(self, params) -> torch.optim.Optimizer:
+        return torch.optim.AdamW(params, lr=self.cfg.train.lr, weight_decay=self.cfg.train.weight_decay)
+
+    def epoch_len(self) -> int:
+        return len(self.ds)
+
+    def plan(self) -> tuple[int, int]:
+        return self.cfg.train.steps, self.cfg.train.steps
+
+    def loader(self, start: int, total: int):
+        return make_loader(self.ds, self.cfg.data, self.cfg.train.batch_size, start, total, self.dist.rank,
+                           self.dist.world)
+
+    def step(self, net, model, opt, batch, step: int, pre: int, total: int) -> dict:
+        dev = self.dist.device
+        batch = {k: v.to(dev, non_blocking=True) for k, v in batch.items()}
+        with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=self.precision == "bf16"):
+            out = net(batch["image"])
+        losses = detection_losses(out, batch, self.cfg)
+        for group in opt.param_groups:
+            group["lr"] = lr_at(self.cfg, step, total)
+        opt.zero_grad(set_to_none=True)
+        losses["loss"].backward()
+        opt.step()
+        return losses
+
+    def validate(self, step: int) -> dict:
+        from ..evaluation.detection import coco_ap, gt_coco
+
+        ds = self.val_ds
+        dets = detect_samples(self.model, ds, self.categories, self.dist.device)
+        images = {(it.scene_id, it.im_id) for it in ds.items}
+        split = self.cfg.val.split or self.cfg.data.split
+        res = coco_ap(gt_coco(self.cfg.data.dataset, split, images=images), dets)
+        return {"images": len(ds.items), "instances": res["instances"], "AP": round(res["AP"], 4),
+                "AP50": round(res["AP50"], 4), "AP75": round(res["AP75"], 4)}
+
+    def read_checkpoint(self, path: Path) -> dict:
+        return read_detector_checkpoint(path, map_location=self.dist.device)
+
+    def checkpoint_keys(self) -> dict:
+        return {"schema": CHECKPOINT_SCHEMA, "categories": self.categories, "image_size": list(self.ds.size),
+                "input_size": list(self.ds.input_size)}
+
+    def plot(self) -> None:
+        plot_detector(self.metrics_file, self.metrics_file.parent / "curves.png")
+
+
+def detect_samples(model: CenterDetector, ds: DetectDataset, categories: list[int], device, batch: int = 8,
+                   threshold: float = 0.01, top_k: int = 100):
+    """Detections (bop.Detection, original pixels, no masks) of every image of an un-augmented dataset."""
+    scale = ds.input_size[0] / ds.size[0]
+    dets = []
+    for i in range(0, len(ds.items), batch):
+        idx = list(range(i, min(i + batch, len(ds.items))))
+        x = torch.from_numpy(np.stack([ds.input_image(ds.items[k]) for k in idx]))
+        out = model(x.to(device))
+        for k, raw in zip(idx, decode(out["heat"], out["box"], top_k=top_k, threshold=threshold)):
+            it = ds.items[k]
+            for r in raw:
+                dets.append(bop.Detection(it.scene_id, it.im_id, categories[r.category], round(r.score, 5),
+                                          tuple(round(v / scale, 2) for v in r.box), None, -1.0))
+    return dets
+
+
+def plot_detector(metrics: Path, out_png: Path) -> None:
+    """Losses, held-out AP / AP50 and the learning rate against the step (written atomically)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = read_metrics(metrics)
+    vals = [(r["step"], r["val"]) for r in rows if "val" in r]
+    rows = [r for r in rows if "loss" in r]
+    if not rows:
+        return
+    steps = [r["step"] for r in rows]
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.4))
+    for key in ("loss", "heat", "size", "offset", "mask"):
+        if key in rows[0]:
+            axes[0].plot(steps, [r.get(key, float("nan")) for r in rows], lw=1.2 if key == "loss" else 0.9, label=key)
+    axes[0].set_yscale("log")
+    axes[0].set_title("losses")
+    axes[0].legend(fontsize=7)
+    for key in ("AP", "AP50", "AP75"):
+        axes[1].plot([s for s, _ in vals], [v.get(key, float("nan")) for _, v in vals], marker=".", lw=0.9, label=key)
+    axes[1].set_ylim(0.0, 1.0)
+    axes[1].set_title("held-out bbox AP")
+    axes[1].legend(fontsize=7)
+    axes[2].plot(steps, [r["lr"] for r in rows], color="tab:gray", lw=0.9)
+    axes[2].set_title("learning rate")
+    for ax in axes:
+        ax.set_xlabel("step")
+    fig.suptitle("detector")
+    fig.tight_layout()
+    with atomic_path(out_png) as tmp:
+        fig.savefig(tmp, dpi=90, format="png")
+    plt.close(fig)
+
+
+def train_detector(cfg: DetectRunConfig, *, resume: bool = False, progress: Progress | None = None) -> Outcome:
+    """Train the detector of a config into ``cfg.out`` (see the module docstring); returns where it got."""
+    dist = setup_distributed(cfg.train.device)
+    try:
+        if cfg.train.threads > 0:
+            torch.set_num_threads(cfg.train.threads)
+        out = Path(cfg.out)
+        holdout = cfg.val.holdout if cfg.val.every > 0 and not cfg.val.split else 0.0
+        train_items = index_images(cfg.data, holdout=holdout, part="train" if holdout else "all")
+        if cfg.val.every > 0:
+            val_items = index_images(cfg.data, split=cfg.val.split or None, holdout=holdout,
+                                     part="val" if holdout else "all")
+            step_ = max(1, len(val_items) // cfg.val.images)
+            val_items = val_items[::step_][:cfg.val.images]
+        else:
+            val_items = []
+        categories = split_categories(train_items, cfg.data.min_visib_fract)
+        if not categories:
+            raise FormatError(f"no object at least {cfg.data.min_visib_fract} visible in the split",
+                              path=Path(cfg.data.dataset) / cfg.data.split)
+        saved = out / "config.yaml"
+        if saved.is_file():
+            if not resume:
+                raise ConfigError("this folder already holds a run; pass --resume to continue it, or choose another "
+                                  "out folder", path=out)
+            check_resume_config(load_yaml(saved), cfg, saved, RESUMABLE_CHANGES)
+        job = DetectorJob(cfg, dist, train_items, val_items, categories, resolve_precision(cfg.train.precision,
+                                                                                            dist.device), progress)
+        budgets = read_budgets(out) if resume else {}
+        info = {"schema": RUN_SCHEMA, "categories": categories, "image_size": list(job.ds.size),
+                "input_size": list(job.ds.input_size), "precision": job.precision,
+                "networks": [{"name": NAME, **({"budget": budgets[NAME]} if NAME in budgets else {})}]}
+
+        def write_info() -> None:
+            if dist.main:
+                with atomic_path(out / "run.json") as tmp:
+                    tmp.write_text(json.dumps(info, indent=2), encoding="utf-8")
+
+        if dist.main:
+            out.mkdir(parents=True, exist_ok=True)
+            if not saved.is_file():
+                save_config(cfg, saved)
+            write_info()
+
+        def record(budget: dict) -> None:
+            info["networks"][0]["budget"] = budget
+            write_info()
+
+        return job.run(resume, info["networks"][0].get("budget"), record)
+    finally:
+        if dist.created_group:
+            torch.distributed.destroy_process_group()
+
+
+def saved_detect_config(run_dir: str | Path) -> DetectRunConfig:
+    p = Path(run_dir) / "config.yaml"
+    return detect_config_from_dict(load_yaml(p), path=str(p))
+

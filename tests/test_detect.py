@@ -1,0 +1,226 @@
+"""The detector: COCO AP on known boxes, training a few steps, exact resume, `cslpose detect` in both
+forms, its JSON read back by `infer`, `infer --detector`, `eval --detections`, and bad input.
+
+A tiny run (a few steps on 8 rendered images) tests the plumbing; what the detector reaches is the
+benchmark's job (docs/results/detect.md).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+import yaml
+
+from cslpose_cli import bop
+from cslpose_cli.evaluation.detection import coco_ap, gt_coco
+
+TINY = {"task": "detect", "model": {"input_width": 64, "widths": [8, 8, 16, 16, 16], "blocks": [0, 1, 1, 1, 0],
+                                    "decoder_width": 16, "head_width": 8},
+        "train": {"batch_size": 2, "steps": 6, "checkpoint_every": 3, "log_every": 1, "threads": 1,
+                  "warmup_steps": 2, "precision": "fp32"},
+        "val": {"every": 3, "images": 4, "holdout": 0.25}}
+
+
+def _config(tmp_path, dataset, **train) -> str:
+    cfg = json.loads(json.dumps(TINY))
+    cfg["data"] = {"dataset": str(dataset)}
+    cfg["train"].update(train)
+    path = tmp_path / "detect.yaml"
+    path.write_text(yaml.safe_dump(cfg))
+    return str(path)
+
+
+@pytest.fixture(scope="module")
+def data(rendered8, tmp_path_factory):
+    """rendered8 with a 4-image test split of another seed (a copy: tests here add files to it)."""
+    from conftest import run_cli
+
+    ds = tmp_path_factory.mktemp("detect") / "ds"
+    shutil.copytree(rendered8, ds, ignore=shutil.ignore_patterns("cslpose-cache"))
+    run_cli("render-gt", ds / "models", "--out", ds, "--split", "test", "-n", "4", "--size", "128x96",
+            "--distance", "250-350", "--seed", "7", "-j", "1", check=True)
+    return ds
+
+
+@pytest.fixture(scope="module")
+def det_run(data, tmp_path_factory):
+    from conftest import run_cli
+
+    tmp = tmp_path_factory.mktemp("detrun")
+    out = tmp / "run"
+    proc = run_cli("train", _config(tmp, data), "--out", out, check=True)
+    assert "detector: step 6/6 (done)" in proc.stdout
+    return out
+
+
+# ------------------------------------------------------------------------------------------------
+# COCO AP on known boxes
+
+
+def _gt_dets(ds, split="test", shift=0.0):
+    """Detections at the GT visible boxes (instances >= 10 % visible), x shifted by ``shift`` x width."""
+    dets = []
+    for scene_id in bop.scene_ids(ds, split):
+        sd = bop.scene_dir(ds, split, scene_id)
+        gts, infos = bop.read_scene_gt(sd / "scene_gt.json"), bop.read_scene_gt_info(sd / "scene_gt_info.json")
+        for im_id in gts:
+            for gt, info in zip(gts[im_id], infos[im_id]):
+                x, y, w, h = info.bbox_visib
+                if info.visib_fract >= 0.1 and w > 0:
+                    dets.append(bop.Detection(scene_id, im_id, gt.obj_id, 0.9, (x + shift * w, y, w, h)))
+    return dets
+
+
+def test_ap_of_perfect_and_shifted_boxes(data):
+    gt = gt_coco(data, "test")
+    dets = _gt_dets(data)
+    assert dets
+    perfect = coco_ap(gt, dets)
+    assert perfect["AP"] == pytest.approx(1.0) and perfect["AP50"] == pytest.approx(1.0)
+    assert all(v["AP"] == pytest.approx(1.0) for v in perfect["per_object"].values() if v["instances"])
+    # x shifted by s w: IoU = (1 - s) / (1 + s) = 0.62, a hit at the IoU thresholds 0.50, 0.55, 0.60 of ten
+    s = (1 - 0.62) / 1.62
+    shifted = coco_ap(gt, _gt_dets(data, shift=s))
+    assert shifted["AP50"] == pytest.approx(1.0)
+    assert shifted["AP75"] == pytest.approx(0.0)
+    assert shifted["AP"] == pytest.approx(0.3, abs=1e-6)
+    assert coco_ap(gt, [])["AP"] == 0.0  # no detections
+
+
+# ------------------------------------------------------------------------------------------------
+# Training
+
+
+def test_training_writes_a_run_folder(det_run):
+    info = json.loads((det_run / "run.json").read_text())
+    assert info["schema"] == "cslpose.detector-run/1" and info["categories"]
+    rows = [json.loads(line) for line in (det_run / "detector" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows if "val" in r] == [0, 3, 6]
+    assert all(np.isfinite(r["loss"]) for r in rows if "loss" in r)
+    assert (det_run / "detector" / "curves.png").stat().st_size > 1000
+    ckpt = torch.load(det_run / "detector" / "checkpoint.pt", weights_only=True)
+    assert ckpt["finished"] and ckpt["step"] == 6
+
+
+def test_resume_gives_the_uninterrupted_weights(data, det_run, tmp_path):
+    from cslpose_cli.detect.config import load_detect_config
+    from cslpose_cli.detect.train import train_detector
+    from cslpose_cli.nn.train import StopTraining
+
+    cfg = load_detect_config(_config(tmp_path, data), [f"out={tmp_path / 'killed'}"])
+
+    def stop_at_4(ev):
+        if ev["step"] == 4:
+            raise StopTraining
+
+    with pytest.raises(StopTraining):
+        train_detector(cfg, progress=stop_at_4)
+    assert torch.load(tmp_path / "killed" / "detector" / "checkpoint.pt", weights_only=True)["step"] == 3
+    res = train_detector(cfg, resume=True)
+    assert res.finished and res.step == 6
+    a = torch.load(det_run / "detector" / "checkpoint.pt", weights_only=True)["model"]
+    b = torch.load(tmp_path / "killed" / "detector" / "checkpoint.pt", weights_only=True)["model"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_existing_run_needs_resume(data, det_run, cli, tmp_path):
+    proc = cli("train", _config(tmp_path, data), "--out", det_run)
+    assert proc.returncode == 1 and "--resume" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_unknown_key_is_one_line(data, cli, tmp_path):
+    proc = cli("train", _config(tmp_path, data), "--set", "model.widht=3")
+    assert proc.returncode == 1 and "model.widht" in proc.stderr and "Traceback" not in proc.stderr
+
+
+# ------------------------------------------------------------------------------------------------
+# Running: both forms, read back by infer, infer --detector, eval --detections
+
+
+def test_detect_split_and_image_forms(data, det_run, cli, tmp_path):
+    out = tmp_path / "dets.json"
+    proc = cli("detect", "--dataset", data, "--split", "test", "--model", det_run, "--out", out,
+               "--score-threshold", "0", "--top-k", "5")
+    assert proc.returncode == 0, proc.stderr
+    dets = bop.read_detections(out)  # the form infer reads
+    assert {(d.scene_id, d.im_id) for d in dets} == {(0, i) for i in range(4)}
+    assert all(d.segmentation is not None and d.time >= 0 for d in dets)
+    assert max(sum(1 for d in dets if d.im_id == i) for i in range(4)) <= 5
+    one = tmp_path / "one.json"
+    img = bop.image_path(data, "test", 0, 2, "rgb")
+    proc = cli("detect", img, "--model", det_run, "--out", one, "--score-threshold", "0", "--top-k", "5")
+    assert proc.returncode == 0, proc.stderr
+    single = bop.read_detections(one)
+    same = [d for d in dets if d.im_id == 2]
+    assert [d.bbox for d in single] == [d.bbox for d in same] and all(d.scene_id == 0 for d in single)
+
+    proc = cli("eval", "--detections", out, "--dataset", data, "--split", "test")
+    assert proc.returncode == 0, proc.stderr
+    scores = json.loads((tmp_path / "dets_coco.json").read_text())
+    assert 0.0 <= scores["bbox"]["AP"] <= 1.0 and "segm" in scores and scores["bbox"]["per_object"]
+
+
+def test_infer_reads_detect_output_and_runs_the_detector(data, det_run, cli, tmp_path):
+    from cslpose_cli.demo import SHIPPED_RUN
+
+    dets = tmp_path / "dets.json"
+    cli("detect", "--dataset", data, "--split", "test", "--model", det_run, "--out", dets, "--score-threshold", "0",
+        "--top-k", "3", check=True)
+    a = cli("infer", "--dataset", data, "--split", "test", "--detections", dets, "--model", SHIPPED_RUN,
+            "--out", tmp_path / "a")
+    assert a.returncode == 0, a.stderr
+    b = cli("infer", "--dataset", data, "--split", "test", "--detector", det_run, "--det-threshold", "0",
+            "--model", SHIPPED_RUN, "--out", tmp_path / "b")
+    assert b.returncode == 0, b.stderr
+    written = list((tmp_path / "b").glob("*.detections.json"))
+    assert len(written) == 1 and bop.read_detections(written[0])
+    assert list((tmp_path / "b").glob("*.csv"))
+    proc = cli("infer", "--dataset", data, "--split", "test", "--model", SHIPPED_RUN, "--out", tmp_path / "c")
+    assert proc.returncode == 1 and "--detector" in proc.stderr
+
+
+# ------------------------------------------------------------------------------------------------
+# Bad input
+
+
+def test_bad_images_are_skipped_and_recorded(data, det_run, cli, tmp_path):
+    bad = tmp_path / "bad"
+    shutil.copytree(data, bad, ignore=shutil.ignore_patterns("train_synth", "cslpose-cache"))
+    bop.image_path(bad, "test", 0, 1, "rgb").write_bytes(b"")  # an empty file
+    img = bop.image_path(bad, "test", 0, 3, "rgb")
+    bop.write_image(img, np.zeros((50, 60, 3), np.uint8))  # not camera.json's size
+    out = tmp_path / "dets.json"
+    proc = cli("detect", "--dataset", bad, "--split", "test", "--model", det_run, "--out", out)
+    assert proc.returncode == 0, proc.stderr
+    assert "2 image(s) skipped" in proc.stderr
+    skipped = json.loads((tmp_path / "dets.skipped.json").read_text())
+    reasons = {s["image_id"]: s["reason"] for s in skipped}
+    assert set(reasons) == {1, 3} and "cannot decode" in reasons[1] and "camera.json" in reasons[3]
+    assert {d.im_id for d in bop.read_detections(out)} <= {0, 2}
+    strict = cli("detect", "--dataset", bad, "--split", "test", "--model", det_run, "--out", tmp_path / "s.json",
+                 "--strict")
+    assert strict.returncode == 1 and not (tmp_path / "s.json").exists()
+
+
+def test_bad_run_and_category_are_one_line_errors(data, det_run, cli, tmp_path):
+    img = bop.image_path(data, "test", 0, 0, "rgb")
+    proc = cli("detect", img, "--model", det_run, "--objects", "99")
+    assert proc.returncode == 1 and "99" in proc.stderr and "Traceback" not in proc.stderr
+    broken = tmp_path / "broken"
+    shutil.copytree(det_run, broken)
+    ck = broken / "detector" / "checkpoint.pt"
+    ck.write_bytes(ck.read_bytes()[: 1000])
+    proc = cli("detect", img, "--model", broken, "--out", tmp_path / "x.json")
+    assert proc.returncode == 1 and "cannot read checkpoint" in proc.stderr and "Traceback" not in proc.stderr
+    from cslpose_cli.demo import SHIPPED_RUN
+
+    proc = cli("detect", img, "--model", SHIPPED_RUN)
+    assert proc.returncode == 1 and "pose run" in proc.stderr
+    empty = tmp_path / "empty.png"
+    empty.write_bytes(b"")
+    proc = cli("detect", empty, "--model", det_run)
+    assert proc.returncode == 1 and "cannot decode" in proc.stderr and "Traceback" not in proc.stderr
