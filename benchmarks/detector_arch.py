@@ -1,14 +1,14 @@
 """Which detector architecture learns most per minute on this CPU: torchvision's detection models
-(from scratch: nothing can be downloaded) against our centre-point detector, at equal wall time,
+(from scratch: nothing can be downloaded) against our dense one-level detector (``ours``), at equal wall time,
 on the same images, augmentation and held-out test split, scored with the same COCO AP.
 
-    PY benchmarks/detector_arch.py --arch centernet|fasterrcnn_mnv3|fcos_r18|retinanet_r18 \\
+    PY benchmarks/detector_arch.py --arch ours|fasterrcnn_mnv3|fcos_r18|retinanet_r18 \\
         --dataset TRAIN_DATA --test TEST_DATA --minutes 10 --threads 1 --out RESULT.json
 
 torchvision's compiled ops need the torch build they were made for: torchvision 0.28.0 from PyPI
 (a CUDA build) does not load beside the CPU torch 2.13.0 that scripts/install.sh installs, so the
 torchvision rows ran in a separate environment (torch 2.14.1 + torchvision 0.29.1, see
-docs/results/detect.md); the centernet row runs in either. The script adds the repository to
+docs/results/detect.md); the ours row runs in either. The script adds the repository to
 sys.path so it can use the suite's data path in that environment.
 """
 
@@ -35,21 +35,19 @@ from cslpose_cli import bop  # noqa: E402
 
 
 def boxes_of(batch: dict, k: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Input-pixel boxes (x0, y0, x1, y1) and category indices of sample k, from its centre targets."""
-    n = int(batch["reg_mask"][k].sum())
-    wo = batch["heat"].shape[-1]
-    ind = batch["ind"][k, :n]
-    ix, iy = (ind % wo).float(), (ind // wo).float()
-    cx = (ix + batch["offset"][k, :n, 0]) * STRIDE
-    cy = (iy + batch["offset"][k, :n, 1]) * STRIDE
-    w, h = batch["size"][k, :n, 0].exp() * STRIDE, batch["size"][k, :n, 1].exp() * STRIDE
-    heat = batch["heat"][k]
-    cats = torch.tensor([int(heat[:, int(y), int(x)].argmax()) for x, y in zip(ix, iy)], dtype=torch.long)
-    return torch.stack([cx - w / 2, cy - h / 2, cx + w / 2, cy + h / 2], 1), cats
+    """Input-pixel boxes (x0, y0, x1, y1) and category indices of sample k, from its dense targets
+    (every cell of an object holds the distances to the same box)."""
+    cls = batch["cls"][k]
+    cat, iy, ix = torch.nonzero(cls, as_tuple=True)
+    d = batch["ltrb"][k][:, iy, ix]
+    cx, cy = (ix.float() + 0.5) * STRIDE, (iy.float() + 0.5) * STRIDE
+    boxes = torch.stack([cx - d[0], cy - d[1], cx + d[2], cy + d[3]], 1)
+    rows = torch.cat([boxes.round(decimals=1), cat[:, None].float()], 1).unique(dim=0)
+    return rows[:, :4], rows[:, 4].long()
 
 
 def build(arch: str, n_cats: int, size: tuple[int, int]):
-    if arch == "centernet":
+    if arch == "ours":
         return CenterDetector(DetectRunConfig().model, n_cats)
     import torchvision
     from torchvision.models.detection import backbone_utils
@@ -89,7 +87,7 @@ def main() -> None:
     cats = split_categories(items, cfg.data.min_visib_fract)
     ds = DetectDataset(items, cats, cfg.data, cfg.model.input_width, cfg.augment, 0)
     model = build(a.arch, len(cats), ds.input_size)
-    lr = a.lr or (cfg.train.lr if a.arch == "centernet" else 1e-3)
+    lr = a.lr or (cfg.train.lr if a.arch == "ours" else 1e-3)
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
     B = cfg.train.batch_size
     model.train()
@@ -99,7 +97,7 @@ def main() -> None:
         for g in opt.param_groups:  # warm-up, then cosine by elapsed time
             g["lr"] = lr * min(1.0, (step + 1) / 200) * (0.01 + 0.99 * 0.5 * (1 + math.cos(math.pi * frac)))
         batch = ds.batch(list(range(step * B, (step + 1) * B)))
-        if a.arch == "centernet":
+        if a.arch == "ours":
             loss = detection_losses(model(batch["image"]), batch, cfg)["loss"]
         else:
             imgs = [batch["image"][k].expand(3, -1, -1) for k in range(B)]
@@ -125,9 +123,9 @@ def main() -> None:
         for it in titems:
             x = torch.from_numpy(tds.input_image(it))[None]
             t = time.perf_counter()
-            if a.arch == "centernet":
+            if a.arch == "ours":
                 out = model(x)
-                raw = [(cats[r.category], r.score, r.box) for r in decode(out["heat"], out["box"], threshold=0.01)[0]]
+                raw = [(cats[r.category], r.score, r.box) for r in decode(out, threshold=0.01)[0]]
             else:
                 o = model([x[0].expand(3, -1, -1)])[0]
                 raw = [(cats[int(lab) - 1], float(s), (float(b[0]), float(b[1]), float(b[2] - b[0]), float(b[3] - b[1])))

@@ -1,6 +1,7 @@
 # The detector preset for a 2-core CPU: `cslpose train configs/detect-cpu.yaml --dataset D --minutes 30`.
-# A centre-point detector (per-category centre heatmaps, box size and offset, visible masks) trained
-# from scratch on a render-gt split; `cslpose detect` runs it, `cslpose infer --detector` uses it.
+# A dense one-level detector (FCOS-like: per-cell categories, which are also the visible masks, box
+# distances, centre-ness) trained from scratch on a render-gt split; `cslpose detect` runs it,
+# `cslpose infer --detector` uses it.
 # Every key is listed; docs/detect.md explains the choices and docs/results/detect.md the figures.
 task: detect                 # marks this file as a detector config (cslpose train reads it as one)
 out: runs/detector           # run folder (--out overrides)
@@ -13,12 +14,11 @@ data:
   workers: 0                 # loader processes (0 = a loading thread: best on 2 cores)
   prefetch: 4                # batches each loader process prepares ahead (workers > 0)
 model:
-  input_width: 320           # images are resized to this width (400x300 -> 320x256 with padding)
+  input_width: 160           # images are resized to this width (400x300 -> 160x128 with padding; 640x480 -> 160x128)
   widths: [16, 24, 48, 96, 128]  # encoder channels at 1/2, 1/4, 1/8, 1/16, 1/32
   blocks: [0, 1, 2, 2, 1]    # residual blocks per encoder level
   decoder_width: 48          # top-down decoder channels (1/32 -> 1/4)
   head_width: 32             # channels of each head's 3x3 conv
-  masks: true                # visible masks per category (detections carry a COCO RLE segmentation)
 augment:
   enabled: true
   scale: [0.75, 1.3]         # zoom about a random centre
@@ -28,10 +28,9 @@ augment:
   noise_std: 8.0             # Gaussian noise sigma
   blur_prob: 0.3             # probability of a Gaussian blur, sigma U(0.5, 1.5) px
 loss:
-  heat_weight: 1.0           # focal loss of the centre heatmaps
-  size_weight: 1.0           # L1 of log box size
-  offset_weight: 1.0         # L1 of the sub-cell centre offset
-  mask_weight: 1.0           # BCE of the visible masks
+  cls_weight: 1.0            # sigmoid focal loss of the per-cell categories
+  box_weight: 1.0            # GIoU loss of the boxes of object cells
+  ctr_weight: 1.0            # BCE of the centre-ness of object cells
 train:
   batch_size: 8              # images per step
   steps: 3000                # steps when minutes is 0

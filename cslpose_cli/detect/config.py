@@ -31,10 +31,10 @@ class DetectDataConfig:
 
 @dataclass
 class DetectModelConfig:
-    """A centre-point detector (CenterNet-like): strided conv encoder, upsampling decoder to 1/4 of the
-    input, heads for per-category centre heatmaps, box size, sub-cell offset and visible masks."""
+    """A dense detector (FCOS-like, one level): strided conv encoder, upsampling decoder to 1/4 of the
+    input, heads for per-category cell classes (also the visible masks), box distances, centre-ness."""
 
-    input_width: int = _f(320, lo=32, help="images are resized to this width (height by the aspect ratio, "
+    input_width: int = _f(160, lo=32, help="images are resized to this width (height by the aspect ratio, "
                           "padded to a multiple of 32)")
     widths: list[int] = _f(factory=lambda: [16, 24, 48, 96, 128], length=5, lo=1,
                            help="channels of the encoder levels at 1/2, 1/4, 1/8, 1/16, 1/32")
@@ -42,7 +42,6 @@ class DetectModelConfig:
                            help="residual 3 x 3 blocks after each level's strided conv")
     decoder_width: int = _f(48, lo=1, help="channels of the decoder (1/16 -> 1/4)")
     head_width: int = _f(32, lo=1, help="channels of each head's 3 x 3 conv")
-    masks: bool = _f(True, help="predict per-category visible masks (detections get a COCO RLE segmentation)")
 
 
 @dataclass
@@ -61,10 +60,9 @@ class DetectAugmentConfig:
 
 @dataclass
 class DetectLossConfig:
-    heat_weight: float = _f(1.0, lo=0.0, help="penalty-reduced focal loss of the centre heatmaps")
-    size_weight: float = _f(1.0, lo=0.0, help="L1 of log box width and height at the centres")
-    offset_weight: float = _f(1.0, lo=0.0, help="L1 of the sub-cell centre offset")
-    mask_weight: float = _f(1.0, lo=0.0, help="binary cross-entropy of the visible masks")
+    cls_weight: float = _f(1.0, lo=0.0, help="sigmoid focal loss of the per-cell categories")
+    box_weight: float = _f(1.0, lo=0.0, help="GIoU loss of the boxes of object cells (weighted by centre-ness)")
+    ctr_weight: float = _f(1.0, lo=0.0, help="binary cross-entropy of the centre-ness of object cells")
 
 
 @dataclass

@@ -6,14 +6,16 @@ multiple of 32), and its outputs are at 1/4 of that (``STRIDE``: "cells"). Boxes
 in pixels; a box target is the tight box of the instance's visible mask after the resize (so a
 cut-off object gets the box of what is left).
 
-A sample (``DetectDataset.batch``) is a dict of stacked tensors:
+A sample (``DetectDataset.batch``) is a dict of stacked tensors, dense per cell as in FCOS
+(Tian et al. 2019), with the visible mask deciding which object a cell belongs to:
 
 * ``image`` (B, 1, Hi, Wi) float32: the normalised grey image (``nn.data.normalise``);
-* ``heat`` (B, C, Ho, Wo): per category, a Gaussian peak at each object's centre cell (max over objects);
-* ``masks`` (B, C, Ho, Wo): per category, the union of the visible masks;
-* ``ind`` (B, M) long, ``reg_mask`` (B, M), ``size`` (B, M, 2), ``offset`` (B, M, 2): for up to
-  M objects, the flat centre cell, whether the slot is used, log(w / STRIDE), log(h / STRIDE), and
-  the centre's sub-cell offset in cells.
+* ``cls`` (B, C, Ho, Wo): 1 where the cell centre shows an object of category c (its visible mask);
+* ``ltrb`` (B, 4, Ho, Wo): input-pixel distances from the cell centre to the left, top, right and
+  bottom edge of that object's visible box (0 elsewhere);
+* ``ctr`` (B, Ho, Wo): FCOS centre-ness sqrt(min(l, r) / max(l, r) x min(t, b) / max(t, b)) there;
+* ``weight`` (B, Ho, Wo): 0 on objects that are neither to find nor background (less visible than
+  ``min_visib_fract``, or a few pixels), else 1.
 
 Every sample is a pure function of (seed, stream position), as the pose crops, so a resumed run
 sees the same images with the same augmentation.
@@ -35,8 +37,6 @@ from ..nn.data import heldout_images, normalise
 from .config import DetectAugmentConfig, DetectDataConfig
 
 STRIDE = 4
-#: Objects per image the targets have room for (more are dropped, the least visible first).
-MAX_OBJECTS = 32
 #: Fewest visible pixels (input resolution) that make an object to find.
 MIN_PIXELS = 16
 
@@ -152,26 +152,6 @@ def photometric(gray: np.ndarray, rng: np.random.Generator, aug: DetectAugmentCo
     return np.clip(g, 0.0, 255.0)
 
 
-def gaussian_peak(heat: np.ndarray, cx: float, cy: float, sx: float, sy: float) -> None:
-    """Max-merge exp(-(dx^2 / 2 sx^2 + dy^2 / 2 sy^2)) centred at cell (cx, cy) into ``heat`` (H, W),
-    exactly 1 at the centre cell, within 3 sigma."""
-    h, w = heat.shape
-    ix, iy = int(cx), int(cy)
-    rx, ry = int(math.ceil(3 * sx)), int(math.ceil(3 * sy))
-    x0, x1, y0, y1 = max(0, ix - rx), min(w, ix + rx + 1), max(0, iy - ry), min(h, iy + ry + 1)
-    if x0 >= x1 or y0 >= y1:
-        return
-    xs = np.arange(x0, x1) - ix
-    ys = np.arange(y0, y1) - iy
-    g = np.exp(-(ys[:, None] ** 2) / (2 * sy * sy) - (xs[None, :] ** 2) / (2 * sx * sx))
-    np.maximum(heat[y0:y1, x0:x1], g, out=heat[y0:y1, x0:x1])
-
-
-def peak_sigma(w: float, h: float) -> tuple[float, float]:
-    """Heatmap sigma (cells) of an object with an input-pixel box w x h: a tenth of its size in cells."""
-    return max(0.6, 0.1 * w / STRIDE), max(0.6, 0.1 * h / STRIDE)
-
-
 class DetectDataset(torch.utils.data.Dataset):
     """Training (or validation, ``train=False``: no augmentation) samples of whole images.
 
@@ -180,10 +160,10 @@ class DetectDataset(torch.utils.data.Dataset):
     """
 
     def __init__(self, items: list[ImageItem], categories: list[int], data: DetectDataConfig, input_width: int,
-                 aug: DetectAugmentConfig, seed: int, *, train: bool = True, masks: bool = True):
+                 aug: DetectAugmentConfig, seed: int, *, train: bool = True):
         self.items, self.categories, self.data = items, categories, data
         self.cat_index = {c: i for i, c in enumerate(categories)}
-        self.input_width, self.aug, self.seed, self.train, self.masks = input_width, aug, seed, train, masks
+        self.input_width, self.aug, self.seed, self.train = input_width, aug, seed, train
         self._perm_epoch, self._perm = -1, None
         first = bop.read_image(items[0].path, gray=True)
         self.size = (first.shape[1], first.shape[0])  # the split's image size (W, H); others are resized to it
@@ -242,38 +222,37 @@ class DetectDataset(torch.utils.data.Dataset):
             img = photometric(img, rng, self.aug)
         ho, wo = hi // STRIDE, wi // STRIDE
         C = len(self.categories)
-        heat = np.zeros((C, ho, wo), np.float32)
-        masks = np.zeros((C, ho, wo), np.float32)
-        ind = np.zeros(MAX_OBJECTS, np.int64)
-        reg = np.zeros(MAX_OBJECTS, np.float32)
-        size = np.zeros((MAX_OBJECTS, 2), np.float32)
-        offset = np.zeros((MAX_OBJECTS, 2), np.float32)
+        cls = np.zeros((C, ho, wo), np.float32)
+        ltrb = np.zeros((4, ho, wo), np.float32)
+        ctr = np.zeros((ho, wo), np.float32)
+        weight = np.ones((ho, wo), np.float32)
         A4 = A / STRIDE
-        objs = sorted((o for o in item.objects if o.obj_id in self.cat_index and o.bbox_visib[2] > 0),
-                      key=lambda o: -o.visib_fract)
-        k = 0
-        for o in objs:
-            m = bop.read_mask(item.mask_dir / f"{item.im_id:06d}_{o.gt_id:06d}.png").astype(np.uint8)
+        # cell centres in input pixels
+        gx = (np.arange(wo, dtype=np.float32) + 0.5) * STRIDE
+        gy = (np.arange(ho, dtype=np.float32) + 0.5) * STRIDE
+        for o in item.objects:
+            if o.obj_id not in self.cat_index or o.bbox_visib[2] <= 0:
+                continue
+            m = bop.read_mask(item.mask_dir / f"{item.im_id:06d}_{o.gt_id:06d}.png").astype(np.uint8) * 255
             if m.shape != (h, w):
                 m = cv2.resize(m, (w, h), interpolation=cv2.INTER_NEAREST)
-            c = self.cat_index[o.obj_id]
-            if self.masks:
-                m4 = cv2.warpAffine(m, A4, (wo, ho), flags=cv2.INTER_LINEAR)
-                np.maximum(masks[c], (m4 > 0).astype(np.float32), out=masks[c])
-            if o.visib_fract < self.data.min_visib_fract or k >= MAX_OBJECTS:
+            cell = cv2.warpAffine(m, A4, (wo, ho), flags=cv2.INTER_LINEAR) > 127  # visible at the cell centre
+            if o.visib_fract < self.data.min_visib_fract:
+                weight[cell] = 0.0  # neither object nor background
                 continue
             mi = cv2.warpAffine(m, A, (wi, hi), flags=cv2.INTER_NEAREST)
             ys, xs = np.nonzero(mi)
-            if len(xs) < MIN_PIXELS:
+            if len(xs) < MIN_PIXELS or not cell.any():
+                weight[cell] = 0.0
                 continue
-            x0, y0, x1, y1 = xs.min(), ys.min(), xs.max() + 1, ys.max() + 1
-            bw, bh = float(x1 - x0), float(y1 - y0)
-            cx, cy = (x0 + x1) / 2 / STRIDE, (y0 + y1) / 2 / STRIDE
-            ix, iy = min(int(cx), wo - 1), min(int(cy), ho - 1)
-            gaussian_peak(heat[c], ix, iy, *peak_sigma(bw, bh))
-            ind[k], reg[k] = iy * wo + ix, 1.0
-            size[k] = (math.log(bw / STRIDE), math.log(bh / STRIDE))
-            offset[k] = (cx - ix, cy - iy)
-            k += 1
-        return {"image": normalise(np.asarray(img, np.float32)), "heat": heat, "masks": masks, "ind": ind,
-                "reg_mask": reg, "size": size, "offset": offset}
+            x0, y0, x1, y1 = float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1)
+            iy, ix = np.nonzero(cell)
+            l, t = gx[ix] - x0, gy[iy] - y0
+            r, b = x1 - gx[ix], y1 - gy[iy]
+            d = np.maximum(np.stack([l, t, r, b]), 0.5)
+            cls[self.cat_index[o.obj_id], iy, ix] = 1.0
+            ltrb[:, iy, ix] = d
+            ctr[iy, ix] = np.sqrt(np.minimum(d[0], d[2]) / np.maximum(d[0], d[2])
+                                  * np.minimum(d[1], d[3]) / np.maximum(d[1], d[3]))
+        return {"image": normalise(np.asarray(img, np.float32)), "cls": cls, "ltrb": ltrb, "ctr": ctr,
+                "weight": weight}

@@ -1,22 +1,26 @@
-"""The detector network: a centre-point detector (after CenterNet, Zhou et al. 2019, "Objects as Points").
+"""The detector network: dense per-cell detection at 1/4 of the input (after FCOS, Tian et al. 2019).
 
 Input ``image (B, 1, Hi, Wi)`` (normalised grey, Hi and Wi multiples of 32). Outputs at 1/4 of the
 input (``data.STRIDE``), one tensor per head:
 
-* ``heat`` (B, C, Ho, Wo): per-category centre logits (sigmoid -> the score of an object centred in that cell);
-* ``box`` (B, 4, Ho, Wo): log(w / STRIDE), log(h / STRIDE) of the visible box and the centre's sub-cell offset (x, y);
-* ``mask`` (B, C, Ho, Wo): per-category visible-mask logits (with ``model.masks``).
+* ``cls`` (B, C, Ho, Wo): per-category logits of "this cell shows an object of category c" (sigmoid:
+  also the visible mask of the detections);
+* ``box`` (B, 4, Ho, Wo): log of the distances (in units of STRIDE input pixels) from the cell centre to
+  the left, top, right, bottom edge of that object's visible box;
+* ``ctr`` (B, 1, Ho, Wo): centre-ness logit (how central the cell is in its object's box).
 
 Encoder: five levels at 1/2 .. 1/32, each a strided 3 x 3 conv and residual 3 x 3 blocks (BatchNorm,
 ReLU, He init); decoder: 1 x 1 lateral convs and nearest upsampling from 1/32 to 1/4 (a feature
-pyramid's top-down path), a 3 x 3 conv; heads: 3 x 3 conv, ReLU, 1 x 1 conv. The heatmap's bias
-starts at logit(0.1) (focal-loss practice: few cells are centres).
+pyramid's top-down path), a 3 x 3 conv; heads: 3 x 3 conv, ReLU, 1 x 1 conv. The class bias starts
+at logit(0.01) (focal-loss practice: most cells are background).
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+
+import numpy as np
 
 import torch
 from torch import nn
@@ -57,18 +61,15 @@ class CenterDetector(nn.Module):
         d = cfg.decoder_width
         self.lateral = nn.ModuleList([nn.Conv2d(w, d, 1) for w in cfg.widths[1:]])  # 1/4 .. 1/32
         self.smooth = _cbr(d, d)
-        self.heat = _head(d, cfg.head_width, categories)
-        self.box = _head(d, cfg.head_width, 4)
-        self.mask = _head(d, cfg.head_width, categories) if cfg.masks else None
+        self.cls = _head(d, cfg.head_width, categories)
+        self.box = _head(d, cfg.head_width, 5)  # 4 log distances + the centre-ness logit
         for m in self.modules():
             if isinstance(m, nn.Conv2d):
                 nn.init.kaiming_normal_(m.weight, nonlinearity="relu")
                 if m.bias is not None:
                     nn.init.zeros_(m.bias)
-        nn.init.constant_(self.heat[-1].bias, -math.log(9.0))  # sigmoid = 0.1
-        for head in (self.box, self.mask):
-            if head is not None:
-                nn.init.normal_(head[-1].weight, 0.0, 0.01)
+        nn.init.constant_(self.cls[-1].bias, -math.log(99.0))  # sigmoid = 0.01
+        nn.init.normal_(self.box[-1].weight, 0.0, 0.01)
 
     def forward(self, image: torch.Tensor) -> dict[str, torch.Tensor]:
         feats = []
@@ -80,45 +81,58 @@ class CenterDetector(nn.Module):
         for lat, f in zip(reversed(self.lateral[:-1]), reversed(feats[1:-1])):
             y = F.interpolate(y, size=f.shape[-2:], mode="nearest") + lat(f)
         y = self.smooth(y)
-        out = {"heat": self.heat(y), "box": self.box(y)}
-        if self.mask is not None:
-            out["mask"] = self.mask(y)
-        return out
+        box = self.box(y)
+        return {"cls": self.cls(y), "box": box[:, :4], "ctr": box[:, 4:]}
 
 
 @dataclass
 class RawDetection:
-    """A decoded detection in input pixels: category index, score, box [x, y, w, h], and the
-    mask logits' category channel index (same as ``category``)."""
+    """A decoded detection in input pixels: category index, score, box [x, y, w, h]."""
 
     category: int
     score: float
     box: tuple[float, float, float, float]
 
 
-def decode(heat: torch.Tensor, box: torch.Tensor, *, top_k: int = 100, threshold: float = 0.05
-           ) -> list[list[RawDetection]]:
-    """Peaks of the heatmaps -> detections per image, best first.
+def cell_scores(out: dict[str, torch.Tensor]) -> torch.Tensor:
+    """(B, C, Ho, Wo) detection scores per cell: sqrt(class probability x centre-ness), as FCOS ranks."""
+    return torch.sqrt(torch.sigmoid(out["cls"].float()) * torch.sigmoid(out["ctr"].float()))
 
-    heat (B, C, Ho, Wo) logits, box (B, 4, Ho, Wo); a peak is a cell that is the maximum of its 3 x 3
-    neighbourhood in its category (this replaces non-maximum suppression); the ``top_k`` best peaks
-    over all categories with score >= ``threshold`` are kept. Boxes in input pixels.
+
+def decode(out: dict[str, torch.Tensor], *, top_k: int = 100, threshold: float = 0.05, iou: float = 0.6
+           ) -> list[list[RawDetection]]:
+    """Network outputs -> detections per image, best first, boxes in input pixels.
+
+    Candidates are the cells that are the maximum of their 3 x 3 neighbourhood in a category's score
+    map (at most 4 x top_k, scores >= ``threshold``); each gives the box its distances describe;
+    per category, boxes overlapping a better one by IoU > ``iou`` are dropped (OpenCV's NMS); the
+    ``top_k`` best remain. One object may so be reported as several categories, each with its
+    score: that measured better (COCO AP) than keeping only the best category.
     """
-    prob = torch.sigmoid(heat.float())
-    peaks = prob * (F.max_pool2d(prob, 3, 1, 1) == prob)
-    b, c, ho, wo = prob.shape
-    scores, idx = peaks.view(b, -1).topk(min(top_k, c * ho * wo))
-    out = []
+    import cv2
+
+    score = cell_scores(out)
+    peaks = score * (F.max_pool2d(score, 3, 1, 1) == score)
+    b, c, ho, wo = score.shape
+    vals, idx = peaks.view(b, -1).topk(min(4 * top_k, c * ho * wo))
+    dist = torch.exp(out["box"].float().clamp(max=10.0)) * STRIDE
+    result = []
     for i in range(b):
+        keep = vals[i] >= threshold
+        v, k = vals[i][keep].tolist(), idx[i][keep]
+        cat, cell = k // (ho * wo), k % (ho * wo)
+        iy, ix = cell // wo, cell % wo
+        d = dist[i][:, iy, ix].T.tolist()
+        cands: dict[int, list] = {}
+        for s, ci, x, y, (l, t, r, bt) in zip(v, cat.tolist(), ix.tolist(), iy.tolist(), d):
+            cx, cy = (x + 0.5) * STRIDE, (y + 0.5) * STRIDE
+            cands.setdefault(ci, []).append((s, (cx - l, cy - t, l + r, t + bt)))
         dets = []
-        for s, k in zip(scores[i].tolist(), idx[i].tolist()):
-            if s < threshold:
-                break
-            cat, cell = divmod(k, ho * wo)
-            iy, ix = divmod(cell, wo)
-            lw, lh, ox, oy = box[i, :, iy, ix].float().tolist()
-            w, h = math.exp(min(lw, 10.0)) * STRIDE, math.exp(min(lh, 10.0)) * STRIDE
-            cx, cy = (ix + ox) * STRIDE, (iy + oy) * STRIDE
-            dets.append(RawDetection(cat, s, (cx - w / 2, cy - h / 2, w, h)))
-        out.append(dets)
-    return out
+        for ci, group in cands.items():
+            boxes = [list(bx) for _, bx in group]
+            scores = [s for s, _ in group]
+            for j in np.asarray(cv2.dnn.NMSBoxes(boxes, scores, threshold, iou)).reshape(-1):
+                dets.append(RawDetection(ci, scores[j], tuple(boxes[j])))
+        dets.sort(key=lambda r: -r.score)
+        result.append(dets[:top_k])
+    return result

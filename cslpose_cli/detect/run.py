@@ -3,7 +3,7 @@
 ``load_detector(RUN)`` reads ``RUN/run.json`` and ``RUN/detector/checkpoint.pt`` (see
 :mod:`.train`); ``detect_image`` turns one image into detections in the BOP default-detection
 form (:class:`cslpose_cli.bop.Detection`: bbox [x, y, w, h] in the image's pixels, the centre
-score, the visible mask as COCO RLE when the run predicts masks, the image's detection time in
+score, the visible mask as COCO RLE, the image's detection time in
 seconds); ``detect_split`` does every image of a split, skipping (and reporting) the images that
 cannot be read or whose size is not the camera's.
 """
@@ -33,12 +33,11 @@ THRESHOLD, TOP_K = 0.05, 100
 @dataclass
 class LoadedDetector:
     """A trained detector: the network (eval mode), its categories (obj_ids in channel order), the
-    input width, whether it predicts masks, and how far training got."""
+    input width, and how far training got."""
 
     model: CenterDetector
     categories: list[int]
     input_width: int
-    masks: bool
     step: int
     finished: bool
     device: torch.device
@@ -70,7 +69,7 @@ def load_detector(run_dir: str | Path, device: str | None = None, threads: int =
         raise FormatError(f"weights do not fit the run's config.yaml ({str(err).splitlines()[0]})",
                           path=run_dir / NAME / "checkpoint.pt") from None
     model.to(dev).eval()
-    return LoadedDetector(model, [int(c) for c in ckpt["categories"]], cfg.model.input_width, cfg.model.masks,
+    return LoadedDetector(model, [int(c) for c in ckpt["categories"]], cfg.model.input_width,
                           int(ckpt["step"]), bool(ckpt["finished"]), dev)
 
 
@@ -86,19 +85,17 @@ def detect_image(det: LoadedDetector, image: np.ndarray, *, scene_id: int = 0, i
     x = torch.from_numpy(prepare_input(gray, det.input_width))[None].to(det.device)
     with torch.no_grad():
         out = det.model(x)
-    raw = decode(out["heat"], out["box"], top_k=top_k, threshold=threshold)[0]
+    raw = decode(out, top_k=top_k, threshold=threshold)[0]
     raw = [r for r in raw if objects is None or det.categories[r.category] in objects]
     scale = det.input_width / w
-    masks = {}
-    if det.masks and raw:
-        masks = _masks(out["mask"][0], sorted({r.category for r in raw}), w, h, det.input_width)
+    masks = _masks(out["cls"][0], sorted({r.category for r in raw}), w, h, det.input_width)
     dets = []
     for r in raw:
         bx, by, bw, bh = (v / scale for v in r.box)
         x0, y0, x1, y1 = max(bx, 0.0), max(by, 0.0), min(bx + bw, w), min(by + bh, h)
         if x1 - x0 < 1 or y1 - y0 < 1:
             continue
-        seg = _rle(masks[r.category], (x0, y0, x1, y1)) if masks else None
+        seg = _rle(masks[r.category], (x0, y0, x1, y1))
         dets.append(bop.Detection(scene_id, im_id, det.categories[r.category], round(r.score, 5),
                                   tuple(round(v, 2) for v in (x0, y0, x1 - x0, y1 - y0)), seg, 0.0))
     elapsed = time.perf_counter() - t0

@@ -28,7 +28,7 @@ from ..nn.data import make_loader
 from ..nn.loop import Job, Outcome, Progress, check_resume_config, lr_at, read_budgets, resolve_precision, \
     setup_distributed
 from .config import DetectRunConfig, detect_config_from_dict
-from .data import DetectDataset, index_images, split_categories
+from .data import STRIDE, DetectDataset, index_images, split_categories
 from .model import CenterDetector, decode
 
 RUN_SCHEMA = "cslpose.detector-run/1"
@@ -39,29 +39,43 @@ RESUMABLE_CHANGES = {"out", "data.workers", "data.prefetch", "train.device", "tr
 
 
 def detection_losses(out: dict, batch: dict, cfg: DetectRunConfig) -> dict:
-    """Focal heatmap loss (CenterNet's penalty-reduced form, per object), L1 of log size and offset at
-    the centres, mask BCE; {"loss" (tensor), "heat", "size", "offset"[, "mask"]} (floats)."""
-    x = out["heat"].float()
-    gt = batch["heat"]
-    pos = gt.eq(1.0).float()
-    log_p, log_1mp = F.logsigmoid(x), F.logsigmoid(-x)
-    p = torch.sigmoid(x)
+    """FCOS's losses on the cells: sigmoid focal loss of the categories (alpha 0.25, gamma 2, over the
+    cells of weight 1, per object cell), GIoU of the boxes and BCE of the centre-ness on object cells
+    (the GIoU weighted by the centre-ness target). {"loss" (tensor), "cls", "box", "ctr"} (floats)."""
+    x = out["cls"].float()
+    gt = batch["cls"]
+    w = batch["weight"][:, None]
+    pos = gt.amax(1)  # (B, Ho, Wo): an object cell
     n_pos = pos.sum().clamp(min=1.0)
-    heat = -((1 - p) ** 2 * log_p * pos + p ** 2 * (1 - gt) ** 4 * log_1mp * (1 - pos)).sum() / n_pos
-    b, _, ho, wo = x.shape
-    pred = out["box"].float().view(b, 4, ho * wo).gather(2, batch["ind"][:, None, :].expand(b, 4, -1)).transpose(1, 2)
-    reg = batch["reg_mask"][..., None]
-    n_reg = reg.sum().clamp(min=1.0)
-    size = ((pred[..., :2] - batch["size"]).abs() * reg).sum() / n_reg
-    offset = ((pred[..., 2:] - batch["offset"]).abs() * reg).sum() / n_reg
+    p = torch.sigmoid(x)
+    ce = F.binary_cross_entropy_with_logits(x, gt, reduction="none")
+    p_t = p * gt + (1 - p) * (1 - gt)
+    alpha = 0.25 * gt + 0.75 * (1 - gt)
+    cls = (alpha * (1 - p_t) ** 2 * ce * w).sum() / n_pos
+    d_pred = torch.exp(out["box"].float().clamp(max=10.0)) * STRIDE  # (B, 4, Ho, Wo) l, t, r, b
+    d_gt = batch["ltrb"]
+    m = pos > 0
+    if m.any():
+        dp, dg = d_pred.permute(0, 2, 3, 1)[m], d_gt.permute(0, 2, 3, 1)[m]  # (N, 4)
+        ctr_t = batch["ctr"][m]
+        box = (giou_loss(dp, dg) * ctr_t).sum() / ctr_t.sum().clamp(min=1e-6)
+        ctr = F.binary_cross_entropy_with_logits(out["ctr"].float()[:, 0][m], ctr_t)
+    else:
+        box = ctr = d_pred.sum() * 0.0
     L = cfg.loss
-    total = L.heat_weight * heat + L.size_weight * size + L.offset_weight * offset
-    losses = {"heat": heat, "size": size, "offset": offset}
-    if "mask" in out:
-        mask = F.binary_cross_entropy_with_logits(out["mask"].float(), batch["masks"])
-        total = total + L.mask_weight * mask
-        losses["mask"] = mask
-    return {"loss": total, **{k: float(v.detach()) for k, v in losses.items()}}
+    total = L.cls_weight * cls + L.box_weight * box + L.ctr_weight * ctr
+    return {"loss": total, "cls": float(cls.detach()), "box": float(box.detach()), "ctr": float(ctr.detach())}
+
+
+def giou_loss(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """1 - GIoU of boxes given as (N, 4) distances l, t, r, b from the same point."""
+    area_a = (a[:, 0] + a[:, 2]) * (a[:, 1] + a[:, 3])
+    area_b = (b[:, 0] + b[:, 2]) * (b[:, 1] + b[:, 3])
+    lo, hi = torch.minimum(a, b), torch.maximum(a, b)
+    inter = (lo[:, 0] + lo[:, 2]) * (lo[:, 1] + lo[:, 3])
+    union = area_a + area_b - inter
+    hull = (hi[:, 0] + hi[:, 2]) * (hi[:, 1] + hi[:, 3])
+    return 1.0 - (inter / union - (hull - union) / hull)
 
 
 def read_detector_checkpoint(path: str | Path, map_location="cpu") -> dict:
@@ -96,7 +110,7 @@ class DetectorJob(Job):
         self.model = CenterDetector(cfg.model, len(categories)).to(dist.device)
         self.opt = self.new_optimizer(self.model.parameters())
         mk = lambda items, train: DetectDataset(items, categories, cfg.data, cfg.model.input_width,  # noqa: E731
-                                                cfg.augment, cfg.train.seed, train=train, masks=cfg.model.masks)
+                                                cfg.augment, cfg.train.seed, train=train)
         self.ds = mk(train_items, True)
         self.val_ds = mk(val_items, False) if val_items else None
         self.has_validation = self.val_ds is not None and cfg.val.every > 0
@@ -158,7 +172,7 @@ def detect_samples(model: CenterDetector, ds: DetectDataset, categories: list[in
         idx = list(range(i, min(i + batch, len(ds.items))))
         x = torch.from_numpy(np.stack([ds.input_image(ds.items[k]) for k in idx]))
         out = model(x.to(device))
-        for k, raw in zip(idx, decode(out["heat"], out["box"], top_k=top_k, threshold=threshold)):
+        for k, raw in zip(idx, decode(out, top_k=top_k, threshold=threshold)):
             it = ds.items[k]
             for r in raw:
                 dets.append(bop.Detection(it.scene_id, it.im_id, categories[r.category], round(r.score, 5),
@@ -180,7 +194,7 @@ def plot_detector(metrics: Path, out_png: Path) -> None:
         return
     steps = [r["step"] for r in rows]
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.4))
-    for key in ("loss", "heat", "size", "offset", "mask"):
+    for key in ("loss", "cls", "box", "ctr"):
         if key in rows[0]:
             axes[0].plot(steps, [r.get(key, float("nan")) for r in rows], lw=1.2 if key == "loss" else 0.9, label=key)
     axes[0].set_yscale("log")
