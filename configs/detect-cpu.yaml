@@ -19,14 +19,14 @@ model:
   blocks: [0, 1, 2, 2, 1]    # residual blocks per encoder level
   decoder_width: 48          # top-down decoder channels (1/32 -> 1/4)
   head_width: 32             # channels of each head's 3x3 conv
-augment:
+augment:                     # light: at 30 minutes more augmentation measured worse (docs/results/detect.md)
   enabled: true
-  scale: [0.75, 1.3]         # zoom about a random centre
-  contrast: [0.6, 1.4]       # contrast factor
-  brightness: 40.0           # brightness offset U(-b, b), 0..255 scale
-  gamma: [0.7, 1.4]          # gamma
-  noise_std: 8.0             # Gaussian noise sigma
-  blur_prob: 0.3             # probability of a Gaussian blur, sigma U(0.5, 1.5) px
+  scale: [0.9, 1.1]          # zoom about a random centre
+  contrast: [0.8, 1.2]       # contrast factor
+  brightness: 15.0           # brightness offset U(-b, b), 0..255 scale
+  gamma: [0.9, 1.1]          # gamma
+  noise_std: 3.0             # Gaussian noise sigma
+  blur_prob: 0.0             # probability of a Gaussian blur, sigma U(0.5, 1.5) px
 loss:
   cls_weight: 1.0            # sigmoid focal loss of the per-cell categories
   box_weight: 1.0            # GIoU loss of the boxes of object cells
@@ -35,7 +35,7 @@ train:
   batch_size: 8              # images per step
   steps: 3000                # steps when minutes is 0
   minutes: 0                 # > 0: train for about this long (--minutes overrides; kept on --resume)
-  lr: 0.002                  # AdamW learning rate after the warm-up
+  lr: 0.005                  # AdamW learning rate after the warm-up
   lr_schedule: cosine        # cosine decay to lr_final from decay_start on
   lr_final: 0.00002
   warmup_steps: 200          # linear warm-up steps

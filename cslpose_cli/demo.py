@@ -1,10 +1,12 @@
 """The demo: the whole pipeline on the built-in objects, as a list of the suite's own commands.
 
 ``cslpose demo`` makes the built-in objects, renders a small test split, makes detections from the
-ground truth (boxes with a 5 % jitter), estimates poses with the network shipped in the package
-(trained by ``cslpose train`` on the built-in objects; see ``SHIPPED_RUN``), from RGB and from
-RGB-D, scores them with ``cslpose eval``, and leaves overlays to look at. ``--train`` first renders a
-training split, encodes it and trains the same network from scratch with the shipped run's config.
+ground truth (boxes with a 5 % jitter) and with the detector shipped in the package (``SHIPPED_DETECTOR``),
+estimates poses with the network shipped in the package (trained by ``cslpose train`` on the
+built-in objects; see ``SHIPPED_RUN``), from RGB and from RGB-D, from either detections, scores them
+with ``cslpose eval`` (and the detector with COCO AP), and leaves overlays to look at. ``--train``
+first renders a training split, encodes it and trains both networks from scratch with the shipped
+runs' configs.
 
 The demo is nothing but these commands, so a user can run each one by hand (the CLI prints them).
 """
@@ -16,6 +18,10 @@ from pathlib import Path
 
 #: The network shipped with the package: a `cslpose train` run folder (config.yaml, run.json, shared/).
 SHIPPED_RUN = Path(__file__).resolve().parent / "data" / "demo-run"
+#: The detector shipped with the package: a `cslpose train configs/detect-cpu.yaml` run folder.
+SHIPPED_DETECTOR = Path(__file__).resolve().parent / "data" / "demo-detector"
+#: Score threshold of the detections the demo estimates poses from.
+DET_THRESHOLD = 0.3
 
 #: Image size and camera distance of the demo's renders (the shipped network was trained on these).
 IMAGE_SIZE = "400x300"
@@ -34,6 +40,7 @@ class DemoOptions:
     test_images: int = 10
     train_images: int = 1500
     train_minutes: float = 60.0
+    detector_minutes: float = 30.0
     train_steps: int = 0
     jitter: float = 0.05
     seed: int = 1000
@@ -44,6 +51,7 @@ def demo_commands(opt: DemoOptions) -> list[tuple[str, list[str]]]:
     """The demo as (what, cslpose arguments) pairs, in order."""
     data = opt.out / "data"
     run = opt.out / "run" if opt.train else SHIPPED_RUN
+    detector = opt.out / "detector" if opt.train else SHIPPED_DETECTOR
     j = ["-j", str(opt.workers)]
     cmds: list[tuple[str, list]] = [("the built-in objects", ["models", "builtin", data])]
     if opt.train:
@@ -54,9 +62,14 @@ def demo_commands(opt: DemoOptions) -> list[tuple[str, list[str]]]:
             ("its star/dash maps", ["encode", data, "--split", "train_synth", *j]),
             ("the network, from scratch", ["train", SHIPPED_RUN / "config.yaml", "--out", run, "--dataset", data,
                                            "--set", "data.split=train_synth", *_budget(opt)]),
+            ("the detector, from scratch", ["train", SHIPPED_DETECTOR / "config.yaml", "--out", detector,
+                                            "--dataset", data, "--set", "data.split=train_synth",
+                                            *_detector_budget(opt)]),
         ]
     dets = data / "test_detections.json"
     infer = ["infer", "--dataset", data, "--split", "test", "--detections", dets, "--model", run]
+    infer_det = ["infer", "--dataset", data, "--split", "test", "--detector", detector, "--det-threshold",
+                 DET_THRESHOLD, "--model", run]
     cmds += [
         ("a test split", ["render-gt", data / "models", "--out", data, "--split", "test", "-n", opt.test_images,
                           "--size", IMAGE_SIZE, "--distance", DISTANCE, "--objects-per-image", "3-5",
@@ -65,8 +78,14 @@ def demo_commands(opt: DemoOptions) -> list[tuple[str, list[str]]]:
                                              "--out", dets]),
         ("poses from RGB", [*infer, "--out", opt.out / "rgb", "--vis"]),
         ("poses from RGB-D (depth fusion)", [*infer, "--use-depth", "--name", "csl-rgbd", "--out", opt.out / "rgbd"]),
+        ("poses from RGB, our detector", [*infer_det, "--name", "csl-det", "--out", opt.out / "rgb-det"]),
+        ("poses from RGB-D, our detector", [*infer_det, "--use-depth", "--name", "csl-det-rgbd",
+                                            "--out", opt.out / "rgbd-det"]),
         ("BOP scores", ["eval", *result_files(opt), "--dataset", data, "--split", "test", "--out", opt.out,
                         "--plot"]),
+        ("the detector's COCO AP", ["detect", "--dataset", data, "--split", "test", "--model", detector,
+                                    "--out", detector_file(opt)]),
+        ("", ["eval", "--detections", detector_file(opt), "--dataset", data, "--split", "test", "--out", opt.out]),
     ]
     return [(what, [str(a) for a in args]) for what, args in cmds]
 
@@ -80,6 +99,18 @@ def _budget(opt: DemoOptions) -> list[str]:
             "--set", f"train.finetune={opt.train_steps - pre}"]
 
 
+def _detector_budget(opt: DemoOptions) -> list[str]:
+    if opt.train_steps <= 0:
+        return ["--minutes", str(opt.detector_minutes)]
+    return ["--set", "train.minutes=0", "--set", f"train.steps={opt.train_steps}"]
+
+
 def result_files(opt: DemoOptions) -> list[Path]:
-    """The results CSVs the demo writes (RGB, RGB-D)."""
-    return [opt.out / "rgb" / "csl_data-test.csv", opt.out / "rgbd" / "csl-rgbd_data-test.csv"]
+    """The results CSVs the demo writes: RGB, RGB-D from GT boxes, then RGB, RGB-D from our detector."""
+    return [opt.out / "rgb" / "csl_data-test.csv", opt.out / "rgbd" / "csl-rgbd_data-test.csv",
+            opt.out / "rgb-det" / "csl-det_data-test.csv", opt.out / "rgbd-det" / "csl-det-rgbd_data-test.csv"]
+
+
+def detector_file(opt: DemoOptions) -> Path:
+    """The detections of the detector on the test split (all scores, for COCO AP)."""
+    return opt.out / "data" / "test_detector.json"

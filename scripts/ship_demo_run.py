@@ -1,4 +1,5 @@
-"""Copy a `cslpose train` run into the package as the demo's shipped network (cslpose_cli/data/demo-run).
+"""Copy a `cslpose train` run into the package as the demo's shipped network: a pose run to
+cslpose_cli/data/demo-run, a detector run (task: detect) to cslpose_cli/data/demo-detector.
 
     .venv/bin/python scripts/ship_demo_run.py RUN
 
@@ -16,9 +17,11 @@ from pathlib import Path
 
 import torch
 
+from cslpose_cli.detect.train import RUN_SCHEMA as DETECTOR_SCHEMA
+from cslpose_cli.detect.train import read_detector_checkpoint
 from cslpose_cli.nn.run import read_checkpoint, save_checkpoint
 
-TARGET = Path(__file__).resolve().parents[1] / "cslpose_cli" / "data" / "demo-run"
+DATA = Path(__file__).resolve().parents[1] / "cslpose_cli" / "data"
 
 
 def main() -> None:
@@ -26,11 +29,14 @@ def main() -> None:
         raise SystemExit(__doc__)
     run = Path(sys.argv[1])
     info = json.loads((run / "run.json").read_text())
-    ckpts = {net["name"]: read_checkpoint(run / net["name"] / "checkpoint.pt") for net in info["networks"]}
+    detector = info.get("schema") == DETECTOR_SCHEMA
+    TARGET = DATA / ("demo-detector" if detector else "demo-run")
+    read = read_detector_checkpoint if detector else read_checkpoint
+    ckpts = {net["name"]: read(run / net["name"] / "checkpoint.pt") for net in info["networks"]}
     for name, ckpt in ckpts.items():
         if not ckpt["finished"]:
             raise SystemExit(f"{run / name}: training has not finished (step {ckpt['step']})")
-    tmp = TARGET.with_name("demo-run.tmp")
+    tmp = TARGET.with_name(TARGET.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     for name in ("config.yaml", "run.json"):

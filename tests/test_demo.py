@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 
-from cslpose_cli.demo import SHIPPED_RUN
+from cslpose_cli.demo import SHIPPED_DETECTOR, SHIPPED_RUN
 
 
 def test_shipped_network_is_a_finished_run_and_small():
@@ -15,11 +15,22 @@ def test_shipped_network_is_a_finished_run_and_small():
     assert sum(p.stat().st_size for p in SHIPPED_RUN.rglob("*") if p.is_file()) < 20e6
 
 
+def test_shipped_detector_is_finished_and_small():
+    from cslpose_cli.detect.run import load_detector
+
+    det = load_detector(SHIPPED_DETECTOR, "cpu")
+    assert det.finished and det.categories == [1, 2, 3, 4, 5, 6]
+    assert sum(p.stat().st_size for p in SHIPPED_DETECTOR.rglob("*") if p.is_file()) < 15e6
+
+
 def test_demo_runs_end_to_end(cli, tmp_path):
     out = tmp_path / "demo"
     proc = cli("demo", "--out", out, "--test-images", "2", check=True)
     assert "cslpose demo" in proc.stdout and "RGB-D" in proc.stdout and "$ cslpose infer" in proc.stdout
-    for name in ("csl_data-test", "csl-rgbd_data-test"):
+    assert "AR with our detections / AR with GT boxes" in proc.stdout and "bbox AP" in proc.stdout
+    coco = json.loads((out / "test_detector_coco.json").read_text())
+    assert 0.0 <= coco["bbox"]["AP"] <= 1.0
+    for name in ("csl_data-test", "csl-rgbd_data-test", "csl-det_data-test", "csl-det-rgbd_data-test"):
         scores = json.loads((out / f"{name}_scores_bop19.json").read_text())
         assert 0.0 <= scores["bop19_average_recall"] <= 1.0 and scores["num_estimates"] > 0
         assert (out / f"{name}_recall.png").exists()
@@ -31,4 +42,5 @@ def test_demo_train_from_scratch(cli, tmp_path):
     cli("demo", "--train", "--out", out, "--train-images", "12", "--train-steps", "3", "--test-images", "1",
         check=True)
     assert len(list((out / "run").glob("obj_*/checkpoint.pt"))) == 6  # one network per built-in object
+    assert (out / "detector" / "detector" / "checkpoint.pt").exists()
     assert (out / "csl_data-test_scores_bop19.json").exists()

@@ -31,6 +31,8 @@ GUIDE = [
     (r"(render-gt parts/models --out parts --split test) -n 50", r"\1 -n 2" + TINY_RENDER, 1),
     (r"(encode parts --split train_synth --show 6)", r"\1 -j 1", 1),
     (r"(train configs/cpu\.yaml --dataset parts --out runs/parts(-ddp)?)( --minutes \d+)?", r"\1" + TINY_TRAIN, 3),
+    (r"(train configs/detect-cpu\.yaml --dataset parts --out runs/parts-detector) --minutes \d+",
+     r"\1 --set train.steps=2 --set train.batch_size=2 --set val.every=0", 1),
 ]
 BOP = [(r"(train configs/paper\.yaml .*)$", r"\1" + TINY_TRAIN, 1)]
 

@@ -26,43 +26,56 @@ def demo_cmd(
                                      "(the shipped network saw 1500)."),
     train_minutes: float = typer.Option(60.0, "--train-minutes", min=0.1, help="With --train: training time "
                                         "(the shipped network: 60 minutes on the 2-core development machine)."),
+    detector_minutes: float = typer.Option(30.0, "--detector-minutes", min=0.1, help="With --train: the "
+                                           "detector's training time (the shipped one: 30 minutes)."),
     train_steps: int = typer.Option(0, "--train-steps", min=0, help="With --train: train this many steps of 16 "
-                                    "crops instead of --train-minutes."),
+                                    "crops (and detector steps of 8 images) instead of the minutes."),
     workers: int = typer.Option(0, "--workers", "-j", help="Worker processes for rendering (0 = one per core)."),
 ) -> None:
     """Run the whole pipeline on the built-in objects and print the BOP scores.
 
-    Built-in objects -> a rendered test split -> detections from the GT boxes (5 % jitter) ->
-    poses from RGB and from RGB-D with the shipped network -> `cslpose eval`. Every step is one of
+    Built-in objects -> a rendered test split -> detections from the GT boxes (5 % jitter) and from
+    the shipped detector -> poses from RGB and from RGB-D with the shipped network -> `cslpose eval`
+    (BOP AR for both kinds of detections, COCO AP for the detector). Every step is one of
     the suite's own commands, printed before it runs, so you can rerun any of them by hand.
     Overlays: OUT/rgb/vis/*.png; recall curves: OUT/*_recall.png.
     """
     from typer.main import get_command
 
-    from ..demo import DemoOptions, demo_commands, result_files
+    from ..demo import DemoOptions, demo_commands, detector_file, result_files
     from ..evaluation.report import output_paths
 
     opt = DemoOptions(out=out, train=train, test_images=test_images, train_images=train_images,
-                      train_minutes=train_minutes, train_steps=train_steps, workers=workers)
+                      train_minutes=train_minutes, detector_minutes=detector_minutes, train_steps=train_steps,
+                      workers=workers)
     cli = get_command(app)
     t_start = time.perf_counter()
     steps = demo_commands(opt)
     for i, (what, args) in enumerate(steps, start=1):
-        console.rule(f"[bold]{i}/{len(steps)}[/] {what}")
+        if what:
+            console.rule(f"[bold]{i}/{len(steps)}[/] {what}")
         console.print("$ cslpose " + " ".join(shlex.quote(a) for a in args), style="dim", highlight=False)
         code = cli.main(args=args, prog_name="cslpose", standalone_mode=False)
         if code:
             raise CslposeError(f"demo step {i} ({what}) failed; rerun it by hand to see why", path=out)
-    table = Table(title=f"cslpose demo: built-in objects, {test_images} test images, GT boxes with 5 % jitter")
-    for col in ("input", "AR", "AR_VSD", "AR_MSSD", "AR_MSPD", "time / image"):
-        table.add_column(col, justify="left" if col == "input" else "right")
-    for label, csv in zip(("RGB", "RGB-D"), result_files(opt)):
+    table = Table(title=f"cslpose demo: built-in objects, {test_images} test images")
+    for col in ("detections", "input", "AR", "AR_VSD", "AR_MSSD", "AR_MSPD", "time / image"):
+        table.add_column(col, justify="left" if col in ("detections", "input") else "right")
+    ar = {}
+    labels = [("GT boxes, 5 % jitter", "RGB"), ("", "RGB-D"), ("our detector", "RGB"), ("", "RGB-D")]
+    for k, ((dets, inp), csv) in enumerate(zip(labels, result_files(opt))):
         s = json.loads(output_paths(csv, out)["json"].read_text())
         t = s["bop19_average_time_per_image"]
-        table.add_row(label, *(f"{s[k]:.3f}" for k in ("bop19_average_recall", "bop19_average_recall_vsd",
-                                                        "bop19_average_recall_mssd", "bop19_average_recall_mspd")),
-                      "unknown" if t < 0 else f"{t:.2f} s")
+        ar[(k >= 2, inp)] = s["bop19_average_recall"]
+        table.add_row(dets, inp, *(f"{s[k]:.3f}" for k in ("bop19_average_recall", "bop19_average_recall_vsd",
+                                                            "bop19_average_recall_mssd", "bop19_average_recall_mspd")),
+                      "unknown" if t < 0 else f"{t:.2f} s", end_section=k == 1)
     console.rule()
     console.print(table)
+    coco = json.loads((out / f"{detector_file(opt).stem}_coco.json").read_text())["bbox"]
+    ratios = ", ".join(f"{inp} {ar[(True, inp)] / ar[(False, inp)]:.2f}" if ar[(False, inp)] > 0 else f"{inp} -"
+                       for inp in ("RGB", "RGB-D"))
+    console.print(f"detector: bbox AP {coco['AP']:.3f}, AP50 {coco['AP50']:.3f}, AP75 {coco['AP75']:.3f}; "
+                  f"AR with our detections / AR with GT boxes: {ratios}", highlight=False)
     console.print(f"overlays: {out / 'rgb' / 'vis'}   recall plots: {out}/*_recall.png   "
                   f"({time.perf_counter() - t_start:.0f} s)")

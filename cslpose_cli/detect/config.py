@@ -49,13 +49,13 @@ class DetectAugmentConfig:
     """Augmentation for grey industrial parts, drawn afresh per sample."""
 
     enabled: bool = _f(True)
-    scale: list[float] = _f(factory=lambda: [0.75, 1.3], length=2, lo=0.1, help="zoom factor U(lo, hi) about a "
+    scale: list[float] = _f(factory=lambda: [0.9, 1.1], length=2, lo=0.1, help="zoom factor U(lo, hi) about a "
                             "random centre (objects of other sizes than in training)")
-    contrast: list[float] = _f(factory=lambda: [0.6, 1.4], length=2, lo=0.0, help="contrast factor U(lo, hi)")
-    brightness: float = _f(40.0, lo=0.0, help="brightness offset U(-b, b) on the 0..255 scale")
-    gamma: list[float] = _f(factory=lambda: [0.7, 1.4], length=2, lo=0.1, help="gamma U(lo, hi)")
-    noise_std: float = _f(8.0, lo=0.0, help="Gaussian noise sigma (0..255)")
-    blur_prob: float = _f(0.3, lo=0.0, hi=1.0, help="probability of a Gaussian blur (sigma U(0.5, 1.5) px)")
+    contrast: list[float] = _f(factory=lambda: [0.8, 1.2], length=2, lo=0.0, help="contrast factor U(lo, hi)")
+    brightness: float = _f(15.0, lo=0.0, help="brightness offset U(-b, b) on the 0..255 scale")
+    gamma: list[float] = _f(factory=lambda: [0.9, 1.1], length=2, lo=0.1, help="gamma U(lo, hi)")
+    noise_std: float = _f(3.0, lo=0.0, help="Gaussian noise sigma (0..255)")
+    blur_prob: float = _f(0.0, lo=0.0, hi=1.0, help="probability of a Gaussian blur (sigma U(0.5, 1.5) px)")
 
 
 @dataclass
@@ -71,7 +71,7 @@ class DetectTrainConfig:
     steps: int = _f(3000, lo=1, help="optimizer steps (with minutes = 0)")
     minutes: float = _f(0.0, lo=0.0, help="train for this many minutes (the step count is fixed from the speed of "
                         "the first steps and kept on --resume); 0 = steps")
-    lr: float = _f(2e-3, lo=0.0, lo_open=True)
+    lr: float = _f(5e-3, lo=0.0, lo_open=True)
     lr_schedule: Literal["constant", "cosine"] = _f("cosine", help="constant, or cosine decay to lr_final")
     lr_final: float = _f(2e-5, lo=0.0)
     warmup_steps: int = _f(200, lo=0, help="steps of linear lr warm-up")

@@ -3,8 +3,8 @@
 Input ``image (B, 1, Hi, Wi)`` (normalised grey, Hi and Wi multiples of 32). Outputs at 1/4 of the
 input (``data.STRIDE``), one tensor per head:
 
-* ``cls`` (B, C, Ho, Wo): per-category logits of "this cell shows an object of category c" (sigmoid:
-  also the visible mask of the detections);
+* ``cls`` (B, C, Ho, Wo): per-category logits of "this cell shows an object of category c"
+  (``probs``: their sigmoids, also the visible masks of the detections);
 * ``box`` (B, 4, Ho, Wo): log of the distances (in units of STRIDE input pixels) from the cell centre to
   the left, top, right, bottom edge of that object's visible box;
 * ``ctr`` (B, 1, Ho, Wo): centre-ness logit (how central the cell is in its object's box).
@@ -82,7 +82,8 @@ class CenterDetector(nn.Module):
             y = F.interpolate(y, size=f.shape[-2:], mode="nearest") + lat(f)
         y = self.smooth(y)
         box = self.box(y)
-        return {"cls": self.cls(y), "box": box[:, :4], "ctr": box[:, 4:]}
+        cls = self.cls(y)
+        return {"cls": cls, "probs": torch.sigmoid(cls.float()), "box": box[:, :4], "ctr": box[:, 4:]}
 
 
 @dataclass
@@ -96,7 +97,7 @@ class RawDetection:
 
 def cell_scores(out: dict[str, torch.Tensor]) -> torch.Tensor:
     """(B, C, Ho, Wo) detection scores per cell: sqrt(class probability x centre-ness), as FCOS ranks."""
-    return torch.sqrt(torch.sigmoid(out["cls"].float()) * torch.sigmoid(out["ctr"].float()))
+    return torch.sqrt(out["probs"] * torch.sigmoid(out["ctr"].float()))
 
 
 def decode(out: dict[str, torch.Tensor], *, top_k: int = 100, threshold: float = 0.05, iou: float = 0.6

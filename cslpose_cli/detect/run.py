@@ -88,7 +88,7 @@ def detect_image(det: LoadedDetector, image: np.ndarray, *, scene_id: int = 0, i
     raw = decode(out, top_k=top_k, threshold=threshold)[0]
     raw = [r for r in raw if objects is None or det.categories[r.category] in objects]
     scale = det.input_width / w
-    masks = _masks(out["cls"][0], sorted({r.category for r in raw}), w, h, det.input_width)
+    masks = _masks(out["probs"][0], sorted({r.category for r in raw}), w, h, det.input_width)
     dets = []
     for r in raw:
         bx, by, bw, bh = (v / scale for v in r.box)
@@ -104,13 +104,13 @@ def detect_image(det: LoadedDetector, image: np.ndarray, *, scene_id: int = 0, i
     return dets
 
 
-def _masks(logits: torch.Tensor, cats: list[int], w: int, h: int, input_width: int) -> dict[int, np.ndarray]:
+def _masks(probs: torch.Tensor, cats: list[int], w: int, h: int, input_width: int) -> dict[int, np.ndarray]:
     """Per category index: the (H, W) bool visible mask of the image (probability > 0.5)."""
     hi = input_height(w, h, input_width)
     scale = input_width / w
     out = {}
     for c in cats:
-        m = logits[c].float().cpu().numpy()
+        m = probs[c].float().cpu().numpy() - 0.5
         m = cv2.resize(m, (input_width, hi), interpolation=cv2.INTER_LINEAR)  # cells -> input pixels
         m = m[: int(round(h * scale)), :]
         out[c] = cv2.resize(m, (w, h), interpolation=cv2.INTER_LINEAR) > 0.0

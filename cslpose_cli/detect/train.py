@@ -44,9 +44,9 @@ def detection_losses(out: dict, batch: dict, cfg: DetectRunConfig) -> dict:
     (the GIoU weighted by the centre-ness target). {"loss" (tensor), "cls", "box", "ctr"} (floats)."""
     x = out["cls"].float()
     gt = batch["cls"]
-    w = batch["weight"][:, None]
     pos = gt.amax(1)  # (B, Ho, Wo): an object cell
     n_pos = pos.sum().clamp(min=1.0)
+    w = batch["weight"][:, None]
     p = torch.sigmoid(x)
     ce = F.binary_cross_entropy_with_logits(x, gt, reduction="none")
     p_t = p * gt + (1 - p) * (1 - gt)

@@ -1,0 +1,100 @@
+"""The detector against its targets: COCO AP on a test split, time per 640 x 480 image, and pose AR
+with its detections next to AR with the GT boxes (same pose network).
+
+    .venv/bin/python benchmarks/detect.py --detector RUN [--data DIR] [--pose-run RUN] [--images 100]
+
+--data holds (or gets) a test split of the built-in objects rendered with a seed the detector's
+training never used (render-gt --seed 2000, 400 x 300 as the demo). Every figure is computed by the
+suite's own commands (detect, eval --detections, gt-detections, infer, eval), run here as a user
+would; the timing loop calls the detector in-process on 2 threads. Prints the figures and writes
+docs/results/detect.json (merged by detector run name) and the table in docs/results/detect.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+RESULTS = REPO / "docs" / "results"
+
+
+def cli(*args) -> None:
+    subprocess.run([sys.executable, "-m", "cslpose_cli", *map(str, args)], check=True, stdout=subprocess.DEVNULL)
+
+
+def main() -> None:
+    from cslpose_cli.demo import DISTANCE, IMAGE_SIZE, SHIPPED_RUN
+    from cslpose_cli.infer import results_name
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--detector", type=Path, required=True)
+    ap.add_argument("--data", type=Path, default=REPO / "bench-detect")
+    ap.add_argument("--pose-run", type=Path, default=SHIPPED_RUN)
+    ap.add_argument("--images", type=int, default=100)
+    ap.add_argument("--seed", type=int, default=2000)
+    ap.add_argument("--label", default="")
+    a = ap.parse_args()
+    data, out = a.data, a.data / "out"
+    if not (data / "test" / "000000" / "scene_gt_info.json").is_file():
+        cli("models", "builtin", data)
+        cli("render-gt", data / "models", "--out", data, "--split", "test", "-n", a.images, "--size", IMAGE_SIZE,
+            "--distance", DISTANCE, "--seed", a.seed)
+    dets = out / "detector.json"
+    out.mkdir(parents=True, exist_ok=True)
+    cli("detect", "--dataset", data, "--split", "test", "--model", a.detector, "--out", dets)
+    cli("eval", "--detections", dets, "--dataset", data, "--split", "test", "--out", out)
+    coco = json.loads((out / "detector_coco.json").read_text())
+    gt = out / "gt.json"
+    cli("gt-detections", data, "--split", "test", "--out", gt)
+    common = ["infer", "--dataset", data, "--split", "test", "--model", a.pose_run]
+    ar = {}
+    for name, src in (("gt", ["--detections", gt]), ("det", ["--detector", a.detector])):
+        for inp, extra in (("RGB", []), ("RGB-D", ["--use-depth"])):
+            tag = f"csl-{name}-{inp.lower().replace('-', '')}"
+            cli(*common, *src, *extra, "--name", tag, "--out", out / tag)
+            csv = out / tag / results_name(data, "test", tag)
+            cli("eval", csv, "--dataset", data, "--split", "test", "--out", out)
+            ar[(name, inp)] = json.loads((out / f"{csv.stem}_scores_bop19.json").read_text())["bop19_average_recall"]
+    # time per 640 x 480 image, 2 threads, in-process (the detector alone: resize, network, decoding, masks)
+    import cv2
+    import torch
+
+    from cslpose_cli import bop
+    from cslpose_cli.detect.run import detect_image, load_detector
+
+    torch.set_num_threads(2)
+    det = load_detector(a.detector)
+    imgs = [cv2.resize(bop.read_image(bop.image_path(data, "test", 0, i, "rgb")), (640, 480)) for i in range(10)]
+    for img in imgs[:3]:
+        detect_image(det, img)
+    times = []
+    for _ in range(5):
+        for img in imgs:
+            t0 = time.perf_counter()
+            detect_image(det, img)
+            times.append(time.perf_counter() - t0)
+    b = coco["bbox"]
+    row = {"detector": str(a.detector), "label": a.label or a.detector.name, "test_images": a.images,
+           "AP": round(b["AP"], 4), "AP50": round(b["AP50"], 4), "AP75": round(b["AP75"], 4),
+           "mask_AP": round(coco["segm"]["AP"], 4) if "segm" in coco else None,
+           "ms_per_640x480": round(1e3 * statistics.median(times), 1),
+           "AR_gt_rgb": round(ar[("gt", "RGB")], 4), "AR_gt_rgbd": round(ar[("gt", "RGB-D")], 4),
+           "AR_det_rgb": round(ar[("det", "RGB")], 4), "AR_det_rgbd": round(ar[("det", "RGB-D")], 4),
+           "per_object_AP50": {o: round(v["AP50"], 4) for o, v in b["per_object"].items()}}
+    row["AR_ratio_rgb"] = round(row["AR_det_rgb"] / row["AR_gt_rgb"], 3) if row["AR_gt_rgb"] else None
+    row["AR_ratio_rgbd"] = round(row["AR_det_rgbd"] / row["AR_gt_rgbd"], 3) if row["AR_gt_rgbd"] else None
+    print(json.dumps(row, indent=1))
+    path = RESULTS / "detect.json"
+    rows = [r for r in (json.loads(path.read_text()) if path.is_file() else []) if r["label"] != row["label"]]
+    rows.append(row)
+    path.write_text(json.dumps(rows, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()
