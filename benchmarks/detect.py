@@ -39,6 +39,7 @@ def main() -> None:
     ap.add_argument("--images", type=int, default=100)
     ap.add_argument("--seed", type=int, default=2000)
     ap.add_argument("--label", default="")
+    ap.add_argument("--det-threshold", type=float, default=None, help="infer --det-threshold (default: infer's)")
     a = ap.parse_args()
     data, out = a.data, a.data / "out"
     if not (data / "test" / "000000" / "scene_gt_info.json").is_file():
@@ -54,13 +55,16 @@ def main() -> None:
     cli("gt-detections", data, "--split", "test", "--out", gt)
     common = ["infer", "--dataset", data, "--split", "test", "--model", a.pose_run]
     ar = {}
-    for name, src in (("gt", ["--detections", gt]), ("det", ["--detector", a.detector])):
+    thr = [] if a.det_threshold is None else ["--det-threshold", a.det_threshold]
+    for name, src in (("gt", ["--detections", gt]), ("det", ["--detector", a.detector, *thr])):
         for inp, extra in (("RGB", []), ("RGB-D", ["--use-depth"])):
             tag = f"csl-{name}-{inp.lower().replace('-', '')}"
             cli(*common, *src, *extra, "--name", tag, "--out", out / tag)
             csv = out / tag / results_name(data, "test", tag)
             cli("eval", csv, "--dataset", data, "--split", "test", "--out", out)
-            ar[(name, inp)] = json.loads((out / f"{csv.stem}_scores_bop19.json").read_text())["bop19_average_recall"]
+            sc = json.loads((out / f"{csv.stem}_scores_bop19.json").read_text())
+            ar[(name, inp)] = sc["bop19_average_recall"]
+            ar[(name, inp, "time")] = sc["bop19_average_time_per_image"]
     # time per 640 x 480 image, 2 threads, in-process (the detector alone: resize, network, decoding, masks)
     import cv2
     import torch
@@ -81,11 +85,14 @@ def main() -> None:
             times.append(time.perf_counter() - t0)
     b = coco["bbox"]
     row = {"detector": str(a.detector), "label": a.label or a.detector.name, "test_images": a.images,
+           "det_threshold": a.det_threshold,
            "AP": round(b["AP"], 4), "AP50": round(b["AP50"], 4), "AP75": round(b["AP75"], 4),
            "mask_AP": round(coco["segm"]["AP"], 4) if "segm" in coco else None,
            "ms_per_640x480": round(1e3 * statistics.median(times), 1),
            "AR_gt_rgb": round(ar[("gt", "RGB")], 4), "AR_gt_rgbd": round(ar[("gt", "RGB-D")], 4),
            "AR_det_rgb": round(ar[("det", "RGB")], 4), "AR_det_rgbd": round(ar[("det", "RGB-D")], 4),
+           "s_per_image_gt_rgb": round(ar[("gt", "RGB", "time")], 3),
+           "s_per_image_det_rgb": round(ar[("det", "RGB", "time")], 3),
            "per_object_AP50": {o: round(v["AP50"], 4) for o, v in b["per_object"].items()}}
     row["AR_ratio_rgb"] = round(row["AR_det_rgb"] / row["AR_gt_rgb"], 3) if row["AR_gt_rgb"] else None
     row["AR_ratio_rgbd"] = round(row["AR_det_rgbd"] / row["AR_gt_rgbd"], 3) if row["AR_gt_rgbd"] else None

@@ -12,7 +12,6 @@ Folder layout helpers (:func:`scene_dir` and friends) follow the toolkit's names
 
 from __future__ import annotations
 
-import csv
 import io
 import json
 import math
@@ -54,10 +53,30 @@ def _dump_json(path: PathLike, data: Any, *, compact_lists: bool = True) -> None
     write_text_atomic(path, text + "\n")
 
 
+def _shown(value: Any) -> str:
+    """``repr`` of a bad value for an error message, cut to 60 characters."""
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _number(value: Any, path: PathLike, entry: str, key: str) -> float:
+    """Validate one finite number (e.g. "score must be a number, got 'high'")."""
+    if not _is_number(value):
+        raise FormatError(f"{key} must be a number, got {_shown(value)}", path=path, entry=entry)
+    if not np.isfinite(value):
+        raise FormatError(f"{key} must be finite, got {value!r}", path=path, entry=entry)
+    return float(value)
+
+
 def _numbers(value: Any, n: int | None, path: PathLike, entry: str, key: str) -> np.ndarray:
     """Validate a flat list of ``n`` finite numbers and return it as float64."""
-    if not isinstance(value, (list, tuple)) or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value):
-        raise FormatError(f"'{key}' must be a list of numbers", path=path, entry=entry)
+    if not isinstance(value, (list, tuple)) or not all(_is_number(v) for v in value):
+        what = f"a list of {n} numbers" if n is not None else "a list of numbers"
+        raise FormatError(f"{key} must be {what}, got {_shown(value)}", path=path, entry=entry)
     if n is not None and len(value) != n:
         raise FormatError(f"'{key}' must have {n} numbers, got {len(value)}", path=path, entry=entry)
     arr = np.asarray(value, dtype=np.float64)
@@ -141,13 +160,13 @@ def read_camera(path: PathLike) -> Camera:
     e = "camera"
     for key in ("fx", "fy", "cx", "cy", "width", "height"):
         _require(d, key, path, e)
-    fx, fy, cx, cy = (float(_numbers([d[k]], 1, path, e, k)[0]) for k in ("fx", "fy", "cx", "cy"))
+    fx, fy, cx, cy = (_number(d[k], path, e, k) for k in ("fx", "fy", "cx", "cy"))
     if fx <= 0 or fy <= 0:
         raise FormatError("focal lengths must be positive", path=path, entry=e)
     width, height = _int(d["width"], path, e, "width"), _int(d["height"], path, e, "height")
     if width <= 0 or height <= 0:
         raise FormatError("width and height must be positive", path=path, entry=e)
-    depth_scale = float(_numbers([d.get("depth_scale", 1.0)], 1, path, e, "depth_scale")[0])
+    depth_scale = _number(d.get("depth_scale", 1.0), path, e, "depth_scale")
     K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
     return Camera(K=K, width=width, height=height, depth_scale=depth_scale)
 
@@ -193,7 +212,7 @@ def read_scene_camera(path: PathLike) -> dict[int, SceneCamera]:
         im_id = _int_key(key, path)
         e = f"image {im_id}"
         K = _intrinsics(_require(v, "cam_K", path, e), path, e)
-        depth_scale = float(_numbers([v.get("depth_scale", 1.0)], 1, path, e, "depth_scale")[0])
+        depth_scale = _number(v.get("depth_scale", 1.0), path, e, "depth_scale")
         R = _rotation(v["cam_R_w2c"], path, e, "cam_R_w2c") if "cam_R_w2c" in v else None
         t = _numbers(v["cam_t_w2c"], 3, path, e, "cam_t_w2c") if "cam_t_w2c" in v else None
         out[im_id] = SceneCamera(K=K, depth_scale=depth_scale, R_w2c=R, t_w2c=t)
@@ -293,7 +312,7 @@ def read_scene_gt_info(path: PathLike) -> dict[int, list[GtInfo]]:
             bo = tuple(int(x) for x in _numbers(v["bbox_obj"], 4, path, e, "bbox_obj"))
             bv = tuple(int(x) for x in _numbers(v["bbox_visib"], 4, path, e, "bbox_visib"))
             counts = [_int(v[k], path, e, k) for k in ("px_count_all", "px_count_valid", "px_count_visib")]
-            vf = float(_numbers([v["visib_fract"]], 1, path, e, "visib_fract")[0])
+            vf = _number(v["visib_fract"], path, e, "visib_fract")
             if not 0.0 <= vf <= 1.0 + 1e-9:
                 raise FormatError(f"'visib_fract' must be in [0, 1], got {vf}", path=path, entry=e)
             infos.append(GtInfo(bo, bv, *counts, vf))  # type: ignore[arg-type]
@@ -337,11 +356,11 @@ def read_models_info(path: PathLike) -> dict[int, ModelInfo]:
     for key, v in d.items():
         obj_id = _int_key(key, path)
         e = f"object {obj_id}"
-        diameter = float(_numbers([_require(v, "diameter", path, e)], 1, path, e, "diameter")[0])
+        diameter = _number(_require(v, "diameter", path, e), path, e, "diameter")
         if diameter <= 0:
             raise FormatError("'diameter' must be positive", path=path, entry=e)
-        min_xyz = np.array([float(_numbers([v.get(f"min_{a}", 0.0)], 1, path, e, f"min_{a}")[0]) for a in "xyz"])
-        size_xyz = np.array([float(_numbers([v.get(f"size_{a}", 0.0)], 1, path, e, f"size_{a}")[0]) for a in "xyz"])
+        min_xyz = np.array([_number(v.get(f"min_{a}", 0.0), path, e, f"min_{a}") for a in "xyz"])
+        size_xyz = np.array([_number(v.get(f"size_{a}", 0.0), path, e, f"size_{a}") for a in "xyz"])
         disc = []
         sym_d = v.get("symmetries_discrete", [])
         if not isinstance(sym_d, list):
@@ -537,12 +556,12 @@ def read_detections(path: PathLike) -> list[Detection]:
         scene_id = _int(_require(v, "scene_id", path, e), path, e, "scene_id")
         im_id = _int(_require(v, "image_id", path, e), path, e, "image_id")
         obj_id = _int(_require(v, "category_id", path, e), path, e, "category_id")
-        score = float(_numbers([_require(v, "score", path, e)], 1, path, e, "score")[0])
+        score = _number(_require(v, "score", path, e), path, e, "score")
         bbox = tuple(float(x) for x in _numbers(_require(v, "bbox", path, e), 4, path, e, "bbox"))
         seg = v.get("segmentation")
         if seg is not None and not (isinstance(seg, dict) and "counts" in seg and "size" in seg):
             raise FormatError("'segmentation' must be COCO RLE {size, counts}", path=path, entry=e)
-        time = float(_numbers([v.get("time", -1.0)], 1, path, e, "time")[0])
+        time = _number(v.get("time", -1.0), path, e, "time")
         out.append(Detection(scene_id, im_id, obj_id, score, bbox, seg, time))  # type: ignore[arg-type]
     return out
 

@@ -3,7 +3,9 @@
 A stand-in for a 2D detector with known quality: every GT instance whose visible fraction is at
 least ``min_visib_fract`` gets a box: its visible box (``bbox_visib``, what a detector sees) with
 the centre moved by N(0, jitter * size) per axis and the size scaled by exp(N(0, jitter)), clipped
-to the image. The score is the visible fraction (more visible = more confident), the time 0.
+to the image. The score is the visible fraction (more visible = more confident), the time 0. When
+the dataset has a models_info.json (models/ or models_eval/), an object it lacks is an error, as
+in ``encode``.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from . import bop
+from .errors import FormatError
 
 
 def gt_detections(dataset: str | Path, split: str, *, jitter: float = 0.0, min_visib_fract: float = 0.1,
@@ -22,6 +25,9 @@ def gt_detections(dataset: str | Path, split: str, *, jitter: float = 0.0, min_v
     Deterministic for a seed; boxes in pixels [x, y, w, h] of the original image.
     """
     rng = np.random.default_rng(seed)
+    info_path = next((Path(dataset) / sub / "models_info.json" for sub in ("models", "models_eval")
+                      if (Path(dataset) / sub / "models_info.json").is_file()), None)
+    known = set(bop.read_models_info(info_path)) if info_path is not None else None
     cam_path = Path(dataset) / "camera.json"
     size = (bop.read_camera(cam_path).width, bop.read_camera(cam_path).height) if cam_path.exists() else None
     dets = []
@@ -32,6 +38,9 @@ def gt_detections(dataset: str | Path, split: str, *, jitter: float = 0.0, min_v
         for im_id in sorted(gts):
             width, height = size or bop.image_size(bop.image_path(dataset, split, scene_id, im_id, "rgb"))
             for gt, info in zip(gts[im_id], infos.get(im_id, [])):
+                if known is not None and gt.obj_id not in known:
+                    raise FormatError(f"object {gt.obj_id} (scene {scene_id}, image {im_id}) is not in "
+                                          "models_info.json", path=info_path)
                 if info.visib_fract < min_visib_fract or info.bbox_visib[2] <= 0:
                     continue
                 box = jitter_box(info.bbox_visib, jitter, rng, width, height)

@@ -158,6 +158,10 @@ def test_ply_keeps_vertex_order(tmp_path):
     (bop.read_detections, '[{"scene_id": 1, "image_id": 0, "category_id": 2, "score": 0.5, "bbox": [1, 2, 3]}]',
      "4 numbers"),
     (bop.read_camera, '{"fx": 1}', "missing key"),
+    (bop.read_detections, '[{"scene_id": 1, "image_id": 0, "category_id": 2, "score": "high", "bbox": [1, 2, 3, 4]}]',
+     "detection 0: score must be a number, got 'high'"),
+    (bop.read_detections, '[{"scene_id": 1, "image_id": 0, "category_id": 2, "score": 1, "bbox": ["a", 2, 3, 4]}]',
+     "detection 0: bbox must be a list of 4 numbers, got ['a', 2, 3, 4]"),
 ])
 def test_malformed_files_name_file_and_entry(tmp_path, reader, content, message):
     p = tmp_path / "file.json"

@@ -224,3 +224,16 @@ def test_bad_run_and_category_are_one_line_errors(data, det_run, cli, tmp_path):
     empty.write_bytes(b"")
     proc = cli("detect", empty, "--model", det_run)
     assert proc.returncode == 1 and "cannot decode" in proc.stderr and "Traceback" not in proc.stderr
+
+
+def test_gt_detections_checks_objects_against_models_info(data, cli, tmp_path):
+    ds = tmp_path / "ds"
+    shutil.copytree(data, ds, ignore=shutil.ignore_patterns("train_synth", "cslpose-cache"))
+    used = {g.obj_id for gts in bop.read_scene_gt(bop.scene_dir(ds, "test", 0) / "scene_gt.json").values() for g in gts}
+    info = json.loads((ds / "models" / "models_info.json").read_text())
+    missing = min(used)
+    del info[str(missing)]
+    (ds / "models" / "models_info.json").write_text(json.dumps(info))
+    proc = cli("gt-detections", ds, "--split", "test", "--out", tmp_path / "d.json")
+    assert proc.returncode == 1 and f"object {missing} " in proc.stderr and "models_info.json" in proc.stderr
+    assert "Traceback" not in proc.stderr and not (tmp_path / "d.json").exists()
