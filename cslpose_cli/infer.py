@@ -90,10 +90,12 @@ class Skip:
     obj_id: int
     det_index: int
     reason: str
+    image: bool = False  # the whole image was skipped (unreadable image or depth, wrong size)
 
     def as_dict(self) -> dict:
-        return {"scene_id": self.scene_id, "im_id": self.im_id, "obj_id": self.obj_id, "det_index": self.det_index,
-                "reason": self.reason}
+        d = {"scene_id": self.scene_id, "im_id": self.im_id, "obj_id": self.obj_id, "det_index": self.det_index,
+             "reason": self.reason}
+        return {**d, "image_skipped": True} if self.image else d
 
 
 def decode_instance(coords: np.ndarray, dash: np.ndarray | None, mask: np.ndarray, uv: np.ndarray, K: np.ndarray,
@@ -291,21 +293,38 @@ class ImageJob:
     depth_path: Path | None
     depth_scale: float
     detections: list[tuple[int, bop.Detection]]
+    size: tuple[int, int] | None = None  # (W, H) the image must have (the dataset's camera.json), if known
 
 
-def infer_image(job: ImageJob, predictor: NetworkPredictor, cfg: InferConfig, *,
-                save_maps: Callable[[int, bop.Detection, dict, np.ndarray], None] | None = None
-                ) -> tuple[list[Estimate], list[Skip]]:
-    """All detections of one image -> estimates and skips. The per-image time (written into every
-    estimate) is the wall time of this call plus the detector's own time when the detections
-    carry one."""
-    t_start = time.perf_counter()
+def read_job_images(job: ImageJob) -> tuple[np.ndarray, np.ndarray | None]:
+    """The grey image (H, W) uint8 and the depth (H, W) mm (or None) of a job; FormatError when one
+    cannot be read or their sizes disagree (with each other or with ``job.size``)."""
     gray = bop.read_image(job.image_path, gray=True)
     H, W = gray.shape
+    if job.size is not None and (W, H) != tuple(job.size):
+        raise FormatError(f"image is {W} x {H}, camera.json says {job.size[0]} x {job.size[1]}", path=job.image_path)
     depth = bop.read_depth(job.depth_path, job.depth_scale) if job.depth_path is not None else None
     if depth is not None and depth.shape != (H, W):
         raise FormatError(f"depth is {depth.shape[1]} x {depth.shape[0]} but the image is {W} x {H}",
                           path=job.depth_path)
+    return gray, depth
+
+
+def infer_image(job: ImageJob, predictor: NetworkPredictor, cfg: InferConfig, *,
+                save_maps: Callable[[int, bop.Detection, dict, np.ndarray], None] | None = None,
+                skip_unreadable: bool = False) -> tuple[list[Estimate], list[Skip]]:
+    """All detections of one image -> estimates and skips. The per-image time (written into every
+    estimate) is the wall time of this call plus the detector's own time when the detections
+    carry one. With ``skip_unreadable`` an image (or depth) that cannot be used skips all its
+    detections (``Skip.image``) instead of raising."""
+    t_start = time.perf_counter()
+    try:
+        gray, depth = read_job_images(job)
+    except FormatError as err:
+        if not skip_unreadable:
+            raise
+        return [], [Skip(job.scene_id, job.im_id, det.obj_id, k, str(err), image=True) for k, det in job.detections]
+    H, W = gray.shape
     estimates, skips = [], []
     usable = []
     for k, det in job.detections:
@@ -391,6 +410,11 @@ def split_jobs(dataset: Path, split: str, detections: list[bop.Detection], *, us
             continue
         by_image.setdefault((det.scene_id, det.im_id), []).append((k, det))
     cams = SplitCameras(dataset, split)
+    cam_path = Path(dataset) / "camera.json"
+    size = None
+    if cam_path.is_file():
+        cam0 = bop.read_camera(cam_path)
+        size = (cam0.width, cam0.height)
     jobs = []
     for scene_id, im_id in _shard_keys(by_image, shard):
         cam = cams.get(scene_id, im_id, "detections")
@@ -399,7 +423,7 @@ def split_jobs(dataset: Path, split: str, detections: list[bop.Detection], *, us
             gray = bop.image_path(dataset, split, scene_id, im_id, "gray")
             img = gray if gray.exists() else img
         depth = bop.image_path(dataset, split, scene_id, im_id, "depth") if use_depth else None
-        jobs.append(ImageJob(scene_id, im_id, img, cam.K, depth, cam.depth_scale, by_image[(scene_id, im_id)]))
+        jobs.append(ImageJob(scene_id, im_id, img, cam.K, depth, cam.depth_scale, by_image[(scene_id, im_id)], size))
     return jobs
 
 

@@ -237,3 +237,28 @@ def test_gt_detections_checks_objects_against_models_info(data, cli, tmp_path):
     proc = cli("gt-detections", ds, "--split", "test", "--out", tmp_path / "d.json")
     assert proc.returncode == 1 and f"object {missing} " in proc.stderr and "models_info.json" in proc.stderr
     assert "Traceback" not in proc.stderr and not (tmp_path / "d.json").exists()
+
+
+def test_infer_skips_and_records_unusable_images(data, cli, tmp_path):
+    from cslpose_cli.demo import SHIPPED_RUN
+
+    bad = tmp_path / "bad"
+    shutil.copytree(data, bad, ignore=shutil.ignore_patterns("train_synth", "cslpose-cache"))
+    dets = tmp_path / "gt.json"
+    cli("gt-detections", bad, "--split", "test", "--out", dets, check=True)
+    img = bop.image_path(bad, "test", 0, 1, "rgb")
+    img.write_bytes(img.read_bytes()[:200])  # truncated
+    bop.image_path(bad, "test", 0, 2, "depth").unlink()  # a missing depth image
+    out = tmp_path / "out"
+    proc = cli("infer", "--dataset", bad, "--split", "test", "--detections", dets, "--model", SHIPPED_RUN,
+               "--use-depth", "--out", out)
+    assert proc.returncode == 0, proc.stderr
+    assert "2 image(s) skipped" in proc.stderr and "Traceback" not in proc.stderr
+    poses = json.loads(next(out.glob("*.poses.json")).read_text())
+    skipped = {s["im_id"]: s["reason"] for s in poses["skipped"] if s.get("image_skipped")}
+    assert set(skipped) == {1, 2} and "not found" in skipped[2]
+    ests = bop.read_results(next(out.glob("*.csv")))
+    assert {e.im_id for e in ests} <= {0, 3} and ests
+    strict = cli("infer", "--dataset", bad, "--split", "test", "--detections", dets, "--model", SHIPPED_RUN,
+                 "--use-depth", "--out", tmp_path / "strict", "--strict")
+    assert strict.returncode == 1 and "--strict" in strict.stderr and not (tmp_path / "strict").exists()

@@ -56,6 +56,8 @@ def infer_cmd(
                                    "detection's COCO RLE segmentation, where it has one."),
     device: Optional[str] = typer.Option(None, "--device", help="torch device (default: cuda when present, else cpu)."),
     threads: int = typer.Option(1, "--threads", min=0, help="torch CPU threads (0 = torch's default)."),
+    strict: bool = typer.Option(False, "--strict", help="Split mode: fail (exit 1, nothing written) when an image "
+                                "or depth cannot be used, instead of skipping it."),
 ) -> None:
     """Estimate 6-DoF poses from detections: crop, network, destar, RANSAC + weighted PnP (+ depth).
 
@@ -69,7 +71,9 @@ def infer_cmd(
 
     Writes OUT/NAME_DATASET-SPLIT.csv (BOP results: the detection score, the time per image),
     OUT/NAME_DATASET-SPLIT.poses.json (every pose with its 6 x 6 covariance, and every skipped
-    detection with its reason), and on request predicted maps and overlay PNGs.
+    detection with its reason), and on request predicted maps and overlay PNGs. In split mode an
+    image or depth that cannot be read, or of another size than camera.json, skips that image
+    (recorded in the poses.json; --strict fails instead).
     """
     from .. import infer as core
     from ..render.jobs import parse_shard
@@ -114,8 +118,13 @@ def infer_cmd(
             predictor = core.NetworkPredictor(model, onnx=onnx, device=device, threads=threads)
         maps_writer = _maps_writer(out / "maps" / split, predictor) if save_maps else None
         ests, skips = core.collect(core.infer_image(job, predictor, cfg, save_maps=maps_writer(job) if maps_writer
-                                                    else None)
+                                                    else None, skip_unreadable=dataset is not None)
                                    for job in track(jobs, "inferring", total=len(jobs)))
+    bad_images = sorted({(s.scene_id, s.im_id): s.reason for s in skips if s.image}.items())
+    if bad_images and strict:
+        (scene_id, im_id), reason = bad_images[0]
+        raise FormatError(f"{len(bad_images)} image(s) could not be used (--strict); first: scene {scene_id} "
+                          f"image {im_id}: {reason}")
     if shard_kn is not None:
         stem += f"_shard{shard_kn[0]}of{shard_kn[1]}"
     out.mkdir(parents=True, exist_ok=True)
@@ -144,10 +153,15 @@ def infer_cmd(
             warn("--vis needs --models DIR for a single image; no overlays written")
         else:
             _write_overlays(out / "vis", ests, models, lambda s, i: image, lambda s, i: jobs[0].K)
-    for s in skips[:10]:
+    for (scene_id, im_id), reason in bad_images[:10]:
+        warn(f"skipped scene {scene_id} image {im_id}: {reason}")
+    det_skips = [s for s in skips if not s.image]
+    for s in det_skips[:10]:
         warn(f"skipped scene {s.scene_id} image {s.im_id} detection {s.det_index} (obj {s.obj_id}): {s.reason}")
-    if len(skips) > 10:
-        warn(f"... and {len(skips) - 10} more skipped detections (see {stem}.poses.json)")
+    if len(det_skips) > 10:
+        warn(f"... and {len(det_skips) - 10} more skipped detections (see {stem}.poses.json)")
+    if bad_images:
+        warn(f"{len(bad_images)} image(s) skipped, see {out / (stem + '.poses.json')}")
     times = [e.timings for e in ests]
     mean_ms = {k: 1e3 * float(np.mean([t[k] for t in times if k in t])) for k in ("crop", "network", "destar", "pnp")
                if any(k in t for t in times)}
