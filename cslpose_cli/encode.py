@@ -132,8 +132,9 @@ def _scene(scene_id: int):
     return cache[scene_id]
 
 
-def encode_image(job: tuple[int, int, list[int]]) -> tuple[int, int, int]:
-    """Encode the listed instances of one image (in a worker); returns (scene, image, count)."""
+def encode_image(job: tuple[int, int, list[int]]) -> tuple[int, int, int, list[dict]]:
+    """Encode the listed instances of one image (in a worker); returns (scene, image, count, skipped):
+    an object-coordinate file that cannot be read is skipped, {scene_id, im_id, gt_id, path, reason}."""
     scene_id, im_id, gt_ids = job
     dataset, split = _STATE["dataset"], _STATE["split"]
     gts, cams = _scene(scene_id)
@@ -141,20 +142,27 @@ def encode_image(job: tuple[int, int, list[int]]) -> tuple[int, int, int]:
         raise FormatError(f"image {im_id} has no camera entry",
                           path=bop.scene_dir(dataset, split, scene_id) / "scene_camera.json")
     K = cams[im_id].K
+    skipped, count = [], 0
     for gt_id in gt_ids:
         g = gts[im_id][gt_id]
         path = objcoords_path(dataset, split, scene_id, im_id, gt_id)
-        oc = read_objcoords(path)
+        try:
+            oc = read_objcoords(path)
+        except FormatError as err:
+            skipped.append({"scene_id": scene_id, "im_id": im_id, "gt_id": gt_id, "path": str(path),
+                            "reason": str(err)})
+            continue
         if oc.obj_id != g.obj_id:
             raise FormatError(f"holds object {oc.obj_id} but scene_gt.json says {g.obj_id} (stale maps: rerun "
                               "render-gt with --overwrite)", path=path)
         write_encoded(encoded_path(dataset, split, scene_id, im_id, gt_id),
                       encode_instance(oc, K, g.R_m2c, _STATE["specs"][g.obj_id]))
-    return scene_id, im_id, len(gt_ids)
+        count += 1
+    return scene_id, im_id, count, skipped
 
 
-def run_encode(plan: EncodePlan, workers: int = 1) -> Iterator[tuple[int, int, int]]:
-    """Encode the plan's images, yielding (scene_id, im_id, instances written) as each finishes."""
+def run_encode(plan: EncodePlan, workers: int = 1) -> Iterator[tuple[int, int, int, list[dict]]]:
+    """Encode the plan's images, yielding (scene_id, im_id, instances written, skipped) as each finishes."""
     from .render.jobs import run_jobs
 
     yield from run_jobs(plan.jobs, encode_image, _init_worker,

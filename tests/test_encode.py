@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import shutil
 
 import numpy as np
@@ -138,9 +139,15 @@ def test_encode_bad_input(tiny_dataset, tmp_path):
     shutil.copytree(tiny_dataset, root)
     p = objcoords_path(root, "train_synth", 0, 0, 0)
     p.write_bytes(b"not a zip")
+    # one unreadable file: that instance is skipped and recorded, the rest is encoded
     r = runner.invoke(app, ["encode", str(root), "--split", "train_synth", "-j", "1"])
-    assert r.exit_code == 1 and "Traceback" not in r.output
-    assert str(p) in " ".join(r.output.split()).replace(" ", "") or p.name in r.output
+    assert r.exit_code == 0 and "Traceback" not in r.output
+    assert "1 instance(s) skipped" in " ".join(r.output.split())
+    skipped = json.loads((root / "train_synth" / "encode_skipped.json").read_text())
+    assert [(s["scene_id"], s["im_id"], s["gt_id"]) for s in skipped] == [(0, 0, 0)] and skipped[0]["path"] == str(p)
+    assert not encoded_path(root, "train_synth", 0, 0, 0).exists() and encoded_path(root, "train_synth", 0, 0, 1).exists()
+    r = runner.invoke(app, ["encode", str(root), "--split", "train_synth", "-j", "1", "--strict"])
+    assert r.exit_code == 1 and "--strict" in r.output and "Traceback" not in r.output
     for s in bop.scene_ids(root, "train_synth"):
         shutil.rmtree(bop.scene_dir(root, "train_synth", s) / "obj_coords")
     r = runner.invoke(app, ["encode", str(root), "--split", "train_synth"])
