@@ -261,4 +261,5 @@ def test_infer_skips_and_records_unusable_images(data, cli, tmp_path):
     assert {e.im_id for e in ests} <= {0, 3} and ests
     strict = cli("infer", "--dataset", bad, "--split", "test", "--detections", dets, "--model", SHIPPED_RUN,
                  "--use-depth", "--out", tmp_path / "strict", "--strict")
-    assert strict.returncode == 1 and "--strict" in strict.stderr and not (tmp_path / "strict").exists()
+    assert strict.returncode == 1 and "--strict" in strict.stderr
+    assert not list((tmp_path / "strict").glob("*.*"))  # no results, no progress file

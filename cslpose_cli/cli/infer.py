@@ -85,6 +85,7 @@ def infer_cmd(
     cfg = core.InferConfig(seg_threshold=seg_threshold, score_mode=score_mode, use_uncertainty=not no_uncertainty,
                            use_det_masks=det_masks)
     shard_kn = parse_shard(shard) if shard else None
+    progress = None
 
     if from_maps is not None:
         if dataset is None:
@@ -117,15 +118,39 @@ def infer_cmd(
         if detections is not None:  # after the cheap checks
             predictor = core.NetworkPredictor(model, onnx=onnx, device=device, threads=threads)
         maps_writer = _maps_writer(out / "maps" / split, predictor) if save_maps else None
-        ests, skips = core.collect(core.infer_image(job, predictor, cfg, save_maps=maps_writer(job) if maps_writer
-                                                    else None, skip_unreadable=dataset is not None)
-                                   for job in track(jobs, "inferring", total=len(jobs)))
+        if shard_kn is not None:
+            stem += f"_shard{shard_kn[0]}of{shard_kn[1]}"
+        if dataset is not None:  # a split: finished images go to a progress file, a rerun continues
+            from ..resume import ProgressLog, fingerprint
+
+            key = fingerprint(detections, detector, det_threshold, model, onnx, str(dataset.resolve()), split, targets,
+                              use_depth, shard_kn, cfg, save_maps)
+            progress = ProgressLog(out / f"{stem}.progress.jsonl", key)
+            if progress.restarted:
+                warn(f"{progress.path}: from a run with other inputs; starting afresh")
+            elif progress.done:
+                console.print(f"resuming: {len(progress.done)} of {len(jobs)} images done before", highlight=False)
+            todo = [j for j in jobs if (j.scene_id, j.im_id) not in progress.done]
+
+            def run(job):
+                res = core.infer_image(job, predictor, cfg, save_maps=maps_writer(job) if maps_writer else None,
+                                       skip_unreadable=True)
+                progress.record(job.scene_id, job.im_id, *res)
+                return res
+
+            list(track(map(run, todo), "inferring", total=len(todo)))
+            ests, skips = core.collect(progress.done[(j.scene_id, j.im_id)] for j in jobs)
+        else:
+            ests, skips = core.collect(core.infer_image(job, predictor, cfg, save_maps=maps_writer(job) if maps_writer
+                                                        else None) for job in jobs)
     bad_images = sorted({(s.scene_id, s.im_id): s.reason for s in skips if s.image}.items())
     if bad_images and strict:
+        if progress is not None:
+            progress.remove()
         (scene_id, im_id), reason = bad_images[0]
         raise FormatError(f"{len(bad_images)} image(s) could not be used (--strict); first: scene {scene_id} "
                           f"image {im_id}: {reason}")
-    if shard_kn is not None:
+    if from_maps is not None and shard_kn is not None:
         stem += f"_shard{shard_kn[0]}of{shard_kn[1]}"
     out.mkdir(parents=True, exist_ok=True)
     ests.sort(key=lambda e: (e.scene_id, e.im_id, e.obj_id, -e.score))
@@ -137,6 +162,8 @@ def infer_cmd(
     write_text_atomic(out / f"{stem}.poses.json", json.dumps(
         {"schema": "cslpose.poses/1", "estimates": [e.as_dict() for e in ests],
          "skipped": [s.as_dict() for s in skips]}, indent=1))
+    if progress is not None:
+        progress.remove()  # the outputs are complete
     if vis:
         if dataset is not None:
             cams = core.SplitCameras(dataset, split)
