@@ -28,7 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from cslpose_cli.detect.config import DetectRunConfig  # noqa: E402
 from cslpose_cli.detect.data import STRIDE, DetectDataset, index_images, split_categories  # noqa: E402
-from cslpose_cli.detect.model import CenterDetector, decode  # noqa: E402
+from cslpose_cli.detect.model import DenseDetector, decode  # noqa: E402
 from cslpose_cli.detect.train import detection_losses  # noqa: E402
 from cslpose_cli.evaluation.detection import coco_ap, gt_coco  # noqa: E402
 from cslpose_cli import bop  # noqa: E402
@@ -48,7 +48,7 @@ def boxes_of(batch: dict, k: int) -> tuple[torch.Tensor, torch.Tensor]:
 
 def build(arch: str, n_cats: int, size: tuple[int, int]):
     if arch == "ours":
-        return CenterDetector(DetectRunConfig().model, n_cats)
+        return DenseDetector(DetectRunConfig().model, n_cats)
     import torchvision
     from torchvision.models.detection import backbone_utils
 

@@ -48,7 +48,7 @@ def _head(c_in: int, width: int, c_out: int) -> nn.Sequential:
     return nn.Sequential(nn.Conv2d(c_in, width, 3, 1, 1), nn.ReLU(inplace=True), nn.Conv2d(width, c_out, 1))
 
 
-class CenterDetector(nn.Module):
+class DenseDetector(nn.Module):
     """See the module docstring; ``categories``: the number of object categories C."""
 
     def __init__(self, cfg: DetectModelConfig, categories: int):

@@ -23,7 +23,7 @@ import torch
 from .. import bop
 from ..errors import FormatError
 from .data import image_folder, input_height, prepare_input
-from .model import CenterDetector, decode
+from .model import DenseDetector, decode
 from .train import NAME, RUN_SCHEMA, read_detector_checkpoint, saved_detect_config
 
 #: Default score threshold and detections per image of ``cslpose detect`` (COCO scoring wants the low ones too).
@@ -35,7 +35,7 @@ class LoadedDetector:
     """A trained detector: the network (eval mode), its categories (obj_ids in channel order), the
     input width, and how far training got."""
 
-    model: CenterDetector
+    model: DenseDetector
     categories: list[int]
     input_width: int
     step: int
@@ -62,7 +62,7 @@ def load_detector(run_dir: str | Path, device: str | None = None, threads: int =
     dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
     cfg = saved_detect_config(run_dir)
     ckpt = read_detector_checkpoint(run_dir / NAME / "checkpoint.pt")
-    model = CenterDetector(cfg.model, len(ckpt["categories"]))
+    model = DenseDetector(cfg.model, len(ckpt["categories"]))
     try:
         model.load_state_dict(ckpt["model"])
     except RuntimeError as err:

@@ -29,7 +29,7 @@ from ..nn.loop import Job, Outcome, Progress, check_resume_config, lr_at, read_b
     setup_distributed
 from .config import DetectRunConfig, detect_config_from_dict
 from .data import STRIDE, DetectDataset, index_images, split_categories
-from .model import CenterDetector, decode
+from .model import DenseDetector, decode
 
 RUN_SCHEMA = "cslpose.detector-run/1"
 CHECKPOINT_SCHEMA = "cslpose.detector-checkpoint/1"
@@ -107,7 +107,7 @@ class DetectorJob(Job):
         self.ckpt_file, self.metrics_file = out / NAME / "checkpoint.pt", out / NAME / "metrics.jsonl"
         self.categories = categories
         torch.manual_seed(cfg.train.seed)
-        self.model = CenterDetector(cfg.model, len(categories)).to(dist.device)
+        self.model = DenseDetector(cfg.model, len(categories)).to(dist.device)
         self.opt = self.new_optimizer(self.model.parameters())
         mk = lambda items, train: DetectDataset(items, categories, cfg.data, cfg.model.input_width,  # noqa: E731
                                                 cfg.augment, cfg.train.seed, train=train)
@@ -163,7 +163,7 @@ class DetectorJob(Job):
         plot_detector(self.metrics_file, self.metrics_file.parent / "curves.png")
 
 
-def detect_samples(model: CenterDetector, ds: DetectDataset, categories: list[int], device, batch: int = 8,
+def detect_samples(model: DenseDetector, ds: DetectDataset, categories: list[int], device, batch: int = 8,
                    threshold: float = 0.01, top_k: int = 100):
     """Detections (bop.Detection, original pixels, no masks) of every image of an un-augmented dataset."""
     scale = ds.input_size[0] / ds.size[0]
