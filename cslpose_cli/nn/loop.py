@@ -80,7 +80,6 @@ def setup_distributed(device_cfg: str) -> Dist:
     return Dist(rank, world, local, device, created)
 
 
-
 def _flat(d: dict, prefix: str = "") -> dict:
     out = {}
     for k, v in d.items():
@@ -98,7 +97,6 @@ def check_resume_config(saved: dict, cfg, path: Path, resumable: set[str]) -> No
     if diff:
         raise ConfigError(f"the config differs from the run's saved config in {', '.join(diff)}; resume with "
                           f"the saved one ({path}) or start a new run folder", path=path)
-
 
 
 def lr_at(cfg, step: int, total: int) -> float:
@@ -125,7 +123,6 @@ def resolve_precision(precision: str, device: torch.device) -> str:
         return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
     native = any(getattr(torch.cpu, f, lambda: False)() for f in ("_is_avx512_bf16_supported", "_is_amx_tile_supported"))
     return "bf16" if native else "fp32"
-
 
 
 def rng_state() -> dict:
@@ -165,10 +162,8 @@ def truncate_metrics(path: Path, step: int) -> None:
     write_text_atomic(path, "".join(f"{line}\n" for line in keep))
 
 
-
 class StopTraining(Exception):
     """Raised by a progress callback to stop after the current step (tests use it to simulate a kill)."""
-
 
 
 def read_budgets(out: Path) -> dict:
@@ -181,8 +176,6 @@ def read_budgets(out: Path) -> dict:
     except (OSError, json.JSONDecodeError):
         return {}
     return {n["name"]: n["budget"] for n in info.get("networks", []) if "budget" in n}
-
-
 
 
 @dataclass
