@@ -89,13 +89,16 @@ def detect_image(det: LoadedDetector, image: np.ndarray, *, scene_id: int = 0, i
     raw = [r for r in raw if objects is None or det.categories[r.category] in objects]
     scale = det.input_width / w
     masks = _masks(out["probs"][0], sorted({r.category for r in raw}), w, h, det.input_width)
+    from pycocotools import mask as mask_util
+
+    rles = {c: mask_util.encode(np.asfortranarray(m.astype(np.uint8))) for c, m in masks.items()}
     dets = []
     for r in raw:
         bx, by, bw, bh = (v / scale for v in r.box)
         x0, y0, x1, y1 = max(bx, 0.0), max(by, 0.0), min(bx + bw, w), min(by + bh, h)
         if x1 - x0 < 1 or y1 - y0 < 1:
             continue
-        seg = _rle(masks[r.category], (x0, y0, x1, y1))
+        seg = _rle_in_box(rles[r.category], (x0, y0, x1, y1), h, w)
         dets.append(bop.Detection(scene_id, im_id, det.categories[r.category], round(r.score, 5),
                                   tuple(round(v, 2) for v in (x0, y0, x1 - x0, y1 - y0)), seg, 0.0))
     elapsed = time.perf_counter() - t0
@@ -117,17 +120,18 @@ def _masks(probs: torch.Tensor, cats: list[int], w: int, h: int, input_width: in
     return out
 
 
-def _rle(mask: np.ndarray, box: tuple[float, float, float, float]) -> dict:
-    """COCO RLE {size: [h, w], counts: str} of ``mask`` inside ``box`` (the whole box where that is empty)."""
+def _rle_in_box(category_rle: dict, box: tuple[float, float, float, float], h: int, w: int) -> dict:
+    """COCO RLE {size: [h, w], counts: str} of a category's mask inside ``box`` (x0, y0, x1, y1 px;
+    the whole box where that is empty), by run-length intersection (no full-size array per detection)."""
     from pycocotools import mask as mask_util
 
     x0, y0, x1, y1 = int(np.floor(box[0])), int(np.floor(box[1])), int(np.ceil(box[2])), int(np.ceil(box[3]))
-    m = np.zeros(mask.shape, np.uint8)
-    m[y0:y1, x0:x1] = mask[y0:y1, x0:x1]
-    if not m.any():
-        m[y0:y1, x0:x1] = 1
-    rle = mask_util.encode(np.asfortranarray(m))
+    inside = mask_util.frPyObjects(np.array([[x0, y0, x1 - x0, y1 - y0]], np.float64), h, w)[0]
+    rle = mask_util.merge([category_rle, inside], intersect=True)
+    if mask_util.area(rle) == 0:
+        rle = inside
     return {"size": [int(v) for v in rle["size"]], "counts": rle["counts"].decode("ascii")}
+
 
 
 @dataclass
