@@ -20,7 +20,7 @@ model:
   decoder_width: 48          # top-down decoder channels (1/32 -> 1/4)
   head_width: 32             # channels of each head's 3x3 conv
 augment:                     # light: at 30 minutes more augmentation measured worse (docs/results/detect.md)
-  enabled: true
+  enabled: true              # photometric and zoom augmentation on/off
   scale: [0.9, 1.1]          # zoom about a random centre
   contrast: [0.8, 1.2]       # contrast factor
   brightness: 15.0           # brightness offset U(-b, b), 0..255 scale
@@ -37,12 +37,12 @@ train:
   minutes: 0                 # > 0: train for about this long (--minutes overrides; kept on --resume)
   lr: 0.005                  # AdamW learning rate after the warm-up
   lr_schedule: cosine        # cosine decay to lr_final from decay_start on
-  lr_final: 0.00002
+  lr_final: 0.00002          # the last step's lr of the cosine decay
   warmup_steps: 200          # linear warm-up steps
   decay_start: 0.3           # fraction of the steps before the decay starts
   weight_decay: 0.0001       # AdamW weight decay
   precision: auto            # bf16 where the CPU/GPU has it natively, else fp32
-  seed: 0
+  seed: 0                    # seeds the weights, the sample order and the augmentation
   device: auto               # CUDA when present
   threads: 0                 # torch threads (0 = torch's default: all cores)
   log_every: 10              # steps between metrics lines

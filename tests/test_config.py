@@ -69,13 +69,19 @@ def test_overrides_and_defaults(tmp_path):
 
 @pytest.mark.parametrize("preset", sorted(p.name for p in CONFIGS.glob("*.yaml")))
 def test_presets_load_and_comment_every_key(preset, tmp_path):
-    cfg = load_train_config(CONFIGS / preset)
+    from cslpose_cli.detect.config import detect_config_from_dict, is_detect_config, load_detect_config
+
+    detector = is_detect_config(yaml.safe_load((CONFIGS / preset).read_text()))
+    load, from_saved = ((lambda p: load_detect_config(p, ["data.dataset=x"]), detect_config_from_dict) if detector
+                        else (load_train_config, train_config_from_dict))
+    cfg = load(CONFIGS / preset)
     # Every key of the dataclasses appears in the preset, each with a comment (on its line or a
     # group's first line, as for the crop scale triple).
     text = (CONFIGS / preset).read_text()
     data = yaml.safe_load(text)
-    flat = {f"{s}.{k}" for s, v in to_dict(cfg).items() if isinstance(v, dict) for k in v} | {"out"}
-    written = {f"{s}.{k}" for s, v in data.items() if isinstance(v, dict) for k in v} | {"out"}
+    top = {"out", "task"} if detector else {"out"}
+    flat = {f"{s}.{k}" for s, v in to_dict(cfg).items() if isinstance(v, dict) for k in v} | top
+    written = {f"{s}.{k}" for s, v in data.items() if isinstance(v, dict) for k in v} | top
     assert flat == written, flat ^ written
     keyed = [line for line in text.splitlines() if line.strip() and not line.lstrip().startswith("#")
              and ":" in line and not line.rstrip().endswith(":")]
@@ -83,7 +89,7 @@ def test_presets_load_and_comment_every_key(preset, tmp_path):
     assert all(line.strip().startswith(("scale_std", "scale_min")) for line in uncommented), uncommented
     # The saved resolved config loads back to the same values.
     save_config(cfg, tmp_path / "resolved.yaml")
-    again = train_config_from_dict(yaml.safe_load((tmp_path / "resolved.yaml").read_text()))
+    again = from_saved(yaml.safe_load((tmp_path / "resolved.yaml").read_text()))
     assert to_dict(again) == to_dict(cfg)
 
 

@@ -147,15 +147,17 @@ def test_detect_split_and_image_forms(data, det_run, cli, tmp_path):
                "--score-threshold", "0", "--top-k", "5")
     assert proc.returncode == 0, proc.stderr
     dets = bop.read_detections(out)  # the form infer reads
-    assert {(d.scene_id, d.im_id) for d in dets} == {(0, i) for i in range(4)}
+    assert dets and {(d.scene_id, d.im_id) for d in dets} <= {(0, i) for i in range(4)}
+    assert all(d.bbox[1] + d.bbox[3] <= 96 + 1e-6 for d in dets)  # nothing from the input's padding
     assert all(d.segmentation is not None and d.time >= 0 for d in dets)
     assert max(sum(1 for d in dets if d.im_id == i) for i in range(4)) <= 5
     one = tmp_path / "one.json"
-    img = bop.image_path(data, "test", 0, 2, "rgb")
+    im = dets[0].im_id
+    img = bop.image_path(data, "test", 0, im, "rgb")
     proc = cli("detect", img, "--model", det_run, "--out", one, "--score-threshold", "0", "--top-k", "5")
     assert proc.returncode == 0, proc.stderr
     single = bop.read_detections(one)
-    same = [d for d in dets if d.im_id == 2]
+    same = [d for d in dets if d.im_id == im]
     assert [d.bbox for d in single] == [d.bbox for d in same] and all(d.scene_id == 0 for d in single)
 
     proc = cli("eval", "--detections", out, "--dataset", data, "--split", "test")

@@ -19,7 +19,8 @@ from cslpose_cli.nn.train import StopTraining, lr_at, train
 
 torch.set_num_threads(1)  # 2 OpenMP threads on the shared 2-core machine were many times slower
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
-PRESETS = sorted(p.name for p in CONFIGS.glob("*.yaml"))
+#: The pose presets (the detector's, task: detect, trains in tests/test_detect.py).
+PRESETS = sorted(p.name for p in CONFIGS.glob("*.yaml") if "task: detect" not in p.read_text())
 FAST = ["train.unit=steps", "train.pretrain=1", "train.finetune=1", "train.batch_size=2", "data.workers=0",
         "train.log_every=1", "train.threads=1", "train.minutes=0"]
 

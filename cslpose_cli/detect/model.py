@@ -100,19 +100,22 @@ def cell_scores(out: dict[str, torch.Tensor]) -> torch.Tensor:
     return torch.sqrt(out["probs"] * torch.sigmoid(out["ctr"].float()))
 
 
-def decode(out: dict[str, torch.Tensor], *, top_k: int = 100, threshold: float = 0.05, iou: float = 0.6
-           ) -> list[list[RawDetection]]:
+def decode(out: dict[str, torch.Tensor], *, top_k: int = 100, threshold: float = 0.05, iou: float = 0.6,
+           rows: int | None = None) -> list[list[RawDetection]]:
     """Network outputs -> detections per image, best first, boxes in input pixels.
 
     Candidates are the cells that are the maximum of their 3 x 3 neighbourhood in a category's score
     map (at most 4 x top_k, scores >= ``threshold``); each gives the box its distances describe;
     per category, boxes overlapping a better one by IoU > ``iou`` are dropped (OpenCV's NMS); the
     ``top_k`` best remain. One object may so be reported as several categories, each with its
-    score: that measured better (COCO AP) than keeping only the best category.
+    score: that measured better (COCO AP) than keeping only the best category. ``rows``: the cell rows
+    that show the image (the rest is the input's zero padding and gives no detections).
     """
     import cv2
 
     score = cell_scores(out)
+    if rows is not None:
+        score[:, :, rows:] = 0.0
     peaks = score * (F.max_pool2d(score, 3, 1, 1) == score)
     b, c, ho, wo = score.shape
     vals, idx = peaks.view(b, -1).topk(min(4 * top_k, c * ho * wo))

@@ -22,7 +22,7 @@ import torch
 
 from .. import bop
 from ..errors import FormatError
-from .data import image_folder, input_height, prepare_input
+from .data import STRIDE, image_folder, input_height, prepare_input
 from .model import DenseDetector, decode
 from .train import NAME, RUN_SCHEMA, read_detector_checkpoint, saved_detect_config
 
@@ -85,7 +85,8 @@ def detect_image(det: LoadedDetector, image: np.ndarray, *, scene_id: int = 0, i
     x = torch.from_numpy(prepare_input(gray, det.input_width))[None].to(det.device)
     with torch.no_grad():
         out = det.model(x)
-    raw = decode(out, top_k=top_k, threshold=threshold)[0]
+    rows = int(np.ceil(h * det.input_width / w / STRIDE))
+    raw = decode(out, top_k=top_k, threshold=threshold, rows=rows)[0]
     raw = [r for r in raw if objects is None or det.categories[r.category] in objects]
     scale = det.input_width / w
     masks = _masks(out["probs"][0], sorted({r.category for r in raw}), w, h, det.input_width)

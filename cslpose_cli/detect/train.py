@@ -172,7 +172,8 @@ def detect_samples(model: DenseDetector, ds: DetectDataset, categories: list[int
         idx = list(range(i, min(i + batch, len(ds.items))))
         x = torch.from_numpy(np.stack([ds.input_image(ds.items[k]) for k in idx]))
         out = model(x.to(device))
-        for k, raw in zip(idx, decode(out, top_k=top_k, threshold=threshold)):
+        rows = int(np.ceil(ds.size[1] * scale / STRIDE))
+        for k, raw in zip(idx, decode(out, top_k=top_k, threshold=threshold, rows=rows)):
             it = ds.items[k]
             for r in raw:
                 dets.append(bop.Detection(it.scene_id, it.im_id, categories[r.category], round(r.score, 5),
