@@ -21,11 +21,11 @@ from torch.nn import functional as F
 
 from .. import bop
 from ..config import load_yaml, save_config
-from ..errors import ConfigError, FormatError
+from ..errors import FormatError
 from ..fileio import atomic_path
 from ..nn.curves import read_metrics
 from ..nn.data import make_loader
-from ..nn.loop import Job, Outcome, Progress, check_resume_config, lr_at, read_budgets, resolve_precision, \
+from ..nn.loop import Job, Outcome, Progress, check_run_folder, lr_at, read_budgets, resolve_precision, \
     setup_distributed
 from .config import DetectRunConfig, detect_config_from_dict
 from .data import STRIDE, DetectDataset, index_images, split_categories
@@ -238,11 +238,7 @@ def train_detector(cfg: DetectRunConfig, *, resume: bool = False, progress: Prog
             raise FormatError(f"no object at least {cfg.data.min_visib_fract} visible in the split",
                               path=Path(cfg.data.dataset) / cfg.data.split)
         saved = out / "config.yaml"
-        if saved.is_file():
-            if not resume:
-                raise ConfigError("this folder already holds a run; pass --resume to continue it, or choose another "
-                                  "out folder", path=out)
-            check_resume_config(load_yaml(saved), cfg, saved, RESUMABLE_CHANGES)
+        check_run_folder(out, cfg, resume, RESUMABLE_CHANGES)
         job = DetectorJob(cfg, dist, train_items, val_items, categories, resolve_precision(cfg.train.precision,
                                                                                             dist.device), progress)
         budgets = read_budgets(out) if resume else {}

@@ -90,6 +90,20 @@ def _flat(d: dict, prefix: str = "") -> dict:
     return out
 
 
+def check_run_folder(out: Path, cfg, resume: bool, resumable: set[str]) -> None:
+    """A run folder that already holds a run (OUT/config.yaml) needs ``resume`` and a config equal to
+    its saved one outside the ``resumable`` keys; ConfigError otherwise."""
+    from ..config import load_yaml
+
+    saved = Path(out) / "config.yaml"
+    if not saved.is_file():
+        return
+    if not resume:
+        raise ConfigError("this folder already holds a run; pass --resume to continue it, or choose another "
+                          "out folder", path=out)
+    check_resume_config(load_yaml(saved), cfg, saved, resumable)
+
+
 def check_resume_config(saved: dict, cfg, path: Path, resumable: set[str]) -> None:
     """ConfigError unless the config ``cfg`` equals the run's ``saved`` one outside ``resumable`` keys."""
     a, b = _flat(saved), _flat(to_dict(cfg))

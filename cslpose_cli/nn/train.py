@@ -38,12 +38,11 @@ from typing import Callable
 import torch
 
 from ..config import TrainRunConfig, load_yaml, save_config, train_config_from_dict
-from ..errors import ConfigError
 from .cache import open_or_build
 from .curves import plot_training
 from .data import CropDataset, coord_scales, index_instances, make_loader, object_symmetries
 from .losses import SymmetryTable, compute_losses
-from .loop import (Dist, Job, Progress, StopTraining, check_resume_config, lr_at, read_budgets,  # noqa: F401
+from .loop import (Dist, Job, Progress, StopTraining, check_run_folder, lr_at, read_budgets,  # noqa: F401
                    resolve_precision, setup_distributed)
 from .model import CslNet, build_model
 from .run import checkpoint_path, metrics_path, network_name, read_checkpoint, spec_to_dict, write_run_info
@@ -123,11 +122,7 @@ def _train_all(cfg: TrainRunConfig, dist: Dist, resume: bool, progress: Progress
     names = [network_name(g, cfg.train.share_objects) for g in groups]
 
     saved_cfg = out / "config.yaml"
-    if saved_cfg.is_file():
-        if not resume:
-            raise ConfigError("this folder already holds a run; pass --resume to continue it, or choose another "
-                              "out folder", path=out)
-        check_resume_config(load_yaml(saved_cfg), cfg, saved_cfg, RESUMABLE_CHANGES)
+    check_run_folder(out, cfg, resume, RESUMABLE_CHANGES)
     if dist.world > 1:
         torch.distributed.barrier()  # every rank has checked the folder before rank 0 writes to it
     precision = resolve_precision(cfg.train.precision, dist.device)
