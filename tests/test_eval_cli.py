@@ -246,3 +246,25 @@ def test_bad_input_on_the_command_line(data, tmp_path, cli):
     assert not (tmp_path / "bad_x-test_scores_bop19.json").exists()
     proc = cli("eval", path, "--dataset", tmp_path / "nope", "--split", "test")
     assert proc.returncode == 1 and "dataset folder not found" in proc.stderr
+
+
+@pytest.mark.parametrize("damage", ["missing", "truncated"])
+def test_unusable_depth_stops_eval(data, tmp_path, cli, damage):
+    """Skipping an image would change the scores silently: a missing or truncated depth image is
+    the one-line error naming it, and no scores are written."""
+    root, _, gts = data
+    ds = tmp_path / "ds"
+    shutil.copytree(root, ds)
+    depth = bop.image_path(ds, "test", 1, 1, "depth")
+    if damage == "missing":
+        depth.unlink()
+    else:
+        depth.write_bytes(depth.read_bytes()[:80])
+    path = tmp_path / "m_x-test.csv"
+    bop.write_results(path, _exact(gts))
+    proc = cli("eval", path, "--dataset", ds, "--split", "test", "-j", "1")
+    assert proc.returncode == 1, proc.stderr
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and "000001.png" in lines[0] and "depth" in lines[0], proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert not list(tmp_path.glob("m_x-test_*"))

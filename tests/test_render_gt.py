@@ -324,7 +324,49 @@ def test_bad_dataset_input(tmp_path):
                     "scene_camera.json", "cam_K", "9 numbers")
     bop.write_scene_camera(sdir / "scene_camera.json", {i: bop.SceneCamera(K, 0.1) for i in SCENE})
     bop.write_image(sdir / "rgb" / "000000.png", np.zeros((H + 2, W, 3), np.uint8))
-    _one_line_error(runner.invoke(app, ["render-gt", "--dataset", str(root), "--split", "test", "-j", "1"]),
-                    "000000.png", "the camera says 128 x 96")
+    _one_line_error(runner.invoke(app, ["render-gt", "--dataset", str(root), "--split", "test", "-j", "1",
+                                        "--strict"]), "000000.png", "the camera says 128 x 96")
     assert not (sdir / "mask").exists() or not any((sdir / "mask").iterdir())
     assert not (sdir / "scene_gt_info.json").exists()
+
+
+@pytest.mark.parametrize("damage", ["truncated depth", "missing depth", "wrong image size"])
+def test_dataset_mode_skips_an_unusable_image(tmp_path, damage):
+    """One bad image: skipped and recorded, the rest complete, the BOP files consistent without it;
+    fixed and rerun: the split ends as if nothing had happened."""
+    root = make_dataset(tmp_path / "ds")
+    sdir = bop.scene_dir(root, "test", 1)
+    depth1 = sdir / "depth" / "000001.png"
+    good = depth1.read_bytes()
+    if damage == "truncated depth":
+        depth1.write_bytes(good[:100])
+    elif damage == "missing depth":
+        depth1.unlink()
+    else:
+        bop.write_image(sdir / "rgb" / "000001.png", np.zeros((H, W + 4, 3), np.uint8))
+    args = ["render-gt", "--dataset", str(root), "--split", "test", "-j", "1"]
+    res = runner.invoke(app, args)
+    assert res.exit_code == 0, res.output
+    assert "1 image(s) skipped" in res.output and "render_skipped.json" in res.output
+    listed = json.loads((root / "test" / "render_skipped.json").read_text())
+    assert [(r["scene_id"], r["im_id"]) for r in listed] == [(1, 1)]
+    assert listed[0]["path"].endswith("000001.png") and listed[0]["reason"]
+    assert sorted(p.name for p in (sdir / "mask_visib").iterdir()) == ["000000_000000.png", "000000_000001.png"]
+    assert sorted(bop.read_scene_gt_info(sdir / "scene_gt_info.json")) == [0]
+    targets = json.loads((root / "test_targets_bop19.json").read_text())
+    assert {t["im_id"] for t in targets} == {0}
+    from cslpose_cli.detect.config import DetectDataConfig
+    from cslpose_cli.detect.data import index_images
+
+    assert [it.im_id for it in index_images(DetectDataConfig(dataset=str(root), split="test"))] == [0]
+    # --strict on the same split: the one-line error, nothing new written
+    _one_line_error(runner.invoke(app, args + ["--strict"]), "000001.png")
+    # fixed: the rerun completes image 1, rewrites scene_gt_info and drops the skip list
+    depth1.write_bytes(good)
+    bop.write_image(sdir / "rgb" / "000001.png", np.full((H, W, 3), 90, np.uint8))
+    res = runner.invoke(app, args)
+    assert res.exit_code == 0 and "skipped" not in res.output, res.output
+    assert not (root / "test" / "render_skipped.json").exists()
+    check_agreement(root, 0.0)
+    targets = json.loads((root / "test_targets_bop19.json").read_text())
+    assert {t["im_id"] for t in targets} == {0, 1}

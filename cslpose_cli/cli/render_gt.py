@@ -8,9 +8,9 @@ from typing import Optional
 
 import typer
 
-from ..errors import ConfigError
+from ..errors import ConfigError, FormatError
 from . import app
-from ._common import console, handle_errors, track
+from ._common import console, handle_errors, track, warn
 from .models import parse_id_list
 
 
@@ -69,6 +69,8 @@ def render_gt_cmd(
                                  "to SPLIT/overview/."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace existing outputs (default: keep them and "
                                    "resume)."),
+    strict: bool = typer.Option(False, "--strict", help="--dataset mode: stop at an image whose files cannot be used "
+                                "(default: skip it and record it in SPLIT/render_skipped.json)."),
 ) -> None:
     """Render BOP ground truth: synthesise a training split, or complete an existing dataset.
 
@@ -77,6 +79,8 @@ def render_gt_cmd(
     It writes rgb/, depth/, mask/, mask_visib/, obj_coords/ and the scene JSON files; same --seed, same files; rerun to resume.
 
     Dataset, --dataset DATASET --split SPLIT: writes the missing masks, scene_gt_info, obj_coords, test targets (BOP rules).
+    An image whose depth or rgb file is unreadable, missing or of another size than the camera is skipped (no outputs,
+    no scene_gt_info entry or targets) and listed in SPLIT/render_skipped.json; rerun after fixing it.
 
     Object coordinates are exact in OpenCV's convention; --pixel-convention (opencv or bop) applies to the BOP files.
     """
@@ -90,16 +94,26 @@ def render_gt_cmd(
             raise ConfigError("use either MODELS_DIR --out DATASET (synthesis) or --dataset DATASET --split SPLIT")
         if split is None:
             raise ConfigError("--dataset needs --split (e.g. test, train_pbr)", entry="--split")
-        from ..render.dataset_gt import TARGETS_NAME, plan_dataset, run_dataset, write_overviews
+        from ..render.dataset_gt import SKIPPED_NAME, TARGETS_NAME, plan_dataset, run_dataset, write_overviews
 
         plan = plan_dataset(dataset, split, models_dir=models, delta=delta, pixel_convention=pixel_convention,
                             obj_coords=obj_coords, targets=targets, overwrite=overwrite, shard=shard_kn,
-                            camera=camera)
+                            camera=camera, strict=strict)
         n = len(plan.jobs)
         for _ in track(run_dataset(plan, n_workers), f"completing {dataset / split}", total=n):
             pass
         dt = time.perf_counter() - t0
-        console.print(f"{n} images completed, {plan.skipped_images} already complete; scene_gt_info.json written for "
+        bad = plan.bad_images
+        for rec in bad[:10]:
+            warn(f"skipped scene {rec['scene_id']} image {rec['im_id']}: {rec['path']}: {rec['reason']}")
+        if len(bad) > 10:
+            warn(f"... and {len(bad) - 10} more")
+        if bad:
+            warn(f"{len(bad)} image(s) skipped, see {dataset / split / SKIPPED_NAME}")
+            if len(bad) == n:
+                raise FormatError(f"none of the {n} image(s) could be used (first: {bad[0]['reason']})",
+                                  path=bad[0]["path"])
+        console.print(f"{n - len(bad)} images completed, {plan.already_complete} already complete; scene_gt_info.json written for "
                       f"{len(plan.scenes_info)} scenes" + (f"; {dataset / TARGETS_NAME} written" if plan.targets_written
                                                            else "; test targets wait for the other shards"
                                                            if plan.write_targets else "") + f" ({dt:.1f} s, {n / max(dt, 1e-9):.1f} images/s)")

@@ -34,6 +34,7 @@ import torch
 from .. import bop
 from ..errors import FormatError
 from ..nn.data import heldout_images, normalise
+from ..render.jobs import skipped_images
 from .config import DetectAugmentConfig, DetectDataConfig
 
 STRIDE = 4
@@ -99,8 +100,9 @@ def index_images(cfg: DetectDataConfig, *, split: str | None = None, holdout: fl
         im_ids = sorted(gts)
         held = heldout_images(im_ids, holdout) if holdout > 0 else set()
         folder = image_folder(cfg.dataset, split, scene_id, cfg.image)
+        unusable = skipped_images(sd)
         for im_id in im_ids:
-            if (part == "val" and im_id not in held) or (part == "train" and im_id in held):
+            if (part == "val" and im_id not in held) or (part == "train" and im_id in held) or im_id in unusable:
                 continue
             objs = [GtObject(gt.obj_id, k, tuple(int(v) for v in info.bbox_visib), float(info.visib_fract))
                     for k, (gt, info) in enumerate(zip(gts[im_id], infos.get(im_id, [])))

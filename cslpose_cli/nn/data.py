@@ -41,6 +41,7 @@ from ..config import AugmentConfig, CropConfig, DataConfig
 from ..errors import FormatError
 from ..geometry.csl import undash
 from ..geometry.symmetry import SymmetrySpec, symmetries_from_models_info
+from ..render.jobs import skipped_images
 
 #: Image normalisation: gray in 0..255 -> (gray - 127.5) / 64 (about zero mean, unit spread).
 NORM_MEAN, NORM_STD = 127.5, 64.0
@@ -222,8 +223,9 @@ def index_instances(cfg: DataConfig, method: str, *, split: str | None = None, h
         cams = bop.read_scene_camera(sdir / "scene_camera.json")
         kind = _image_kind(dataset, split, scene_id, cfg.image)
         held = heldout_images(list(gts), holdout) if part != "all" else set()
+        unusable = skipped_images(sdir)
         for im_id in sorted(gts):
-            if (part == "train" and im_id in held) or (part == "val" and im_id not in held):
+            if (part == "train" and im_id in held) or (part == "val" and im_id not in held) or im_id in unusable:
                 continue
             if im_id not in infos or len(infos[im_id]) != len(gts[im_id]):
                 raise FormatError("scene_gt_info does not match scene_gt", path=infos_path, entry=f"image {im_id}")

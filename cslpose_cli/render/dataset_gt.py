@@ -6,21 +6,33 @@ this computes whichever of mask/, mask_visib/, scene_gt_info.json, the object-co
 rules (:mod:`cslpose_cli.render.gtinfo`). Existing BOP files are never replaced unless
 ``overwrite``. The scene depth for visibility is the split's depth/ image, as in the toolkit; a
 split without depth images uses the depth rendered from all its GT instances instead.
+
+An image whose own files cannot be used (its depth or rgb/gray image unreadable, missing from a
+folder that has the others, or not camera.json's size) is skipped unless ``strict``: none of its
+outputs are written, a ``SCENE/.cslpose_records/{im_id:06d}.skipped.json`` says why, its
+scene_gt_info entry and test targets are left out (the BOP files stay consistent), and
+``SPLIT/render_skipped.json`` lists every skip of the split. A rerun retries skipped images and
+completes the scene files once they succeed.
 """
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
 
+import numpy as np
+
 from .. import bop
 from ..errors import FormatError
+from ..fileio import write_text_atomic
 from ..maps import objcoords_path, write_objcoords
 from . import gtinfo, jobs
 from .renderer import PIXEL_CONVENTIONS, Renderer
 
 TARGETS_NAME = "test_targets_bop19.json"
+SKIPPED_NAME = "render_skipped.json"
 
 
 @dataclass
@@ -49,8 +61,10 @@ class DatasetPlan:
     scenes_info: list[int]  # scenes whose scene_gt_info.json this run writes
     images_per_scene: dict[int, list[int]] = field(default_factory=dict)
     write_targets: bool = False
-    skipped_images: int = 0
+    already_complete: int = 0  # images with nothing to do
     targets_written: bool = False
+    strict: bool = False
+    bad_images: list[dict] = field(default_factory=list)  # skipped by this run: {scene_id, im_id, path, reason}
 
 
 def _image_size(dataset: Path, split: str, camera: Path | None) -> tuple[int, int]:
@@ -73,9 +87,10 @@ def _image_size(dataset: Path, split: str, camera: Path | None) -> tuple[int, in
 def plan_dataset(dataset: str | Path, split: str, *, models_dir: str | Path | None = None,
                  delta: float = gtinfo.DEFAULT_DELTA, pixel_convention: str = "opencv", obj_coords: bool = True,
                  targets: bool | None = None, overwrite: bool = False, shard: tuple[int, int] = (1, 1),
-                 camera: str | Path | None = None) -> DatasetPlan:
+                 camera: str | Path | None = None, strict: bool = False) -> DatasetPlan:
     """Find what is missing. ``targets``: write test_targets_bop19.json (default: when the split's
-    name starts with "test" and the file is missing)."""
+    name starts with "test" and the file is missing). ``strict``: an unusable image is an error
+    instead of a skip."""
     dataset = Path(dataset)
     if pixel_convention not in PIXEL_CONVENTIONS:
         raise FormatError(f"pixel convention must be one of {PIXEL_CONVENTIONS}", entry="--pixel-convention")
@@ -88,7 +103,7 @@ def plan_dataset(dataset: str | Path, split: str, *, models_dir: str | Path | No
     job_list: list[ImageJob] = []
     scenes_info: list[int] = []
     per_scene: dict[int, list[int]] = {}
-    skipped = 0
+    complete = 0
     for index, scene_id in enumerate(all_scenes):
         if not jobs.in_shard(index, shard):
             continue
@@ -97,7 +112,8 @@ def plan_dataset(dataset: str | Path, split: str, *, models_dir: str | Path | No
         bop.read_scene_camera(sdir / "scene_camera.json")  # validate early (K shape, numbers)
         for poses in gts.values():
             used.update(g.obj_id for g in poses)
-        info_missing = overwrite or not (sdir / "scene_gt_info.json").exists()
+        # a scene_gt_info.json written with skipped images is rewritten once they are retried
+        info_missing = overwrite or not (sdir / "scene_gt_info.json").exists() or bool(jobs.skip_records(sdir))
         if info_missing:
             scenes_info.append(scene_id)
         have_mask, have_visib = jobs.listing(sdir / "mask"), jobs.listing(sdir / "mask_visib")
@@ -113,15 +129,16 @@ def plan_dataset(dataset: str | Path, split: str, *, models_dir: str | Path | No
             if need_m or need_v or need_o or need_i:
                 job_list.append(ImageJob(scene_id, im_id, need_m, need_v, need_o, info_missing))
             else:
-                skipped += 1
+                complete += 1
     jobs.load_models(models_dir, sorted(used))  # fail early: missing PLY, id not in models_info, metres
     targets_path = dataset / TARGETS_NAME
-    if targets is None:
-        targets = split.startswith("test") and (overwrite or not targets_path.exists())
+    if targets is None:  # also rewritten when an earlier run left images out (skipped)
+        had_skips = any(jobs.skip_records(bop.scene_dir(dataset, split, s)) for s in all_scenes)
+        targets = split.startswith("test") and (overwrite or not targets_path.exists() or had_skips)
     elif targets and targets_path.exists() and not overwrite:
         raise FormatError("exists; pass --overwrite to replace it", path=targets_path)
     return DatasetPlan(dataset, split, models_dir, width, height, float(delta), pixel_convention, overwrite, job_list,
-                       scenes_info, per_scene, bool(targets), skipped)
+                       scenes_info, per_scene, bool(targets), complete, strict=strict)
 
 
 _STATE: dict = {}
@@ -147,26 +164,38 @@ def _scene(scene_id: int):
     if scene_id not in cache:
         cache.clear()
         sdir = bop.scene_dir(_STATE["dataset"], _STATE["split"], scene_id)
-        gts = bop.read_scene_gt(sdir / "scene_gt.json")
-        cache[scene_id] = (gts, bop.read_scene_camera(sdir / "scene_camera.json"))
-        _check_image_size(scene_id, min(gts))
+        cache[scene_id] = (bop.read_scene_gt(sdir / "scene_gt.json"), bop.read_scene_camera(sdir / "scene_camera.json"))
     return cache[scene_id]
 
 
-def _check_image_size(scene_id: int, im_id: int) -> None:
-    """The scene's first image must have camera.json's size (else masks would not line up)."""
+def _scene_depth(job: ImageJob, depth_scale: float) -> np.ndarray | None:
+    """The image's measured depth (H, W) mm, or None for a scene without depth/ images. FormatError
+    when the image's own files cannot be used: the rgb/gray image or the depth unreadable, missing
+    from a folder that has them, or not camera.json's size (masks would not line up)."""
+    st = _STATE
+    dataset, split, W, H = st["dataset"], st["split"], st["width"], st["height"]
     for kind in ("rgb", "gray"):
-        p = bop.image_path(_STATE["dataset"], _STATE["split"], scene_id, im_id, kind)
-        if p.exists():
+        p = bop.image_path(dataset, split, job.scene_id, job.im_id, kind)
+        if p.parent.is_dir():
+            if not p.exists():
+                raise FormatError(f"image not found (the scene's {kind}/ folder has others)", path=p)
             img = bop.read_image(p)
-            if img.shape[:2] != (_STATE["height"], _STATE["width"]):
-                raise FormatError(f"image is {img.shape[1]} x {img.shape[0]} but the camera says "
-                                  f"{_STATE['width']} x {_STATE['height']}", path=p)
-            return
+            if img.shape[:2] != (H, W):
+                raise FormatError(f"image is {img.shape[1]} x {img.shape[0]} but the camera says {W} x {H}", path=p)
+            break
+    p = bop.image_path(dataset, split, job.scene_id, job.im_id, "depth")
+    if not p.parent.is_dir():
+        return None
+    depth = bop.read_depth(p, depth_scale)
+    if depth.shape != (H, W):
+        raise FormatError(f"depth image is {depth.shape[1]} x {depth.shape[0]} but the camera says {W} x {H}", path=p)
+    return depth
 
 
-def complete_image(job: ImageJob) -> tuple[int, int]:
-    """Compute and write one image's missing outputs (in a worker)."""
+def complete_image(job: ImageJob) -> tuple[int, int, dict | None]:
+    """Compute and write one image's missing outputs (in a worker). Returns (scene_id, im_id, skip):
+    skip is None, or {scene_id, im_id, path, reason} when the image's files cannot be used (then
+    nothing of it is written; in strict mode that is an error instead)."""
     st = _STATE
     dataset, split, W, H = st["dataset"], st["split"], st["width"], st["height"]
     gts, cams = _scene(job.scene_id)
@@ -180,14 +209,17 @@ def complete_image(job: ImageJob) -> tuple[int, int]:
         if g.obj_id not in st["models"]:
             raise FormatError(f"image {job.im_id}: object {g.obj_id} has no model",
                               path=bop.scene_dir(dataset, split, job.scene_id) / "scene_gt.json")
-    depth_path = bop.image_path(dataset, split, job.scene_id, job.im_id, "depth")
+    skip = jobs.skip_path(dataset, split, job.scene_id, job.im_id)
+    try:
+        scene_depth = _scene_depth(job, cam.depth_scale)
+    except FormatError as err:
+        if st.get("strict"):
+            raise
+        rec = {"scene_id": job.scene_id, "im_id": job.im_id, "path": str(err.path), "reason": err.message}
+        write_text_atomic(skip, json.dumps(rec))
+        return job.scene_id, job.im_id, rec
     renders = gtinfo.render_instances(st["renderer"], K, poses)
-    if depth_path.exists():
-        scene_depth = bop.read_depth(depth_path, cam.depth_scale)
-        if scene_depth.shape != (H, W):
-            raise FormatError(f"depth image is {scene_depth.shape[1]} x {scene_depth.shape[0]} but the camera says "
-                              f"{W} x {H}", path=depth_path)
-    else:
+    if scene_depth is None:
         scene_depth = gtinfo.scene_depth_from_renders(renders, W, H)
     exact = gtinfo.image_gt(renders, scene_depth, K, st["delta"])
     if st["renderer_bop"] is not None:
@@ -212,7 +244,8 @@ def complete_image(job: ImageJob) -> tuple[int, int]:
     if job.info:
         jobs.write_record(jobs.record_path(dataset, split, job.scene_id, job.im_id), None, None,
                           [g.info for g in gts_conv])
-    return job.scene_id, job.im_id
+    skip.unlink(missing_ok=True)
+    return job.scene_id, job.im_id, None
 
 
 def st_overwrite(path: Path) -> bool:
@@ -221,8 +254,11 @@ def st_overwrite(path: Path) -> bool:
 
 
 def _finalize_info(plan: DatasetPlan, scene_id: int) -> None:
+    """The scene's scene_gt_info.json from its records; skipped images have no entry."""
     infos = {}
     for im_id in plan.images_per_scene[scene_id]:
+        if jobs.skip_path(plan.dataset, plan.split, scene_id, im_id).exists():
+            continue
         infos[im_id] = jobs.read_record(jobs.record_path(plan.dataset, plan.split, scene_id, im_id))["scene_gt_info"]
     bop.write_scene_gt_info(bop.scene_dir(plan.dataset, plan.split, scene_id) / "scene_gt_info.json", infos)
 
@@ -239,6 +275,8 @@ def _write_targets(plan: DatasetPlan) -> Path | None:
         gts = bop.read_scene_gt(sdir / "scene_gt.json")
         infos = bop.read_scene_gt_info(sdir / "scene_gt_info.json")
         for im_id in sorted(gts):
+            if im_id not in infos and jobs.skip_path(plan.dataset, plan.split, scene_id, im_id).exists():
+                continue  # skipped: no ground truth to score it against
             if im_id not in infos or len(infos[im_id]) != len(gts[im_id]):
                 raise FormatError(f"image {im_id}: scene_gt_info does not match scene_gt", path=sdir / "scene_gt_info.json")
             targets += gtinfo.image_targets(scene_id, im_id, gts[im_id], infos[im_id])
@@ -249,7 +287,8 @@ def _write_targets(plan: DatasetPlan) -> Path | None:
 
 def run_dataset(plan: DatasetPlan, workers: int = 1) -> Iterator[tuple[int, int]]:
     """Complete the plan's images (yielding (scene_id, im_id) as each is done), then write the
-    scene_gt_info.json of scenes that lacked it and, if planned, the test targets."""
+    scene_gt_info.json of scenes that lacked it, SPLIT/render_skipped.json and, if planned, the
+    test targets. Images skipped by this run are appended to ``plan.bad_images``."""
     remaining = {s: 0 for s in plan.scenes_info}
     for j in plan.jobs:
         if j.info:
@@ -259,15 +298,32 @@ def run_dataset(plan: DatasetPlan, workers: int = 1) -> Iterator[tuple[int, int]
             _finalize_info(plan, s)
     init_args = (str(plan.models_dir), plan.width, plan.height, plan.pixel_convention, str(plan.dataset), plan.split,
                  plan.delta)
-    work = _Work(plan.overwrite)
-    for scene_id, im_id in jobs.run_jobs(plan.jobs, work, _init_worker, init_args, workers):
+    work = _Work(plan.overwrite, plan.strict)
+    for scene_id, im_id, skip in jobs.run_jobs(plan.jobs, work, _init_worker, init_args, workers):
+        if skip is not None:
+            plan.bad_images.append(skip)
         if scene_id in remaining:
             remaining[scene_id] -= 1
             if remaining[scene_id] == 0:
                 _finalize_info(plan, scene_id)
         yield scene_id, im_id
+    plan.bad_images.sort(key=lambda r: (r["scene_id"], r["im_id"]))
+    write_skip_list(plan.dataset, plan.split)
     if plan.write_targets:
         plan.targets_written = _write_targets(plan) is not None
+
+
+def write_skip_list(dataset: Path, split: str) -> Path | None:
+    """SPLIT/render_skipped.json: every skip record of the split, in (scene, image) order (all
+    shards' so far); removed when there is none. Returns its path when written."""
+    path = Path(dataset) / split / SKIPPED_NAME
+    recs = [json.loads(p.read_text(encoding="utf-8")) for s in bop.scene_ids(dataset, split)
+            for p in jobs.skip_records(bop.scene_dir(dataset, split, s))]
+    if not recs:
+        path.unlink(missing_ok=True)
+        return None
+    write_text_atomic(path, json.dumps(recs, indent=1))
+    return path
 
 
 def write_overviews(dataset: str | Path, split: str, count: int) -> list[Path]:
@@ -279,7 +335,8 @@ def write_overviews(dataset: str | Path, split: str, count: int) -> list[Path]:
     images = []
     for scene_id in bop.scene_ids(dataset, split):
         sdir = bop.scene_dir(dataset, split, scene_id)
-        images += [(scene_id, im_id) for im_id in sorted(bop.read_scene_gt(sdir / "scene_gt.json"))]
+        images += [(scene_id, im_id) for im_id in sorted(bop.read_scene_gt(sdir / "scene_gt.json"))
+                   if not jobs.skip_path(dataset, split, scene_id, im_id).exists()]
     if count <= 0 or not images:
         return []
     m = min(count, len(images))
@@ -304,14 +361,14 @@ def write_overviews(dataset: str | Path, split: str, count: int) -> list[Path]:
 
 
 class _Work:
-    """Picklable job function carrying the overwrite flag into the workers."""
+    """Picklable job function carrying the overwrite and strict flags into the workers."""
 
-    def __init__(self, overwrite: bool):
-        self.overwrite = overwrite
+    def __init__(self, overwrite: bool, strict: bool):
+        self.overwrite, self.strict = overwrite, strict
 
-    def __call__(self, job: ImageJob) -> tuple[int, int]:
-        _STATE["overwrite"] = self.overwrite
+    def __call__(self, job: ImageJob) -> tuple[int, int, dict | None]:
+        _STATE.update(overwrite=self.overwrite, strict=self.strict)
         return complete_image(job)
 
 
-__all__ = ["plan_dataset", "run_dataset", "write_overviews", "DatasetPlan", "ImageJob", "TARGETS_NAME"]
+__all__ = ["plan_dataset", "run_dataset", "write_overviews", "DatasetPlan", "ImageJob", "TARGETS_NAME", "SKIPPED_NAME"]

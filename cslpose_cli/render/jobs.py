@@ -139,6 +139,24 @@ def read_record(path: Path) -> dict:
     return out
 
 
+def skip_path(dataset: str | Path, split: str, scene_id: int, im_id: int) -> Path:
+    """``SCENE/.cslpose_records/{im_id:06d}.skipped.json``: render-gt --dataset could not use the
+    image's files ({scene_id, im_id, path, reason}); it has no scene_gt_info entry."""
+    return record_path(dataset, split, scene_id, im_id).with_suffix(".skipped.json")
+
+
+def skip_records(scene_dir: Path) -> list[Path]:
+    """The skip records of a scene folder, sorted."""
+    d = Path(scene_dir) / RECORDS
+    return sorted(d.glob("*.skipped.json")) if d.is_dir() else []
+
+
+def skipped_images(scene_dir: Path) -> set[int]:
+    """im_ids that render-gt --dataset skipped in a scene (left out of scene_gt_info and targets;
+    the training data leaves them out too)."""
+    return {int(p.name.split(".")[0]) for p in skip_records(scene_dir)}
+
+
 def done_images(dataset: str | Path, split: str, scene_id: int) -> set[int]:
     d = bop.scene_dir(dataset, split, scene_id) / RECORDS
     if not d.is_dir():
