@@ -10,7 +10,7 @@ import typer
 from rich.table import Table
 
 from ..errors import CslposeError
-from ._common import console, handle_errors, warn
+from ._common import console, handle_errors, track, warn
 
 
 def parse_id_list(text: str, option: str) -> list[int]:
@@ -95,3 +95,49 @@ def import_cmd(
         for w in it.warnings:
             warn(f"{it.source}: {w}")
     console.print(f"Next: cslpose models info {out}")
+
+
+@models_app.command("random")
+@handle_errors
+def random_cmd(
+    count: int = typer.Argument(..., min=1, help="Number of parts to make (obj_ids 1..N)."),
+    out: Path = typer.Option(..., "--out", help="Dataset folder to write models/ into (created; rerun to resume)."),
+    seed: int = typer.Option(0, "--seed", help="Random seed: the parts are a function of it (and of N's range)."),
+    workers: int = typer.Option(0, "--workers", "-j", help="Worker processes (0 = one per core)."),
+    overview: int = typer.Option(24, "--overview", min=0, help="Write a picture of the first N parts to "
+                                 "OUT/models/overview.png (0: none)."),
+) -> None:
+    """Make random procedural CAD parts with known symmetry (for pretraining; never the built-in parts).
+
+    Shafts, bushings, bolt flanges, n-gon plates, holed plates and levers with steps, grooves,
+    chamfers, holes, bosses, ribs and lugs; symmetry drawn from a stated mix (continuous 25 %,
+    2-fold 20 %, 3-fold 10 %, 4-fold 15 %, 6-fold 10 %, none 20 %) about z, x, y or any axis,
+    sometimes off the model origin. Each part is verified as `models info --check` does and redrawn
+    when its mesh has another symmetry than the stated one. Writes OUT/models/ (obj_XXXXXX.ply,
+    models_info.json, random_parts.json with each part's family and symmetry).
+
+    Next: cslpose render-gt OUT/models --out OUT
+    """
+    from collections import Counter
+
+    from ..render.jobs import default_workers
+    from ..render.random_parts import MANIFEST, contact_sheet, write_random_parts
+
+    models = out / "models"
+    for _ in track(write_random_parts(count, out, seed, workers or default_workers()), "random parts", total=count):
+        pass
+    import json
+
+    parts = json.loads((models / MANIFEST).read_text(encoding="utf-8"))["parts"]
+    mix = Counter({0: "continuous", 1: "none"}.get(p["order"], f"{p['order']}-fold") for p in parts.values())
+    table = Table(title=f"{count} random parts (seed {seed}) in {models}")
+    for col in ("symmetry", "parts", "families"):
+        table.add_column(col)
+    for name in ("continuous", "2-fold", "3-fold", "4-fold", "6-fold", "none"):
+        fams = Counter(p["family"] for p in parts.values()
+                       if {0: "continuous", 1: "none"}.get(p["order"], f"{p['order']}-fold") == name)
+        table.add_row(name, str(mix.get(name, 0)), ", ".join(f"{f} {n}" for f, n in sorted(fams.items())))
+    console.print(table)
+    if overview:
+        console.print(f"overview: {contact_sheet(models, models / 'overview.png', overview)}")
+    console.print(f"Next: cslpose render-gt {models} --out {out}")
