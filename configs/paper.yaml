@@ -64,6 +64,8 @@ loss:
 train:
   method: csl                     # csl, or a baseline on plain object points: plain, pmos, imos
   share_objects: false            # false = one network per object (as the paper); true = one for all objects
+  init: scratch                   # start weights: scratch, trunk (the shipped pretrained trunk: its widths are
+                                  # configs/cpu.yaml's, not these) or a trunk/run folder or checkpoint.pt
   batch_size: 16                  # images per step and per process (torchrun: x the number of processes)
   lr: 0.0001                      # Adam learning rate
   lr_schedule: constant           # constant, or cosine: decay from lr to lr_final over all steps

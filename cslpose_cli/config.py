@@ -114,6 +114,8 @@ class LossConfig:
 class TrainConfig:
     method: Literal["csl", "plain", "pmos", "imos"] = _f("csl", help="csl or an object-coordinate baseline")
     share_objects: bool = _f(False, help="one network for all objects (default: one per object, as the paper)")
+    init: str = _f("scratch", help="start weights: scratch (random), trunk (the pretrained trunk that ships with "
+                   "cslpose) or a PATH (a trunk folder, a run folder or checkpoint.pt); the output layers start fresh")
     batch_size: int = _f(16, lo=1, help="images per step and process")
     lr: float = _f(1e-4, lo=0.0, lo_open=True)
     lr_schedule: Literal["constant", "cosine"] = _f(

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -43,6 +44,22 @@ def test_shared_objects_pick_their_own_output_slice():
     assert not torch.allclose(a * 100, b)  # different output convs, not only the scale
     both = model(torch.cat([x, x]), torch.tensor([0, 1]))["star"]
     assert torch.allclose(both[0], a[0], rtol=1e-4, atol=1e-3) and torch.allclose(both[1], b[0], rtol=1e-4, atol=1e-2)
+
+
+def test_per_object_outputs_equal_the_full_output_conv_sliced():
+    """A shared network computes only each sample's own object's output channels; they are the
+    full 1 x 1 conv's channels of that object (as if every object's maps had been computed)."""
+    model = build_model(dataclasses.replace(TINY, decoders="shared", context="add"), "csl", 7, [50.0] * 7).eval()
+    seen = {}
+    model.decoders["shared"].register_forward_hook(lambda m, i, o: seen.__setitem__("feat", o))
+    x, idx = torch.randn(3, 1, 32, 32), torch.tensor([6, 0, 3])
+    with torch.no_grad():
+        out = model(x, idx)
+        for h, c in model.heads.items():
+            full = model.outputs[h](seen["feat"]).view(3, 7, c, 16, 16)[torch.arange(3), idx]
+            if h in ("star", "dash"):
+                full = full * 50.0
+            assert torch.allclose(out[h], full, atol=1e-5), h
 
 
 def test_lecun_init_keeps_selu_activations_normalised():

@@ -26,6 +26,9 @@ def train_cmd(
                                             "(train.minutes): the step count is fixed from the speed of the first "
                                             "steps and kept on --resume."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in the out folder where it stopped."),
+    init: Optional[str] = typer.Option(None, "--init", help="Start weights (train.init): scratch; trunk (the "
+                                       "pretrained trunk shipped with cslpose, for configs/cpu.yaml's widths: best "
+                                       "for short CPU budgets); or a trunk folder, run folder or checkpoint.pt."),
     overrides: Optional[List[str]] = typer.Option(None, "--set", help="Override a key, e.g. --set train.batch_size=8 "
                                                   "(repeatable; the value is read as YAML)."),
 ) -> None:
@@ -33,6 +36,10 @@ def train_cmd(
 
     A pose config trains on a BOP split with encoded maps; a detector config (task: detect, e.g.
     configs/detect-cpu.yaml) on any BOP split with scene_gt_info and mask_visib.
+
+    Start weights (--init, train.init): scratch, or a pretrained trunk (encoder and decoder learnt on
+    random parts; only the per-object output layers start fresh) that reaches a given accuracy in
+    fewer minutes; see docs/train.md.
 
     One network per object by default (train.share_objects: true for one shared network). The run
     folder gets the resolved config.yaml, run.json, and per network checkpoint.pt, metrics.jsonl
@@ -56,6 +63,8 @@ def train_cmd(
         sets.append(f"data.dataset={dataset}")
     if minutes is not None:
         sets.append(f"train.minutes={minutes}")
+    if init is not None:
+        sets.append(f"train.init={init}")
     from ..config import load_yaml
     from ..detect.config import is_detect_config
 

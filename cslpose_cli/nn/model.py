@@ -234,9 +234,13 @@ class CslNet(nn.Module):
             if self.coords:
                 feat = torch.cat([feat, _coord_grid(feat)], dim=1)
             with torch.autocast(image.device.type, enabled=False):  # outputs in fp32 under bf16 autocast
-                y = self.outputs[h](feat.float())
-            if self.n_objects > 1:
-                y = y.view(B, self.n_objects, c, *y.shape[-2:])[torch.arange(B, device=y.device), obj_index]
+                if self.n_objects > 1:  # only each sample's own object's slice (many objects: no (B, n c) maps)
+                    conv = self.outputs[h]
+                    w = conv.weight.view(self.n_objects, c, -1)[obj_index]  # (B, c, C_in)
+                    y = torch.einsum("bkhw,bck->bchw", feat.float(), w) + conv.bias.view(self.n_objects, c)[
+                        obj_index][:, :, None, None]
+                else:
+                    y = self.outputs[h](feat.float())
             if h in COORD_HEADS:
                 y = y * self.coord_scale_mm[obj_index].view(B, 1, 1, 1)
             out[h] = y

@@ -46,6 +46,7 @@ from .loop import (Dist, Job, Progress, StopTraining, check_run_folder, lr_at, r
                    resolve_precision, setup_distributed)
 from .model import CslNet, build_model
 from .run import checkpoint_path, metrics_path, network_name, read_checkpoint, spec_to_dict, write_run_info
+from .trunk import Trunk, read_trunk, resolve_init
 
 #: Keys that may differ between a run's saved config and the config it is resumed with.
 RESUMABLE_CHANGES = {"out", "data.workers", "data.prefetch", "data.cache", "data.cache_dir", "train.device",
@@ -118,6 +119,10 @@ def _train_all(cfg: TrainRunConfig, dist: Dist, resume: bool, progress: Progress
     else:
         scales = coord_scales(instances, specs, method)
 
+    init = resolve_init(cfg.train.init)
+    trunk = read_trunk(init) if init is not None else None
+    if trunk is not None:
+        trunk.check_fits(cfg.model)  # before anything is written
     groups = [obj_ids] if cfg.train.share_objects else [[o] for o in obj_ids]
     names = [network_name(g, cfg.train.share_objects) for g in groups]
 
@@ -129,6 +134,7 @@ def _train_all(cfg: TrainRunConfig, dist: Dist, resume: bool, progress: Progress
     budgets = read_budgets(out) if resume else {}
     info = {"method": method, "share_objects": cfg.train.share_objects, "input_size": cfg.crop.input_size,
             "output_size": cfg.crop.input_size // 2, "precision": precision,
+            "init": trunk.info if trunk is not None else {"init": "scratch"},
             "networks": [{"name": n, "objects": g, "symmetries": {str(o): spec_to_dict(specs[o]) for o in g},
                           "coord_scale_mm": [scales[o] for o in g], **({"budget": budgets[n]} if n in budgets else {})}
                          for n, g in zip(names, groups)]}
@@ -148,7 +154,8 @@ def _train_all(cfg: TrainRunConfig, dist: Dist, resume: bool, progress: Progress
     results = []
     for index, (name, group, entry) in enumerate(zip(names, groups, info["networks"])):
         insts = [i for i in instances if i.obj_id in set(group)]
-        net = _Network(cfg, dist, name, index, len(groups), group, insts, specs, scales, precision, progress, validate)
+        net = _Network(cfg, dist, name, index, len(groups), group, insts, specs, scales, precision, progress, validate,
+                       trunk)
         done = net.run(resume, entry.get("budget"), lambda b, e=entry: record_budget(e, b))
         results.append(TrainedNetwork(name, group, net.model, done.step, done.total_steps, done.finished, done.val))
     return results
@@ -158,7 +165,8 @@ class _Network(Job):
     """One pose network's training: model, optimizer, crops, the step with its losses, validation."""
 
     def __init__(self, cfg: TrainRunConfig, dist: Dist, name: str, index: int, count: int, obj_ids: list[int],
-                 instances, specs, scales, precision: str, progress: Progress | None, validate: Validate | None):
+                 instances, specs, scales, precision: str, progress: Progress | None, validate: Validate | None,
+                 trunk: Trunk | None = None):
         self.cfg, self.dist, self.name, self.index, self.count = cfg, dist, name, index, count
         self.obj_ids, self.specs, self.scales = obj_ids, specs, scales
         self.precision, self.progress, self.validator = precision, progress, validate
@@ -168,6 +176,8 @@ class _Network(Job):
         self.ckpt_file, self.metrics_file = checkpoint_path(out, name), metrics_path(out, name)
         torch.manual_seed(cfg.train.seed)
         self.model = build_model(cfg.model, self.method, len(obj_ids), [scales[o] for o in obj_ids])
+        if trunk is not None:
+            trunk.apply(self.model)  # encoder, decoder(s), context; the output layers stay fresh
         self.model = self.model.to(dist.device).to(memory_format=torch.channels_last)
         self.opt = self.new_optimizer(self.model.parameters())
         self.ds = CropDataset(instances, obj_ids, specs, self.method, cfg.data, cfg.crop, cfg.augment, cfg.train.seed)
