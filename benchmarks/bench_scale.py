@@ -91,23 +91,25 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--sizes", default="1000,10000")
     ap.add_argument("--root", type=Path, default=REPO / "bench-scale")
+    ap.add_argument("--stages", default="infer,eval", help="which commands to measure (the other's figures are kept)")
     a = ap.parse_args()
+    stages = set(a.stages.split(","))
     src = base(a.root)
-    rows = []
+    path = REPO / "docs" / "results" / "bench_scale.json"
+    rows = {r["images"]: r for r in (json.loads(path.read_text()) if path.is_file() else [])}
     for n in (int(v) for v in a.sizes.split(",")):
         ds = grown(src, a.root, n)
         out = a.root / f"out{n}"
-        t_inf, rss_inf = measured("infer", "--dataset", ds, "--split", "test", "--from-maps", ds, "--out", out)
-        (csv,) = out.glob("*.csv")
-        t_ev, rss_ev = measured("eval", csv, "--dataset", ds, "--split", "test", "-j", "1", "--out", out)
-        row = {"images": n, "infer_s_per_image": round(t_inf / n, 4), "infer_peak_gb": round(rss_inf, 3),
-               "eval_s_per_image": round(t_ev / n, 4), "eval_peak_gb": round(rss_ev, 3)}
+        row = rows.setdefault(n, {"images": n})
+        if "infer" in stages:
+            t_inf, rss_inf = measured("infer", "--dataset", ds, "--split", "test", "--from-maps", ds, "--out", out)
+            row.update(infer_s_per_image=round(t_inf / n, 4), infer_peak_gb=round(rss_inf, 3))
+        if "eval" in stages:
+            (csv,) = out.glob("*.csv")
+            t_ev, rss_ev = measured("eval", csv, "--dataset", ds, "--split", "test", "-j", "1", "--out", out)
+            row.update(eval_s_per_image=round(t_ev / n, 4), eval_peak_gb=round(rss_ev, 3))
         print(json.dumps(row), flush=True)
-        rows.append(row)
-    path = REPO / "docs" / "results" / "bench_scale.json"
-    old = [r for r in (json.loads(path.read_text()) if path.is_file() else []) if r["images"] not in
-           {r["images"] for r in rows}]
-    path.write_text(json.dumps(sorted(old + rows, key=lambda r: r["images"]), indent=1) + "\n")
+        path.write_text(json.dumps([rows[k] for k in sorted(rows)], indent=1) + "\n")
 
 
 if __name__ == "__main__":

@@ -19,6 +19,8 @@ given star/dash maps (e.g. those ``encode`` wrote from ground truth) without a n
 
 from __future__ import annotations
 
+import json
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,6 +30,7 @@ import numpy as np
 
 from . import bop, maps
 from .errors import CslposeError, FormatError, GeometryError
+from .fileio import file_mode
 from .geometry import destar, refine_pose, solve_pnp_ransac
 from .geometry.camera import check_K, pixel_grid
 from .geometry.symmetry import SymmetrySpec
@@ -494,10 +497,60 @@ def check_camera(K: np.ndarray, source: str) -> np.ndarray:
         raise FormatError(str(err), path=source) from None
 
 
-def collect(results: Iterable[tuple[list[Estimate], list[Skip]]]) -> tuple[list[Estimate], list[Skip]]:
-    ests: list[Estimate] = []
-    skips: list[Skip] = []
-    for e, s in results:
-        ests += e
-        skips += s
-    return ests, skips
+class ResultsWriter:
+    """Streams a split's results, image by image in (scene, image) order, into the BOP results CSV
+    and the poses.json beside it, so memory does not grow with the number of images.
+
+    Both are written to temporary files and renamed by :meth:`commit` (nothing appears before, and
+    :meth:`abort` leaves nothing); poses.json is ``{"schema": "cslpose.poses/1", "estimates":
+    [...], "skipped": [...]}`` with one estimate per line. Kept in memory: the skips, counts and
+    the per-stage timing sums. ``keep``: also keep the estimates (for overlays).
+    """
+
+    def __init__(self, csv_path: Path, poses_path: Path, keep: bool = False):
+        import tempfile
+
+        self.csv_path, self.poses_path = Path(csv_path), Path(poses_path)
+        self.csv_path.parent.mkdir(parents=True, exist_ok=True)
+        self._files = []
+        for final in (self.csv_path, self.poses_path):
+            fd, tmp = tempfile.mkstemp(prefix=f".{final.stem}.", suffix=".tmp", dir=final.parent)
+            self._files.append((open(fd, "w", encoding="utf-8"), Path(tmp), final))
+        self._csv, self._poses = self._files[0][0], self._files[1][0]
+        self._csv.write(bop.RESULTS_HEADER + "\n")
+        self._poses.write('{"schema": "cslpose.poses/1", "estimates": [\n')
+        self.count, self.skips, self.kept = 0, [], [] if keep else None
+        self.timing_sums: dict[str, list[float]] = {}  # stage -> [sum s, count]
+
+    def add(self, ests: list[Estimate], skips: list[Skip]) -> None:
+        """One image's estimates (any order: written sorted by obj_id, then score high to low) and skips."""
+        ests = sorted(ests, key=lambda e: (e.scene_id, e.im_id, e.obj_id, -e.score))
+        self._csv.write(bop.format_results([bop.PoseEstimate(e.scene_id, e.im_id, e.obj_id, e.score, e.R, e.t, e.time)
+                                            for e in ests], header=False))
+        for e in ests:
+            self._poses.write(("" if self.count == 0 else ",\n") + json.dumps(e.as_dict()))
+            self.count += 1
+            for k, v in e.timings.items():
+                acc = self.timing_sums.setdefault(k, [0.0, 0])
+                acc[0] += v
+                acc[1] += 1
+        self.skips += skips
+        if self.kept is not None:
+            self.kept += ests
+
+    def commit(self) -> None:
+        self._poses.write("\n], \"skipped\": [\n" + ",\n".join(json.dumps(s.as_dict()) for s in self.skips) + "\n]}\n")
+        for f, tmp, final in self._files:
+            f.close()
+            os.chmod(tmp, file_mode())
+            os.replace(tmp, final)
+
+    def abort(self) -> None:
+        for f, tmp, _ in self._files:
+            f.close()
+            tmp.unlink(missing_ok=True)
+
+    def mean_ms(self) -> dict[str, float]:
+        """Mean time per detection of each stage that ran (crop, network, destar, pnp), ms."""
+        return {k: 1e3 * self.timing_sums[k][0] / self.timing_sums[k][1] for k in ("crop", "network", "destar", "pnp")
+                if self.timing_sums.get(k, [0, 0])[1]}

@@ -52,42 +52,47 @@ def skip_from_dict(d: dict) -> Skip:
 
 
 class ProgressLog:
-    """The finished images of one infer run (see the module docstring)."""
+    """The finished images of one infer run (see the module docstring). Only where each image's
+    line starts is kept in memory; :meth:`get` reads an image's results back."""
 
     def __init__(self, path: Path, key: str):
         self.path, self.key = Path(path), key
-        self.done: dict[tuple[int, int], tuple[list[Estimate], list[Skip]]] = {}
+        self.done: dict[tuple[int, int], int] = {}  # (scene_id, im_id) -> byte offset of its line
         self.restarted = False
-        lines = self.path.read_text(encoding="utf-8").splitlines() if self.path.is_file() else []
-        header = _load(lines[0]) if lines else None
-        if header is not None and header.get("schema") == SCHEMA and header.get("key") == key:
-            for line in lines[1:]:
-                row = _load(line)
-                if row is None:
-                    break  # torn by a kill: that image is redone
-                self.done[(int(row["scene_id"]), int(row["im_id"]))] = (
-                    [estimate_from_dict(e) for e in row["estimates"]], [skip_from_dict(s) for s in row["skipped"]])
-            self._rewrite()  # drop a torn tail before appending
-        else:
-            self.restarted = bool(lines)
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            self.path.write_text(json.dumps({"schema": SCHEMA, "key": key}) + "\n", encoding="utf-8")
-
-    def _rewrite(self) -> None:
-        tmp = self.path.with_name(self.path.name + ".tmp")
-        with open(tmp, "w", encoding="utf-8") as f:
-            f.write(json.dumps({"schema": SCHEMA, "key": self.key}) + "\n")
-            for (scene_id, im_id), (ests, skips) in self.done.items():
-                f.write(_line(scene_id, im_id, ests, skips))
-        os.replace(tmp, self.path)
+        header = None
+        if self.path.is_file():
+            with open(self.path, "rb") as f:
+                first = f.readline()
+                header = _load(first)
+                if header is not None and header.get("schema") == SCHEMA and header.get("key") == key:
+                    end = f.tell()
+                    for line in iter(f.readline, b""):
+                        row = _load(line) if line.endswith(b"\n") else None
+                        if row is None:
+                            break  # torn by a kill: that image is redone
+                        self.done[(int(row["scene_id"]), int(row["im_id"]))] = end
+                        end = f.tell()
+                    os.truncate(self.path, end)  # drop a torn tail before appending
+                    return
+                self.restarted = first != b""
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.path.write_text(json.dumps({"schema": SCHEMA, "key": key}) + "\n", encoding="utf-8")
 
     def record(self, scene_id: int, im_id: int, ests: list[Estimate], skips: list[Skip]) -> None:
         """Append one finished image (flushed to the disk before returning)."""
-        self.done[(scene_id, im_id)] = (ests, skips)
-        with open(self.path, "a", encoding="utf-8") as f:
-            f.write(_line(scene_id, im_id, ests, skips))
+        with open(self.path, "ab") as f:
+            offset = f.tell()
+            f.write(_line(scene_id, im_id, ests, skips).encode("utf-8"))
             f.flush()
             os.fsync(f.fileno())
+        self.done[(scene_id, im_id)] = offset
+
+    def get(self, scene_id: int, im_id: int) -> tuple[list[Estimate], list[Skip]]:
+        """The recorded (estimates, skips) of a finished image."""
+        with open(self.path, "rb") as f:
+            f.seek(self.done[(scene_id, im_id)])
+            row = json.loads(f.readline())
+        return [estimate_from_dict(e) for e in row["estimates"]], [skip_from_dict(s) for s in row["skipped"]]
 
     def remove(self) -> None:
         self.path.unlink(missing_ok=True)
@@ -98,8 +103,8 @@ def _line(scene_id: int, im_id: int, ests: list[Estimate], skips: list[Skip]) ->
                        "skipped": [s.as_dict() for s in skips]}) + "\n"
 
 
-def _load(line: str) -> dict | None:
+def _load(line: str | bytes) -> dict | None:
     try:
         return json.loads(line)
-    except json.JSONDecodeError:
+    except ValueError:  # JSONDecodeError, or bytes that are not UTF-8
         return None

@@ -90,9 +90,11 @@ def infer_cmd(
     if from_maps is not None:
         if dataset is None:
             raise FormatError("--from-maps needs --dataset (for the cameras)")
-        jobs_iter = core.infer_from_maps(from_maps, dataset, split, cfg, use_depth=use_depth, shard=shard_kn)
-        ests, skips = core.collect(track(jobs_iter, "decoding maps"))
+        results = track(core.infer_from_maps(from_maps, dataset, split, cfg, use_depth=use_depth, shard=shard_kn),
+                        "decoding maps")
         stem = core.results_name(dataset, split, name)[:-4]
+        if shard_kn is not None:
+            stem += f"_shard{shard_kn[0]}of{shard_kn[1]}"
     else:
         if (detections is None) == (detector is None):
             raise FormatError("give --detections DETS.json (BOP default-detection JSON) or --detector DET_RUN")
@@ -115,6 +117,7 @@ def infer_cmd(
             stem = f"{name}_{image.stem.replace('_', '-')}-image"
         else:
             raise FormatError("give an IMAGE or --dataset DATASET (see cslpose infer --help)")
+        del dets  # the jobs hold what is needed
         if detections is not None:  # after the cheap checks
             predictor = core.NetworkPredictor(model, onnx=onnx, device=device, threads=threads)
         maps_writer = _maps_writer(out / "maps" / split, predictor) if save_maps else None
@@ -136,34 +139,35 @@ def infer_cmd(
                 res = core.infer_image(job, predictor, cfg, save_maps=maps_writer(job) if maps_writer else None,
                                        skip_unreadable=True)
                 progress.record(job.scene_id, job.im_id, *res)
-                return res
 
-            list(track(map(run, todo), "inferring", total=len(todo)))
-            ests, skips = core.collect(progress.done[(j.scene_id, j.im_id)] for j in jobs)
+            for _ in track(map(run, todo), "inferring", total=len(todo)):
+                pass
+            results = (progress.get(j.scene_id, j.im_id) for j in jobs)  # read back one image at a time
         else:
-            ests, skips = core.collect(core.infer_image(job, predictor, cfg, save_maps=maps_writer(job) if maps_writer
-                                                        else None) for job in jobs)
+            results = (core.infer_image(job, predictor, cfg, save_maps=maps_writer(job) if maps_writer else None)
+                       for job in jobs)
+    out.mkdir(parents=True, exist_ok=True)
+    csv_path = out / f"{stem}.csv"
+    writer = core.ResultsWriter(csv_path, out / f"{stem}.poses.json", keep=vis)
+    try:
+        for ests_i, skips_i in results:
+            writer.add(ests_i, skips_i)
+    except BaseException:
+        writer.abort()
+        raise
+    skips = writer.skips
     bad_images = sorted({(s.scene_id, s.im_id): s.reason for s in skips if s.image}.items())
     if bad_images and strict:
+        writer.abort()
         if progress is not None:
             progress.remove()
         (scene_id, im_id), reason = bad_images[0]
         raise FormatError(f"{len(bad_images)} image(s) could not be used (--strict); first: scene {scene_id} "
                           f"image {im_id}: {reason}")
-    if from_maps is not None and shard_kn is not None:
-        stem += f"_shard{shard_kn[0]}of{shard_kn[1]}"
-    out.mkdir(parents=True, exist_ok=True)
-    ests.sort(key=lambda e: (e.scene_id, e.im_id, e.obj_id, -e.score))
-    csv_path = out / f"{stem}.csv"
-    bop.write_results(csv_path, [bop.PoseEstimate(e.scene_id, e.im_id, e.obj_id, e.score, e.R, e.t, e.time)
-                                 for e in ests])
-    from ..fileio import write_text_atomic
-
-    write_text_atomic(out / f"{stem}.poses.json", json.dumps(
-        {"schema": "cslpose.poses/1", "estimates": [e.as_dict() for e in ests],
-         "skipped": [s.as_dict() for s in skips]}, indent=1))
+    writer.commit()
     if progress is not None:
         progress.remove()  # the outputs are complete
+    ests = writer.kept
     if vis:
         if dataset is not None:
             cams = core.SplitCameras(dataset, split)
@@ -189,10 +193,8 @@ def infer_cmd(
         warn(f"... and {len(det_skips) - 10} more skipped detections (see {stem}.poses.json)")
     if bad_images:
         warn(f"{len(bad_images)} image(s) skipped, see {out / (stem + '.poses.json')}")
-    times = [e.timings for e in ests]
-    mean_ms = {k: 1e3 * float(np.mean([t[k] for t in times if k in t])) for k in ("crop", "network", "destar", "pnp")
-               if any(k in t for t in times)}
-    console.print(f"{len(ests)} poses, {len(skips)} skipped -> {csv_path}")
+    mean_ms = writer.mean_ms()
+    console.print(f"{writer.count} poses, {len(skips)} skipped -> {csv_path}")
     if mean_ms:
         console.print("mean per detection: " + ", ".join(f"{k} {v:.1f} ms" for k, v in mean_ms.items()))
 

@@ -1,0 +1,140 @@
+"""Transfer of the pretrained trunk: csl from the trunk against csl from scratch, same recipe, data
+and wall time, on the 6-DoF benchmark's objects (built-in 1, 2, 4, which pretraining never saw).
+
+    .venv/bin/python benchmarks/trunk.py                                # budgets 5,10,20,30 (+ scratch 60)
+    .venv/bin/python benchmarks/trunk.py --budgets 5,10 --scratch-extra ""
+    .venv/bin/python benchmarks/trunk.py --report-only
+
+For every budget B a `trunk` and a `scratch` training of `configs/cpu.yaml` (`--minutes B`,
+`train.init` set) run side by side with one torch thread each, so both get the same share of the
+machine; then `cslpose infer` (RGB and RGB-D, the benchmark's jittered GT boxes) and `cslpose eval`
+on its test split (scratch runs are `benchmarks/sixdof.py`'s csl runs: the same command, so
+either script reuses the other's). Writes docs/results/trunk.md and docs/results/trunk.json (a list of {"init",
+"minutes", "steps", "input", "AR", "AR_discrete", "AR_continuous", "val_star_ratio"}). The data
+are `benchmarks/sixdof.py`'s (made on first use); a rerun skips finished steps and resumes trainings.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+from pathlib import Path
+
+from sixdof import (ANALYSIS_MARK, ROOT, _command_lines, _finished, _row, cslpose, cslpose_parallel, last_validation,
+                    prepare_data)
+
+INITS = ("trunk", "scratch")
+
+
+def run_dir(work: Path, init: str, minutes: float) -> Path:
+    """Scratch runs are benchmarks/sixdof.py's csl runs (the same command), shared with its report."""
+    return work / ("runs/csl" if init == "scratch" else "trunk-runs/trunk") + f"-{minutes:g}min"
+
+
+def results_dir(work: Path, init: str, minutes: float, inp: str) -> tuple[Path, str]:
+    """(folder, results name) of a run's infer + eval: sixdof.py's for scratch."""
+    if init == "scratch":
+        return work / "results" / f"csl-{minutes:g}min-{inp}", f"csl{minutes:g}min{'-rgbd' if inp == 'rgbd' else ''}"
+    return work / "trunk-results" / f"trunk-{minutes:g}min-{inp}", f"trunk{minutes:g}min{'-rgbd' if inp == 'rgbd' else ''}"
+
+
+def train_command(args, init: str, minutes: float, run: Path, data: Path) -> list:
+    sets = ["train.method=csl", "val.split=val_synth", f"data.objects=[{args.objects}]", "train.threads=1",
+            *([f"train.init={init}"] if init != "scratch" else []), *args.overrides]
+    cmd = ["train", (ROOT / "configs" / "cpu.yaml").resolve(), "--out", run, "--dataset", data, "--minutes", minutes,
+           *(x for kv in sets for x in ("--set", kv))]
+    return cmd + (["--resume"] if (run / "run.json").exists() else [])
+
+
+def collect(work: Path, runs) -> list[dict]:
+    out = []
+    for init, b in runs:
+        run = run_dir(work, init, b)
+        if not (run / "run.json").is_file():
+            continue
+        val = last_validation(run) or {}
+        for inp in ("rgb", "rgbd"):
+            files = sorted(results_dir(work, init, b, inp)[0].glob("*_scores_bop19.json"))
+            if not files:
+                continue
+            s = json.loads(files[0].read_text())
+            cls = s.get("recall_per_symmetry_class", {})
+            out.append({"init": init, "minutes": b, "steps": val.get("steps"), "input": inp,
+                        "AR": round(s["bop19_average_recall"], 4),
+                        "AR_discrete": round(cls.get("discrete", {}).get("ar", float("nan")), 4),
+                        "AR_continuous": round(cls.get("continuous", {}).get("ar", float("nan")), 4),
+                        "val_star_ratio": val.get("star_ratio"), "val_seg_iou": val.get("seg_iou")})
+    return out
+
+
+def write_report(args, work: Path, log: Path, runs) -> None:
+    rows = collect(work, runs)
+    out = Path(args.out)
+    out.with_suffix(".json").write_text(json.dumps(rows, indent=1) + "\n")
+    head = ["init", "input", "minutes", "steps", "AR", "AR discrete", "AR continuous", "held-out star / const",
+            "held-out seg IoU"]
+    table = [_row(head), _row(["---"] * len(head))]
+    for r in sorted(rows, key=lambda r: (r["minutes"], INITS.index(r["init"]), r["input"])):
+        table.append(_row([r["init"], "RGB-D" if r["input"] == "rgbd" else "RGB", f"{r['minutes']:g}", r["steps"],
+                           *(f"{r[k]:.3f}" for k in ("AR", "AR_discrete", "AR_continuous")), r["val_star_ratio"],
+                           r["val_seg_iou"]]))
+    trunk = json.loads((ROOT / "cslpose_cli" / "data" / "trunk" / "trunk.json").read_text())
+    src = trunk["source"]
+    lines = ["# Pretrained trunk: transfer to unseen objects", "",
+             f"csl with `configs/cpu.yaml` on the built-in objects {args.objects} (never in pretraining), the "
+             "6-DoF benchmark's data (`benchmarks/sixdof.py`: 2,000 training images, `val_synth`, 60 test images, GT "
+             "visible boxes with a 5 % jitter), one network per object; `train.init: trunk` (the shipped trunk) "
+             "against `train.init: scratch` at equal wall time, the two trainings of a budget side by side with "
+             "one torch thread each. The trunk: `configs/pretrain-cpu.yaml`, one network shared by "
+             f"{src.get('objects')} random parts (`{src.get('dataset')}`, split `{src.get('split')}`), step "
+             f"{src.get('step')}" + (f", {src['cpu_hours']:g} CPU hours" if src.get("cpu_hours") is not None else "")
+             + f", fingerprint `{trunk['fingerprint'][:12]}`. `held-out star / const` is the last validation's star "
+             "error as a fraction of the best constant output's. Figures also in `docs/results/trunk.json`.", "",
+             *table, "", "## Machine and commands", "",
+             f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}. Reproduce: "
+             "`.venv/bin/python benchmarks/trunk.py`, which ran (wall time of each; a rerun skips finished steps):",
+             "", "```", *_command_lines(log), "```", ""]
+    old = out.read_text(encoding="utf-8") if out.is_file() else ""
+    lines += [ANALYSIS_MARK, old.split(ANALYSIS_MARK, 1)[1].lstrip("\n") if ANALYSIS_MARK in old else ""]
+    out.write_text("\n".join(lines))
+    print("\n".join(table))
+    print(f"-> {out}, {out.with_suffix('.json')}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--work", type=Path, default=ROOT / "bench-sixdof")
+    ap.add_argument("--budgets", default="5,10,20,30")
+    ap.add_argument("--scratch-extra", default="60", help="budgets for scratch only")
+    ap.add_argument("--objects", default="1,2,4")
+    ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
+    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "results" / "trunk.md")
+    ap.add_argument("--report-only", action="store_true")
+    args = ap.parse_args()
+    budgets = [float(b) for b in args.budgets.split(",") if b]
+    extra = [float(b) for b in args.scratch_extra.split(",") if b]
+    work, data = args.work.resolve(), args.work.resolve() / "data"
+    log = work / "trunk-commands.jsonl"
+    runs = [(i, b) for b in budgets for i in INITS] + [("scratch", b) for b in extra if b not in budgets]
+    if not args.report_only:
+        prepare_data(data, log)
+        todo = [train_command(args, i, b, run_dir(work, i, b), data) for i, b in runs
+                if not _finished(run_dir(work, i, b))]
+        cslpose_parallel(todo, log, 2)
+        for init, b in runs:
+            for inp in ("rgb", "rgbd"):
+                res, name = results_dir(work, init, b, inp)
+                csv = res / f"{name}_data-test.csv"
+                if not csv.exists():
+                    cslpose("infer", "--dataset", data, "--split", "test", "--detections", data / "dets.json",
+                            "--model", run_dir(work, init, b), "--out", res, "--name", name,
+                            *(["--use-depth"] if inp == "rgbd" else []), log=log)
+                if not (res / f"{csv.stem}_scores_bop19.json").exists():
+                    cslpose("eval", csv, "--dataset", data, "--split", "test", "--out", res, log=log)
+    write_report(args, work, log, runs)
+
+
+if __name__ == "__main__":
+    main()
