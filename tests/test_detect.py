@@ -109,7 +109,7 @@ def test_training_writes_a_run_folder(det_run):
 def test_resume_gives_the_uninterrupted_weights(data, det_run, tmp_path):
     from cslpose_cli.detect.config import load_detect_config
     from cslpose_cli.detect.train import train_detector
-    from cslpose_cli.nn.train import StopTraining
+    from cslpose_cli.nn.loop import StopTraining
 
     cfg = load_detect_config(_config(tmp_path, data), [f"out={tmp_path / 'killed'}"])
 

@@ -15,7 +15,8 @@ from cslpose_cli.nn import data as D
 from cslpose_cli.nn.losses import SymmetryTable, compute_losses
 from cslpose_cli.nn.model import build_model
 from cslpose_cli.nn.run import load_run, read_checkpoint
-from cslpose_cli.nn.train import StopTraining, lr_at, train
+from cslpose_cli.nn.loop import StopTraining
+from cslpose_cli.nn.train import lr_at, train
 
 torch.set_num_threads(1)  # 2 OpenMP threads on the shared 2-core machine were many times slower
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"

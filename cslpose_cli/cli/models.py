@@ -121,22 +121,20 @@ def random_cmd(
     from collections import Counter
 
     from ..render.jobs import default_workers
-    from ..render.random_parts import MANIFEST, contact_sheet, write_random_parts
+    import json
+
+    from ..render.random_parts import CLASS_MIX, MANIFEST, class_name, contact_sheet, write_random_parts
 
     models = out / "models"
     for _ in track(write_random_parts(count, out, seed, workers or default_workers()), "random parts", total=count):
         pass
-    import json
-
-    parts = json.loads((models / MANIFEST).read_text(encoding="utf-8"))["parts"]
-    mix = Counter({0: "continuous", 1: "none"}.get(p["order"], f"{p['order']}-fold") for p in parts.values())
+    parts = json.loads((models / MANIFEST).read_text(encoding="utf-8"))["parts"].values()
     table = Table(title=f"{count} random parts (seed {seed}) in {models}")
     for col in ("symmetry", "parts", "families"):
         table.add_column(col)
-    for name in ("continuous", "2-fold", "3-fold", "4-fold", "6-fold", "none"):
-        fams = Counter(p["family"] for p in parts.values()
-                       if {0: "continuous", 1: "none"}.get(p["order"], f"{p['order']}-fold") == name)
-        table.add_row(name, str(mix.get(name, 0)), ", ".join(f"{f} {n}" for f, n in sorted(fams.items())))
+    for order in sorted(CLASS_MIX, key=lambda o: (o == 1, o)):  # continuous, 2-6-fold, none
+        fams = Counter(p["family"] for p in parts if p["order"] == order)
+        table.add_row(class_name(order), str(sum(fams.values())), ", ".join(f"{f} {n}" for f, n in sorted(fams.items())))
     console.print(table)
     if overview:
         console.print(f"overview: {contact_sheet(models, models / 'overview.png', overview)}")

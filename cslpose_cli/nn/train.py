@@ -42,8 +42,8 @@ from .cache import open_or_build
 from .curves import plot_training
 from .data import CropDataset, coord_scales, index_instances, make_loader, object_symmetries
 from .losses import SymmetryTable, compute_losses
-from .loop import (Dist, Job, Progress, StopTraining, check_run_folder, lr_at, read_budgets,  # noqa: F401
-                   resolve_precision, setup_distributed)
+from .loop import (Dist, Job, Progress, check_run_folder, lr_at, read_budgets, resolve_precision,
+                   setup_distributed)
 from .model import CslNet, build_model
 from .run import checkpoint_path, metrics_path, network_name, read_checkpoint, spec_to_dict, write_run_info
 from .trunk import Trunk, read_trunk, resolve_init

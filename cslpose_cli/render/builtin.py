@@ -252,9 +252,14 @@ def builtin_object(obj_id: int) -> BuiltinObject:
 
 def builtin_model_info(obj: BuiltinObject, mesh=None) -> ModelInfo:
     """models_info entry of a part: BOP diameter and extents, symmetries in BOP's convention."""
-    mesh = obj.mesh() if mesh is None else mesh
+    return model_info_of(obj.mesh() if mesh is None else mesh, obj.symmetry)
+
+
+def model_info_of(mesh, symmetry: SymmetrySpec) -> ModelInfo:
+    """models_info entry of a mesh with a known symmetry: BOP diameter and extents, the symmetry in
+    BOP's convention (rounded to 1e-12, so files show 0 and 1 as such)."""
     info = basic_model_info(np.asarray(mesh.vertices))
-    disc, cont = spec_to_bop(obj.symmetry)
+    disc, cont = spec_to_bop(symmetry)
     clean = lambda a: np.round(np.asarray(a, float), 12) + 0.0  # noqa: E731  (no -0.0 or 1e-16 noise)
     info.symmetries_discrete = [clean(M) for M in disc]
     info.symmetries_continuous = [(clean(a), clean(o)) for a, o in cont]
@@ -284,4 +289,5 @@ def write_builtin(out_dir: str | Path, *, obj_ids: list[int] | None = None) -> P
     return out
 
 
-__all__ = ["BuiltinObject", "builtin_objects", "builtin_object", "builtin_model_info", "write_builtin", "SECTIONS"]
+__all__ = ["BuiltinObject", "builtin_objects", "builtin_object", "builtin_model_info", "model_info_of", "write_builtin",
+           "SECTIONS"]

@@ -38,9 +38,8 @@ import numpy as np
 
 from ..bop import ModelInfo, model_path, write_model, write_models_info
 from ..fileio import write_text_atomic
-from ..geometry.mesh import basic_model_info
-from ..geometry.symmetry import SymmetrySpec, spec_to_bop
-from .builtin import SECTIONS, _box, _plate, _revolve, _rotation, _translation, _union
+from ..geometry.symmetry import SymmetrySpec
+from .builtin import SECTIONS, _box, _plate, _revolve, _rotation, _translation, _union, model_info_of
 
 CLASS_MIX = {0: 0.25, 2: 0.20, 3: 0.10, 4: 0.15, 6: 0.10, 1: 0.20}  # order -> share (0 continuous, 1 none)
 AXIS_MIX = {"z": 0.5, "x or y": 0.2, "any": 0.3}
@@ -63,12 +62,7 @@ class RandomPart:
 
     def model_info(self) -> ModelInfo:
         """models_info entry: BOP diameter and extents, the symmetry in BOP's convention."""
-        info = basic_model_info(np.asarray(self.mesh.vertices))
-        disc, cont = spec_to_bop(self.symmetry)
-        clean = lambda a: np.round(np.asarray(a, float), 9) + 0.0  # noqa: E731
-        info.symmetries_discrete = [clean(M) for M in disc]
-        info.symmetries_continuous = [(clean(a), clean(o)) for a, o in cont]
-        return info
+        return model_info_of(self.mesh, self.symmetry)
 
     def manifest_entry(self) -> dict:
         s = self.symmetry
@@ -144,7 +138,7 @@ def _boss(rng, r: float, h: float):
 
 def _bolt_flange(rng, R, n: int):
     t = R * rng.uniform(0.15, 0.35)
-    disc = _bushing_disc(rng, R, t)
+    disc = _disc(rng, R, t)
     rc = R * rng.uniform(0.55, 0.8)
     kind = rng.choice(["bosses", "ribs", "lugs"])
     pieces = []
@@ -167,7 +161,7 @@ def _bolt_flange(rng, R, n: int):
     return _union(disc, *pieces)
 
 
-def _bushing_disc(rng, R, t):
+def _disc(rng, R, t):
     """A flat revolved disc 0..t (bored or not), chamfered on its top edge only."""
     c = min(R * rng.uniform(0.02, 0.08), 0.4 * t)
     if rng.random() < 0.5:
@@ -398,9 +392,9 @@ def _noop() -> None:
     pass
 
 
-def symmetry_text(spec: SymmetrySpec) -> str:
-    """"continuous", "4-fold", "none" (short, for tables and pictures)."""
-    return {0: "continuous", 1: "none"}.get(spec.order, f"{spec.order}-fold")
+def class_name(order: int) -> str:
+    """A symmetry order as a class name: "continuous" (0), "none" (1), "4-fold"."""
+    return {0: "continuous", 1: "none"}.get(order, f"{order}-fold")
 
 
 def contact_sheet(models_dir: str | Path, path: str | Path, count: int = 24, tile: int = 160) -> Path:
@@ -431,7 +425,7 @@ def contact_sheet(models_dir: str | Path, path: str | Path, count: int = 24, til
         t = np.array([0.0, 0.0, 1.4 * d]) - R @ c
         img = r.render_scene(K, [Instance(obj_id, R, t)], shade=True).gray
         e = manifest[str(obj_id)]
-        label = f"{obj_id} {e['family']}, " + ({0: "cont.", 1: "none"}.get(e["order"], f"{e['order']}-fold"))
+        label = f"{obj_id} {e['family']}, {class_name(e['order'])}"
         img = img.copy()
         cv2.putText(img, label, (3, tile - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.36, 255, 1, cv2.LINE_AA)
         y, x = divmod(k, cols)
@@ -440,5 +434,5 @@ def contact_sheet(models_dir: str | Path, path: str | Path, count: int = 24, til
     return Path(path)
 
 
-__all__ = ["RandomPart", "draw_part", "verified_part", "write_random_parts", "contact_sheet", "symmetry_text",
+__all__ = ["RandomPart", "draw_part", "verified_part", "write_random_parts", "contact_sheet", "class_name",
            "CLASS_MIX", "MANIFEST"]
