@@ -90,3 +90,35 @@ def test_progress_of_other_inputs_is_not_reused(rendered8, tmp_path, cli):
     assert "starting afresh" in proc.stderr
     poses = json.loads(next(out.glob("*.poses.json")).read_text())
     assert any(e["im_id"] == 0 for e in poses["estimates"] + poses["skipped"])  # redone, not taken from the stale file
+
+
+def test_progress_log_keeps_offsets_reads_back_exactly_and_drops_a_torn_tail(tmp_path):
+    import numpy as np
+
+    from cslpose_cli.infer import Estimate, Skip
+    from cslpose_cli.resume import ProgressLog
+
+    rng = np.random.default_rng(0)
+
+    def est(im_id, k):
+        return Estimate(1, im_id, 3, k, float(rng.random()), np.linalg.qr(rng.normal(size=(3, 3)))[0],
+                        rng.normal(size=3) * 100, rng.normal(size=(6, 6)), 50, 40, 0.1, {"pnp": 0.002})
+
+    path = tmp_path / "p.progress.jsonl"
+    log = ProgressLog(path, "key1")
+    written = {im: ([est(im, 0), est(im, 1)], [Skip(1, im, 3, 2, "too few pixels")]) for im in range(3)}
+    for im, (e, s) in written.items():
+        log.record(1, im, e, s)
+    with open(path, "a") as f:
+        f.write('{"scene_id": 1, "im_id": 3, "estim')  # a kill in the middle of a line
+    again = ProgressLog(path, "key1")
+    assert sorted(again.done) == [(1, 0), (1, 1), (1, 2)] and not again.restarted
+    assert all(isinstance(v, int) for v in again.done.values())  # offsets, not results, in memory
+    for im, (e, s) in written.items():
+        got_e, got_s = again.get(1, im)
+        assert [x.as_dict() for x in got_e] == [x.as_dict() for x in e]
+        assert [x.as_dict() for x in got_s] == [x.as_dict() for x in s]
+    again.record(1, 3, [est(3, 0)], [])  # appended after the torn tail was dropped
+    assert sorted(ProgressLog(path, "key1").done) == [(1, 0), (1, 1), (1, 2), (1, 3)]
+    other = ProgressLog(path, "key2")
+    assert other.restarted and not other.done
