@@ -52,6 +52,7 @@ model:
   coords: false                   # give the network each pixel's crop position (CoordConv) at its input and outputs
   context: add                    # global context of the whole crop: none, add (at the bottleneck) or film
                                   # (gain and offset of the decoder output per channel)
+  shared_outputs: false           # with share_objects: one 1x1 output layer for all objects instead of a slice each
 
 loss:
   coord: l1                       # l1 (absolute, as the toy study) or l2 (squared error, as the authors' 6-DoF code)

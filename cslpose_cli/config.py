@@ -97,6 +97,9 @@ class ModelConfig:
     context: Literal["none", "add", "film"] = _f(
         "none", help="global context from the pooled deepest features: added at the bottleneck, or as a "
         "per-channel gain and offset (FiLM) of the decoder output")
+    shared_outputs: bool = _f(False, help="a network shared by several objects: one 1 x 1 output layer for all of "
+                              "them (their coordinates still in units of each one's size) instead of a slice each; "
+                              "for pretraining on many parts, each seen rarely")
 
 
 @dataclass

@@ -62,6 +62,17 @@ def test_per_object_outputs_equal_the_full_output_conv_sliced():
             assert torch.allclose(out[h], full, atol=1e-5), h
 
 
+def test_shared_outputs_serve_every_object_with_its_own_scale():
+    cfg = dataclasses.replace(TINY, decoders="shared", shared_outputs=True)
+    model = build_model(cfg, "csl", 500, [10.0 + k for k in range(500)]).eval()
+    assert model.outputs["star"].out_channels == 3 and model.outputs["seg"].out_channels == 1
+    x = torch.randn(1, 1, 32, 32).expand(2, 1, 32, 32)
+    with torch.no_grad():
+        out = model(x, torch.tensor([0, 490]))
+    assert torch.allclose(out["seg"][0], out["seg"][1])  # one layer for all
+    assert torch.allclose(out["star"][1] / 500.0, out["star"][0] / 10.0, rtol=1e-4, atol=1e-6)  # scaled per object
+
+
 def test_lecun_init_keeps_selu_activations_normalised():
     torch.manual_seed(0)
     model = build_model(ModelConfig(), "csl")

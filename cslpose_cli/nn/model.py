@@ -147,7 +147,8 @@ def _coord_grid(x: torch.Tensor) -> torch.Tensor:
 
 class CslNet(nn.Module):
     """Encoder, one decoder per head (``decoders: separate``, as the authors) or one shared decoder,
-    and a linear 1 x 1 output per head (and per object when ``n_objects > 1``).
+    and a linear 1 x 1 output per head (and per object when ``n_objects > 1``, unless
+    ``shared_outputs``: then one for all objects, whose coordinates are still scaled per object).
 
     coord_scale_mm: (n_objects,) mm per output unit of the coordinate heads.
     """
@@ -157,6 +158,7 @@ class CslNet(nn.Module):
         super().__init__()
         self.heads = dict(heads)
         self.n_objects = int(n_objects)
+        self.n_slices = 1 if cfg.shared_outputs else self.n_objects  # output slices: one per object, or one for all
         self.cfg_context = cfg.context
         self.encoder = Encoder(cfg)
         names = list(self.heads)
@@ -168,7 +170,7 @@ class CslNet(nn.Module):
         self.coords = cfg.coords
         for h in names:
             dec = self.decoders[h] if h in self.decoders else self.decoders["shared"]
-            self.outputs[h] = nn.Conv2d(dec.out_channels + (2 if cfg.coords else 0), self.heads[h] * self.n_objects, 1)
+            self.outputs[h] = nn.Conv2d(dec.out_channels + (2 if cfg.coords else 0), self.heads[h] * self.n_slices, 1)
         # Global context (the object's rotation is a property of the whole crop): the mean of the
         # deepest features through two 1 x 1 convs, added back at the bottleneck ("add"), or giving
         # a per-channel gain and offset of every decoder's output features ("film": a linear map of
@@ -192,7 +194,7 @@ class CslNet(nn.Module):
             for h, bias in (("w", [0.1, 0.0, 0.0, 0.1]), ("depth_w", [0.02])):
                 if h in self.outputs:
                     self.outputs[h].weight.mul_(0.01)
-                    self.outputs[h].bias.copy_(torch.tensor(bias * self.n_objects))
+                    self.outputs[h].bias.copy_(torch.tensor(bias * self.n_slices))
         scale = torch.as_tensor(coord_scale_mm if coord_scale_mm is not None else [100.0] * self.n_objects,
                                 dtype=torch.float32)
         if scale.shape != (self.n_objects,):
@@ -234,10 +236,10 @@ class CslNet(nn.Module):
             if self.coords:
                 feat = torch.cat([feat, _coord_grid(feat)], dim=1)
             with torch.autocast(image.device.type, enabled=False):  # outputs in fp32 under bf16 autocast
-                if self.n_objects > 1:  # only each sample's own object's slice (many objects: no (B, n c) maps)
+                if self.n_slices > 1:  # only each sample's own object's slice (many objects: no (B, n c) maps)
                     conv = self.outputs[h]
-                    w = conv.weight.view(self.n_objects, c, -1)[obj_index]  # (B, c, C_in)
-                    y = torch.einsum("bkhw,bck->bchw", feat.float(), w) + conv.bias.view(self.n_objects, c)[
+                    w = conv.weight.view(self.n_slices, c, -1)[obj_index]  # (B, c, C_in)
+                    y = torch.einsum("bkhw,bck->bchw", feat.float(), w) + conv.bias.view(self.n_slices, c)[
                         obj_index][:, :, None, None]
                 else:
                     y = self.outputs[h](feat.float())
