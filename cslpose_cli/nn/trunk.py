@@ -47,11 +47,6 @@ def architecture(cfg: ModelConfig) -> dict:
     return {k: d[k] for k in ARCH_KEYS}
 
 
-def trunk_state(model: torch.nn.Module) -> dict[str, torch.Tensor]:
-    """The trunk's tensors of a CslNet (copies on the CPU)."""
-    return {k: v.detach().cpu().clone() for k, v in model.state_dict().items() if k.startswith(TRUNK_PREFIXES)}
-
-
 def fingerprint(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
@@ -65,7 +60,8 @@ def save_trunk(out_dir: str | Path, state: dict[str, torch.Tensor], model_cfg: M
     with atomic_path(pt) as tmp:
         torch.save({"schema": TRUNK_SCHEMA, "model": architecture(model_cfg), "state": state}, tmp)
     meta = {"schema": TRUNK_SCHEMA, "model": architecture(model_cfg), "input_size": int(input_size),
-            "parameters": int(sum(v.numel() for k, v in state.items() if not k.endswith("num_batches_tracked"))),
+            "parameters": int(sum(v.numel() for k, v in state.items()
+                                  if "running_" not in k and not k.endswith("num_batches_tracked"))),
             "fingerprint": fingerprint(pt), "source": source}
     write_text_atomic(out / "trunk.json", json.dumps(meta, indent=1) + "\n")
     return out
@@ -187,4 +183,4 @@ def resolve_init(init: str) -> Path | None:
 
 
 __all__ = ["ARCH_KEYS", "TRUNK_SCHEMA", "Trunk", "architecture", "builtin_trunk_dir", "read_trunk", "resolve_init",
-           "save_trunk", "trunk_state"]
+           "save_trunk", "trunk_from_run"]
