@@ -30,7 +30,7 @@ INITS = ("trunk", "scratch")
 
 def run_dir(work: Path, init: str, minutes: float) -> Path:
     """Scratch runs are benchmarks/sixdof.py's csl runs (the same command), shared with its report."""
-    return work / ("runs/csl" if init == "scratch" else "trunk-runs/trunk") + f"-{minutes:g}min"
+    return work / (("runs/csl" if init == "scratch" else "trunk-runs/trunk") + f"-{minutes:g}min")
 
 
 def results_dir(work: Path, init: str, minutes: float, inp: str) -> tuple[Path, str]:

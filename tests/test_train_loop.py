@@ -144,6 +144,21 @@ def test_resume_after_an_interruption_gives_the_same_weights(dataset, tmp_path):
     assert train(cfg_b, resume=True)[0].step == 5
 
 
+def test_a_run_saved_before_a_key_existed_resumes_with_its_default(tmp_path):
+    """A run folder from an earlier cslpose lacks keys added since (train.init, model.shared_outputs):
+    they count as their defaults, which is how that run trained."""
+    from cslpose_cli.config import to_dict
+    from cslpose_cli.nn.loop import check_resume_config
+
+    cfg = load_train_config(CONFIGS / "cpu.yaml")
+    saved = to_dict(cfg)
+    del saved["train"]["init"], saved["model"]["shared_outputs"]
+    check_resume_config(saved, cfg, tmp_path / "config.yaml", set())
+    with pytest.raises(ConfigError, match="train.init"):
+        check_resume_config(saved, load_train_config(CONFIGS / "cpu.yaml", ["train.init=trunk"]),
+                            tmp_path / "config.yaml", set())
+
+
 def test_minutes_fix_the_step_count_once_and_resume_keeps_it(dataset, tmp_path):
     over = ["train.minutes=0.15", "train.pretrain=1", "train.finetune=3", "train.checkpoint_every=2",
             "data.objects=[2]", "val.every=0", "train.lr_schedule=cosine", "train.decay_start=0.5"]

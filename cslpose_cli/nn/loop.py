@@ -105,8 +105,11 @@ def check_run_folder(out: Path, cfg, resume: bool, resumable: set[str]) -> None:
 
 
 def check_resume_config(saved: dict, cfg, path: Path, resumable: set[str]) -> None:
-    """ConfigError unless the config ``cfg`` equals the run's ``saved`` one outside ``resumable`` keys."""
+    """ConfigError unless the config ``cfg`` equals the run's ``saved`` one outside ``resumable`` keys.
+    A key the saved config lacks (added by a later cslpose) counts with its default value, the
+    behaviour the run was trained with."""
     a, b = _flat(saved), _flat(to_dict(cfg))
+    a = {**{k: v for k, v in _flat(to_dict(type(cfg)())).items() if k not in a}, **a}
     diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k) and k not in resumable)
     if diff:
         raise ConfigError(f"the config differs from the run's saved config in {', '.join(diff)}; resume with "
