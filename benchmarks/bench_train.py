@@ -100,7 +100,7 @@ def measure(config: str, overrides: list[str], args, ddp: int = 0) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         sets = [f"data.dataset={root}", f"out={tmp}/run", "train.unit=steps", f"train.pretrain={args.steps}",
                 f"train.finetune={args.steps}", "train.log_every=5", f"data.objects={args.objects}",
-                "train.checkpoint_every=100000", "val.every=0", "train.minutes=0", *overrides]
+                "train.checkpoint_every=100000", "val.every=0", "train.minutes=0", "train.init=scratch", *overrides]
         cfg = load_train_config(config, sets)
         sampler = PeakSampler()
         sampler.start()

@@ -103,7 +103,7 @@ def main() -> None:
             run = run_dir(work, name, args.minutes)
             if _finished(run):
                 continue
-            sets = ["data.objects=[1,2,4]", "val.split=val_synth", f"val.every={args.val_every}",
+            sets = ["data.objects=[1,2,4]", "val.split=val_synth", f"val.every={args.val_every}", "train.init=scratch",
                     *(["train.threads=1"] if args.parallel > 1 else []), *([] if name.startswith("final") else BASE),
                     *VARIANTS[name][1]]
             todo.append(["train", ROOT / "configs" / "cpu.yaml", "--out", run, "--dataset", data, "--minutes",

@@ -102,7 +102,7 @@ def prepare_data(data: Path, log: Path, *, train_images: int = 2000, test_images
 
 def train_command(preset: Path, method: str, minutes: float, run: Path, data: Path, args) -> list:
     """`cslpose train` of one method and budget (resumes an existing run)."""
-    sets = [f"train.method={method}", "val.split=val_synth", *args.overrides]
+    sets = [f"train.method={method}", "val.split=val_synth", "train.init=scratch", *args.overrides]  # all from scratch
     if args.objects:
         sets.append(f"data.objects=[{args.objects}]")
     if args.parallel > 1:

@@ -41,8 +41,8 @@ def results_dir(work: Path, init: str, minutes: float, inp: str) -> tuple[Path, 
 
 
 def train_command(args, init: str, minutes: float, run: Path, data: Path) -> list:
-    sets = ["train.method=csl", "val.split=val_synth", f"data.objects=[{args.objects}]", "train.threads=1",
-            *([f"train.init={init}"] if init != "scratch" else []), *args.overrides]
+    sets = ["train.method=csl", "val.split=val_synth", "train.init=" + init, f"data.objects=[{args.objects}]",
+            "train.threads=1", *args.overrides]
     cmd = ["train", (ROOT / "configs" / "cpu.yaml").resolve(), "--out", run, "--dataset", data, "--minutes", minutes,
            *(x for kv in sets for x in ("--set", kv))]
     return cmd + (["--resume"] if (run / "run.json").exists() else [])

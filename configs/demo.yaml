@@ -67,8 +67,8 @@ train:
   method: csl                     # csl, or a baseline on plain object points: plain, pmos, imos
   share_objects: false            # one network per object, as the paper (true = one for all objects); with
                                   # --minutes the objects share the time
-  init: scratch                   # start weights: scratch (random), trunk (the pretrained trunk shipped with
-                                  # cslpose) or a PATH (trunk folder, run folder, checkpoint.pt); see docs/train.md
+  init: scratch                   # start weights: scratch (random); the shipped trunk has configs/cpu.yaml's widths,
+                                  # not these; or a PATH (trunk folder, run folder, checkpoint.pt); see docs/train.md
   batch_size: 16                  # images per step and per process (torchrun: x the number of processes)
   lr: 0.003                       # Adam learning rate (after the warm-up)
   lr_schedule: cosine             # constant, or cosine: decay from lr to lr_final from decay_start on
