@@ -146,17 +146,17 @@ def test_resume_after_an_interruption_gives_the_same_weights(dataset, tmp_path):
 
 def test_a_run_saved_before_a_key_existed_resumes_with_its_default(tmp_path):
     """A run folder from an earlier cslpose lacks keys added since (train.init, model.shared_outputs):
-    they count as their defaults, which is how that run trained."""
+    they count as their defaults (scratch, false), which is how that run trained; today's cpu.yaml
+    starts from the trunk, so resuming such a run with it is the usual config-differs error."""
     from cslpose_cli.config import to_dict
     from cslpose_cli.nn.loop import check_resume_config
 
-    cfg = load_train_config(CONFIGS / "cpu.yaml")
+    cfg = load_train_config(CONFIGS / "cpu.yaml", ["train.init=scratch"])
     saved = to_dict(cfg)
     del saved["train"]["init"], saved["model"]["shared_outputs"]
     check_resume_config(saved, cfg, tmp_path / "config.yaml", set())
     with pytest.raises(ConfigError, match="train.init"):
-        check_resume_config(saved, load_train_config(CONFIGS / "cpu.yaml", ["train.init=trunk"]),
-                            tmp_path / "config.yaml", set())
+        check_resume_config(saved, load_train_config(CONFIGS / "cpu.yaml"), tmp_path / "config.yaml", set())
 
 
 def test_minutes_fix_the_step_count_once_and_resume_keeps_it(dataset, tmp_path):
