@@ -102,6 +102,8 @@ def test_cli_deterministic_resumable_and_checked(tmp_path):
     assert res.exit_code == 0, res.output
     for name in ["models_info.json", MANIFEST] + [f"obj_{i:06d}.ply" for i in range(1, 5)]:
         assert (a / "models" / name).read_bytes() == (b / "models" / name).read_bytes(), name
+    res = runner.invoke(app, ["models", "random", "4", "--out", str(a), "--seed", "5", "-j", "1"])
+    assert res.exit_code == 1 and "holds parts of seed 4" in res.output and "Traceback" not in res.output
     manifest = json.loads((a / "models" / MANIFEST).read_text())
     assert manifest["seed"] == 4 and sorted(manifest["parts"]) == [str(i) for i in range(1, 5)]
     other = draw_part(5, 0).mesh

@@ -37,6 +37,7 @@ from typing import Iterator
 import numpy as np
 
 from ..bop import ModelInfo, model_path, write_model, write_models_info
+from ..errors import FormatError, GeometryError
 from ..fileio import write_text_atomic
 from ..geometry.symmetry import SymmetrySpec
 from .builtin import SECTIONS, _box, _plate, _revolve, _rotation, _translation, _union, model_info_of
@@ -321,7 +322,6 @@ def draw_part(seed: int, index: int, attempt: int = 1, order: int | None = None)
 def verified_part(seed: int, index: int, order: int | None = None) -> RandomPart:
     """The first draw of part ``index`` whose mesh has exactly its stated symmetry group (the check
     of `cslpose models info --check`). GeometryError after MAX_ATTEMPTS failed draws."""
-    from ..errors import GeometryError
     from ..symmetry_detect import check_mesh
 
     for attempt in range(1, MAX_ATTEMPTS + 1):
@@ -338,7 +338,7 @@ def _work(args: tuple[int, int, str]) -> tuple[int, dict]:
     part = verified_part(seed, index)
     d = Path(models_dir)
     write_model(model_path(d, part.obj_id), part.mesh)
-    rec = {"info": _info_json(part.model_info()), "part": part.manifest_entry()}
+    rec = {"seed": seed, "info": _info_json(part.model_info()), "part": part.manifest_entry()}
     write_text_atomic(_record_path(d, part.obj_id), json.dumps(rec))
     return part.obj_id, rec
 
@@ -375,6 +375,9 @@ def write_random_parts(n: int, out_dir: str | Path, seed: int, workers: int = 1)
         rp = _record_path(models, index + 1)
         if rp.is_file() and model_path(models, index + 1).is_file():
             records[index + 1] = json.loads(rp.read_text(encoding="utf-8"))
+            if records[index + 1].get("seed") != seed:
+                raise FormatError(f"holds parts of seed {records[index + 1].get('seed')}, not {seed}: choose another "
+                                  "--out (or the same seed to resume)", path=models)
         else:
             todo.append((seed, index, str(models)))
     for obj_id in records:
