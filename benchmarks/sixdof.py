@@ -151,16 +151,20 @@ def main() -> None:
         cslpose_parallel(todo, log, args.parallel)
         for m, b in runs:
             for inp in inputs:
-                res = work / "results" / f"{m}-{b:g}min-{inp}"
-                name = f"{m}{b:g}min{'-rgbd' if inp == 'rgbd' else ''}"
-                csv = res / f"{name}_data-test.csv"
-                if not csv.exists():
-                    cslpose("infer", "--dataset", data, "--split", "test", "--detections", data / "dets.json",
-                            "--model", run_dir(work, m, b), "--out", res, "--name", name,
-                            *(["--use-depth"] if inp == "rgbd" else []), log=log)
-                if not (res / f"{csv.stem}_scores_bop19.json").exists():
-                    cslpose("eval", csv, "--dataset", data, "--split", "test", "--out", res, log=log)
+                infer_and_score(run_dir(work, m, b), data, work / "results" / f"{m}-{b:g}min-{inp}",
+                                f"{m}{b:g}min{'-rgbd' if inp == 'rgbd' else ''}", inp, log)
     write_report(args, work, log, runs)
+
+
+def infer_and_score(run: Path, data: Path, res: Path, name: str, inp: str, log: Path) -> None:
+    """`cslpose infer` of a run on the test split (the jittered GT boxes; RGB or RGB-D) and `cslpose
+    eval` of its results into ``res``; each step skipped when its output exists."""
+    csv = res / f"{name}_data-test.csv"
+    if not csv.exists():
+        cslpose("infer", "--dataset", data, "--split", "test", "--detections", data / "dets.json", "--model", run,
+                "--out", res, "--name", name, *(["--use-depth"] if inp == "rgbd" else []), log=log)
+    if not (res / f"{csv.stem}_scores_bop19.json").exists():
+        cslpose("eval", csv, "--dataset", data, "--split", "test", "--out", res, log=log)
 
 
 def run_dir(work: Path, method: str, minutes: float) -> Path:

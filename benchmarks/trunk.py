@@ -22,8 +22,8 @@ import os
 import platform
 from pathlib import Path
 
-from sixdof import (ANALYSIS_MARK, ROOT, _command_lines, _finished, _row, cslpose, cslpose_parallel, last_validation,
-                    prepare_data)
+from sixdof import (ANALYSIS_MARK, ROOT, _command_lines, _finished, _row, cslpose_parallel, infer_and_score,
+                    last_validation, prepare_data)
 
 INITS = ("trunk", "scratch")
 
@@ -125,14 +125,7 @@ def main() -> None:
         cslpose_parallel(todo, log, 2)
         for init, b in runs:
             for inp in ("rgb", "rgbd"):
-                res, name = results_dir(work, init, b, inp)
-                csv = res / f"{name}_data-test.csv"
-                if not csv.exists():
-                    cslpose("infer", "--dataset", data, "--split", "test", "--detections", data / "dets.json",
-                            "--model", run_dir(work, init, b), "--out", res, "--name", name,
-                            *(["--use-depth"] if inp == "rgbd" else []), log=log)
-                if not (res / f"{csv.stem}_scores_bop19.json").exists():
-                    cslpose("eval", csv, "--dataset", data, "--split", "test", "--out", res, log=log)
+                infer_and_score(run_dir(work, init, b), data, *results_dir(work, init, b, inp), inp, log)
     write_report(args, work, log, runs)
 
 
