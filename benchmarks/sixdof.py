@@ -84,12 +84,16 @@ def cslpose_parallel(commands: list[list], log: Path, parallel: int) -> None:
 
 
 def prepare_data(data: Path, log: Path, *, train_images: int = 2000, test_images: int = 60,
-                 objects: str = "1,2,4", jitter: float = 0.05) -> None:
+                 objects: str = "1,2,4", jitter: float = 0.05, random_parts: tuple[int, int] | None = None) -> None:
     """The benchmark's dataset: train_synth, val_synth (held-out validation), test (3-5 objects per
-    image), the csl maps of the first two, and the test detections (GT boxes with a jitter)."""
+    image), the csl maps of the first two, and the test detections (GT boxes with a jitter). The
+    models are the built-in objects, or ``random_parts`` = (count, seed) parts of `cslpose models random`."""
     obj = ["--objects", objects] if objects else []
     if not (data / "models" / "models_info.json").is_file():
-        cslpose("models", "builtin", data, log=log)
+        if random_parts:
+            cslpose("models", "random", random_parts[0], "--out", data, "--seed", random_parts[1], log=log)
+        else:
+            cslpose("models", "builtin", data, log=log)
     for split, n, seed, extra in (("train_synth", train_images, 1, []), ("val_synth", 200, 500, []),
                                   ("test", test_images, 1000, ["--objects-per-image", "3-5"])):
         cslpose("render-gt", data / "models", "--out", data, "--split", split, "-n", n, "--size", "400x300",

@@ -4,6 +4,7 @@ and wall time, on the 6-DoF benchmark's objects (built-in 1, 2, 4, which pretrai
     .venv/bin/python benchmarks/trunk.py                                # budgets 5,10,20,30 (+ scratch 60)
     .venv/bin/python benchmarks/trunk.py --budgets 5,10 --scratch-extra ""
     .venv/bin/python benchmarks/trunk.py --report-only
+    .venv/bin/python benchmarks/trunk.py --random-parts 3:2026 --budgets 10,30 --scratch-extra ""   # a second unseen set
 
 For every budget B a `trunk` and a `scratch` training of `configs/cpu.yaml` (`--minutes B`,
 `train.init` set) run side by side with one torch thread each, so both get the same share of the
@@ -12,6 +13,10 @@ on its test split (scratch runs are `benchmarks/sixdof.py`'s csl runs: the same 
 either script reuses the other's). Writes docs/results/trunk.md and docs/results/trunk.json (a list of {"init",
 "minutes", "steps", "input", "AR", "AR_discrete", "AR_continuous", "val_star_ratio"}). The data
 are `benchmarks/sixdof.py`'s (made on first use); a rerun skips finished steps and resumes trainings.
+Rows of the report's JSON whose runs are not in the working folder (an earlier machine's) are kept,
+so budgets can be added a few at a time. `--random-parts N:SEED` measures on a second object set
+instead: N parts of `cslpose models random` with a seed pretraining never used (its own working
+folder and report, docs/results/trunk-random.md).
 """
 
 from __future__ import annotations
@@ -22,6 +27,7 @@ import os
 import platform
 from pathlib import Path
 
+from cslpose_cli.render.random_parts import MANIFEST, class_name
 from sixdof import (ANALYSIS_MARK, ROOT, _command_lines, _finished, _row, cslpose_parallel, infer_and_score,
                     last_validation, prepare_data)
 
@@ -41,8 +47,9 @@ def results_dir(work: Path, init: str, minutes: float, inp: str) -> tuple[Path, 
 
 
 def train_command(args, init: str, minutes: float, run: Path, data: Path) -> list:
-    sets = ["train.method=csl", "val.split=val_synth", "train.init=" + init, f"data.objects=[{args.objects}]",
-            "train.threads=1", *args.overrides]
+    sets = ["train.method=csl", "val.split=val_synth", "train.init=" + init, "train.threads=1", *args.overrides]
+    if args.objects:
+        sets.append(f"data.objects=[{args.objects}]")
     cmd = ["train", (ROOT / "configs" / "cpu.yaml").resolve(), "--out", run, "--dataset", data, "--minutes", minutes,
            *(x for kv in sets for x in ("--set", kv))]
     return cmd + (["--resume"] if (run / "run.json").exists() else [])
@@ -55,6 +62,7 @@ def collect(work: Path, runs) -> list[dict]:
         if not (run / "run.json").is_file():
             continue
         val = last_validation(run) or {}
+        start = json.loads((run / "run.json").read_text()).get("init", {})
         for inp in ("rgb", "rgbd"):
             files = sorted(results_dir(work, init, b, inp)[0].glob("*_scores_bop19.json"))
             if not files:
@@ -65,13 +73,22 @@ def collect(work: Path, runs) -> list[dict]:
                         "AR": round(s["bop19_average_recall"], 4),
                         "AR_discrete": round(cls.get("discrete", {}).get("ar", float("nan")), 4),
                         "AR_continuous": round(cls.get("continuous", {}).get("ar", float("nan")), 4),
-                        "val_star_ratio": val.get("star_ratio"), "val_seg_iou": val.get("seg_iou")})
+                        "val_star_ratio": val.get("star_ratio"), "val_seg_iou": val.get("seg_iou"),
+                        "trunk_fingerprint": start.get("fingerprint", "")[:12] or None})
     return out
 
 
+def merged(new: list[dict], old_json: Path) -> list[dict]:
+    """``new`` rows plus the rows of ``old_json`` (an earlier report) that ``new`` does not replace."""
+    key = lambda r: (r["init"], r["minutes"], r["input"])  # noqa: E731
+    done = {key(r) for r in new}
+    old = json.loads(old_json.read_text()) if old_json.is_file() else []
+    return new + [r for r in old if key(r) not in done]
+
+
 def write_report(args, work: Path, log: Path, runs) -> None:
-    rows = collect(work, runs)
     out = Path(args.out)
+    rows = merged(collect(work, runs), out.with_suffix(".json"))
     out.with_suffix(".json").write_text(json.dumps(rows, indent=1) + "\n")
     head = ["init", "input", "minutes", "steps", "AR", "AR discrete", "AR continuous", "held-out star / const",
             "held-out seg IoU"]
@@ -82,8 +99,17 @@ def write_report(args, work: Path, log: Path, runs) -> None:
                            r["val_seg_iou"]]))
     trunk = json.loads((ROOT / "cslpose_cli" / "data" / "trunk" / "trunk.json").read_text())
     src = trunk["source"]
+    if args.random_parts:
+        n, seed = args.random_parts
+        parts = json.loads((work / "data" / "models" / MANIFEST).read_text())["parts"]
+        kinds = ", ".join(f"obj {k}: {e['family']}, {class_name(e['order'])}"
+                          for k, e in sorted(parts.items(), key=lambda kv: int(kv[0])))
+        objects = (f"{n} random parts (`cslpose models random {n} --seed {seed}`, a seed pretraining never used; "
+                   f"{kinds}), data made as")
+    else:
+        objects = f"the built-in objects {args.objects} (never in pretraining), the"
     lines = ["# Pretrained trunk: transfer to unseen objects", "",
-             f"csl with `configs/cpu.yaml` on the built-in objects {args.objects} (never in pretraining), the "
+             f"csl with `configs/cpu.yaml` on {objects} "
              "6-DoF benchmark's data (`benchmarks/sixdof.py`: 2,000 training images, `val_synth`, 60 test images, GT "
              "visible boxes with a 5 % jitter), one network per object; `train.init: trunk` (the shipped trunk) "
              "against `train.init: scratch` at equal wall time, the two trainings of a budget side by side with "
@@ -91,10 +117,11 @@ def write_report(args, work: Path, log: Path, runs) -> None:
              f"{src.get('objects')} random parts (`{src.get('dataset')}`, split `{src.get('split')}`), step "
              f"{src.get('step')}" + (f", {src['cpu_hours']:g} CPU hours" if src.get("cpu_hours") is not None else "")
              + f", fingerprint `{trunk['fingerprint'][:12]}`. `held-out star / const` is the last validation's star "
-             "error as a fraction of the best constant output's. Figures also in `docs/results/trunk.json`.", "",
+             f"error as a fraction of the best constant output's. Figures also in `{out.with_suffix('.json').name}`; "
+             "rows whose runs were not in this working folder are kept from it.", "",
              *table, "", "## Machine and commands", "",
              f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}. Reproduce: "
-             "`.venv/bin/python benchmarks/trunk.py`, which ran (wall time of each; a rerun skips finished steps):",
+             f"`.venv/bin/python benchmarks/trunk.py{' --random-parts %d:%d' % args.random_parts if args.random_parts else ''}`, which ran (wall time of each; a rerun skips finished steps):",
              "", "```", *_command_lines(log), "```", ""]
     old = out.read_text(encoding="utf-8") if out.is_file() else ""
     lines += [ANALYSIS_MARK, old.split(ANALYSIS_MARK, 1)[1].lstrip("\n") if ANALYSIS_MARK in old else ""]
@@ -105,21 +132,27 @@ def write_report(args, work: Path, log: Path, runs) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--work", type=Path, default=ROOT / "bench-sixdof")
+    ap.add_argument("--work", type=Path, help="working folder (default bench-sixdof, bench-trunk-random)")
     ap.add_argument("--budgets", default="5,10,20,30")
     ap.add_argument("--scratch-extra", default="60", help="budgets for scratch only")
-    ap.add_argument("--objects", default="1,2,4")
+    ap.add_argument("--objects", default="1,2,4", help="built-in obj_ids")
+    ap.add_argument("--random-parts", metavar="N:SEED", type=lambda t: tuple(int(x) for x in t.split(":")),
+                    help="a second object set: N parts of `cslpose models random --seed SEED` (instead of --objects)")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
-    ap.add_argument("--out", type=Path, default=ROOT / "docs" / "results" / "trunk.md")
+    ap.add_argument("--out", type=Path, help="report (default docs/results/trunk.md, trunk-random.md)")
     ap.add_argument("--report-only", action="store_true")
     args = ap.parse_args()
+    if args.random_parts:
+        args.objects = ""
+    args.work = args.work or ROOT / ("bench-trunk-random" if args.random_parts else "bench-sixdof")
+    args.out = args.out or ROOT / "docs" / "results" / ("trunk-random.md" if args.random_parts else "trunk.md")
     budgets = [float(b) for b in args.budgets.split(",") if b]
     extra = [float(b) for b in args.scratch_extra.split(",") if b]
     work, data = args.work.resolve(), args.work.resolve() / "data"
     log = work / "trunk-commands.jsonl"
     runs = [(i, b) for b in budgets for i in INITS] + [("scratch", b) for b in extra if b not in budgets]
     if not args.report_only:
-        prepare_data(data, log)
+        prepare_data(data, log, objects=args.objects, random_parts=args.random_parts)
         todo = [train_command(args, i, b, run_dir(work, i, b), data) for i, b in runs
                 if not _finished(run_dir(work, i, b))]
         cslpose_parallel(todo, log, 2)
