@@ -211,10 +211,12 @@ def test_worker_processes_give_the_same_errors(data, tmp_path, monkeypatch):
     path = tmp_path / "w_x-test.csv"
     bop.write_results(path, ests)
     ds = load_dataset(root, "test")
-    one = evaluate(path, ds, EvalConfig(workers=1))
+    errs1, errs2 = [], []
+    one = evaluate(path, ds, EvalConfig(workers=1), on_scene=lambda r: errs1.extend(r.errors))
     monkeypatch.setattr(workers, "PAIRS_PER_WORKER", 1)  # share even this tiny job between 2 processes
-    two = evaluate(path, ds, EvalConfig(workers=2))
-    for e1, e2 in zip(one.errors, two.errors):
+    evaluate(path, ds, EvalConfig(workers=2), on_scene=lambda r: errs2.extend(r.errors))
+    assert len(errs1) == len(errs2) == len(ds.targets)
+    for e1, e2 in zip(errs1, errs2):
         assert np.array_equal(e1.mssd, e2.mssd) and np.array_equal(e1.mspd, e2.mspd)
         assert np.array_equal(e1.vsd, e2.vsd)
     assert 0 < one.scores["bop19_average_recall_vsd"] < 1
@@ -262,9 +264,35 @@ def test_unusable_depth_stops_eval(data, tmp_path, cli, damage):
         depth.write_bytes(depth.read_bytes()[:80])
     path = tmp_path / "m_x-test.csv"
     bop.write_results(path, _exact(gts))
-    proc = cli("eval", path, "--dataset", ds, "--split", "test", "-j", "1")
+    proc = cli("eval", path, "--dataset", ds, "--split", "test", "-j", "1", "--errors-csv")
     assert proc.returncode == 1, proc.stderr
     lines = [line for line in proc.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and "000001.png" in lines[0] and "depth" in lines[0], proc.stderr
     assert "Traceback" not in proc.stderr
-    assert not list(tmp_path.glob("m_x-test_*"))
+    assert not list(tmp_path.glob("m_x-test_*")) and not list(tmp_path.glob(".m_x-test_*"))  # nor a temporary file
+
+
+def test_scenes_are_scored_one_at_a_time(tmp_path, cli):
+    """Two scenes (the same images twice), estimates of the later scene first in the file: the
+    per-scene sums give the recall of the whole split, the errors CSV has every pair of both."""
+    root = tmp_path / "ds"
+    poses = _poses()[1]
+    make_dataset(root, SyntheticSpec(width=320, height=240, focal=300.0), poses={1: poses, 3: poses})
+    ds = load_dataset(root, "test")
+    assert list(ds.targets_by_scene()) == [1, 3] and len(ds.targets) == 14
+    gts = bop.read_scene_gt(bop.scene_dir(root, "test", 1) / "scene_gt.json")
+    scene3 = [bop.PoseEstimate(3, e.im_id, e.obj_id, e.score, e.R, e.t, e.time) for e in _exact(gts) if e.im_id != 0]
+    path = tmp_path / "two_x-test.csv"
+    bop.write_results(path, scene3 + _exact(gts))
+    seen = []
+    s = evaluate(path, ds, EvalConfig(workers=1), on_scene=lambda r: seen.append((r.scene_id, len(r.estimates))),
+                 progress=lambda stage, done, total: seen.append((stage, done, total))).scores
+    assert [x for x in seen if x[0] in (1, 3)] == [(1, 9), (3, 6)]
+    assert seen[-1] == ("images", 6, 6)
+    assert s["num_instances"] == 16 and s["num_targets"] == 14
+    assert s["bop19_average_recall_mssd"] == pytest.approx((8 + 5) / 16)
+    assert s["recall_per_object"]["3"]["targets"] == 2 and s["recall_per_object"]["3"]["instances"] == 4
+    proc = cli("eval", path, "--dataset", root, "--split", "test", "--errors-csv", "-j", "1")
+    assert proc.returncode == 0, proc.stderr
+    rows = (tmp_path / "two_x-test_errors.csv").read_text().splitlines()[1:]
+    assert [r.split(",")[0] for r in rows] == ["1"] * 10 + ["3"] * 7  # obj 3: 2 x 2 pairs per image 1

@@ -100,8 +100,13 @@ def test_summarise_known_recalls():
     tp = {"mssd": np.array([[2] * 10, [1] * 5 + [0] * 5, [0] * 10]),
           "mspd": np.array([[1] * 10, [1] * 10, [1] * 10]),
           "vsd": np.array([[2] * n_vsd, [0] * n_vsd, [1] * n_vsd])}
-    counts = Counts(np.array([1, 2, 3]), np.array([2, 1, 1]), tp)
+    counts = Counts(np.array([1, 2, 3]), np.array([2, 1, 1]), tp, np.ones(3, int))
     s = summarise(counts, infos)
+    # per-object sums of the targets split in two batches (eval's per-scene streaming): the same scores
+    part = [Counts(counts.obj_ids[r], counts.n_valid[r], {k: v[r] for k, v in tp.items()}, counts.targets[r])
+            for r in (slice(0, 2), slice(2, 3), slice(0, 0))]
+    assert summarise(Counts.combine(part), infos) == s
+    assert Counts.combine(part + part).targets.tolist() == [2, 2, 2]
     assert s["recall_per_threshold"]["mssd"]["recall"] == [0.75] * 5 + [0.5] * 5
     assert s["bop19_average_recall_mssd"] == 0.625
     assert s["bop19_average_recall_mspd"] == 0.75
@@ -117,8 +122,9 @@ def test_summarise_known_recalls():
 
 def test_no_targets_gives_zero_recall():
     counts = Counts(np.zeros(0, int), np.zeros(0, int), {k: np.zeros((0, n), int) for k, n in
-                                                          (("vsd", 100), ("mssd", 10), ("mspd", 10))})
+                                                          (("vsd", 100), ("mssd", 10), ("mspd", 10))}, np.zeros(0, int))
     assert summarise(counts, _models())["bop19_average_recall"] == 0.0
+    assert summarise(Counts.combine([]), _models())["bop19_average_recall"] == 0.0
 
 
 def test_average_time_per_image():

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+from contextlib import ExitStack
 from pathlib import Path
 from typing import List, Optional
 
@@ -101,7 +102,8 @@ def eval_cmd(
     if not results:
         raise FormatError("give results CSV files to score (or --detections DETS.json); see cslpose eval --help")
     from ..evaluation import EvalConfig, evaluate, load_dataset
-    from ..evaluation.report import output_paths, plot_recalls, write_errors_csv, write_scores
+    from ..evaluation.report import errors_csv as errors_writer
+    from ..evaluation.report import output_paths, plot_recalls, write_scores
     from ..evaluation.workers import default_workers
 
     ds = load_dataset(dataset, split)
@@ -119,13 +121,12 @@ def eval_cmd(
                     tasks[stage] = bar.add_task(f"{path.name}: {stage}", total=total)
                 bar.update(tasks[stage], completed=done)
 
-            result = evaluate(path, ds, config, progress=progress)
-        paths = output_paths(path, out)
+            paths = output_paths(path, out)
+            with ExitStack() as stack:
+                on_scene = stack.enter_context(errors_writer(paths["errors"], ds)) if errors_csv else None
+                result = evaluate(path, ds, config, progress=progress, on_scene=on_scene)
         write_scores(paths["json"], result.scores)
-        written = [paths["json"]]
-        if errors_csv:
-            write_errors_csv(paths["errors"], result, ds)
-            written.append(paths["errors"])
+        written = [paths["json"]] + ([paths["errors"]] if errors_csv else [])
         if plot:
             plot_recalls(paths["plot"], result.scores, title=path.name)
             written.append(paths["plot"])

@@ -34,8 +34,9 @@ class EvalDataset:
 
     root: DATASET folder; split: e.g. "test"; models_dir: models_eval/ (or models/);
     infos: models_info per obj_id; targets: BOP19 targets; targets_source: "file" or "computed";
-    scenes: annotations of every scene that has a target; image_size: (width, height) from
-    camera.json, or None when absent (then read from each image); notices: human-readable remarks.
+    image_size: (width, height) from camera.json, or None when absent (then read from each image);
+    notices: human-readable remarks. A scene's annotations are read when asked for (:meth:`scene`),
+    so that scoring holds one scene at a time.
     """
 
     root: Path
@@ -44,10 +45,41 @@ class EvalDataset:
     infos: dict[int, bop.ModelInfo]
     targets: list[bop.Target]
     targets_source: str
-    scenes: dict[int, SceneData]
     image_size: tuple[int, int] | None
     notices: list[str] = field(default_factory=list)
     _sizes: dict[tuple[int, int], tuple[int, int]] = field(default_factory=dict, repr=False)
+    _scene: tuple[int, SceneData] | None = field(default=None, repr=False)
+
+    def targets_by_scene(self) -> dict[int, list[bop.Target]]:
+        """The targets per scene_id (ascending), each scene's in the targets' order."""
+        out: dict[int, list[bop.Target]] = {}
+        for t in self.targets:
+            out.setdefault(t.scene_id, []).append(t)
+        return dict(sorted(out.items()))
+
+    def scene(self, scene_id: int) -> SceneData:
+        """One scene's scene_gt, scene_gt_info and scene_camera, checked against its targets
+        (FormatError naming the file). The last scene read is kept; another replaces it."""
+        if self._scene is not None and self._scene[0] == scene_id:
+            return self._scene[1]
+        self._scene = None
+        sdir = bop.scene_dir(self.root, self.split, scene_id)
+        s = SceneData(bop.read_scene_gt(sdir / "scene_gt.json"), bop.read_scene_gt_info(sdir / "scene_gt_info.json"),
+                      bop.read_scene_camera(sdir / "scene_camera.json"))
+        for t in self.targets:
+            if t.scene_id != scene_id:
+                continue
+            if t.im_id not in s.gt:
+                raise FormatError(f"a target names image {t.im_id}, which scene_gt.json does not list",
+                                  path=sdir / "scene_gt.json")
+            if t.im_id not in s.gt_info or len(s.gt_info[t.im_id]) != len(s.gt[t.im_id]):
+                raise FormatError(f"image {t.im_id}: scene_gt_info does not list one entry per scene_gt instance",
+                                  path=sdir / "scene_gt_info.json")
+            if t.im_id not in s.camera:
+                raise FormatError(f"a target names image {t.im_id}, which scene_camera.json does not list",
+                                  path=sdir / "scene_camera.json")
+        self._scene = (scene_id, s)
+        return s
 
     def model_path(self, obj_id: int) -> Path:
         return bop.model_path(self.models_dir, obj_id)
@@ -137,26 +169,14 @@ def load_dataset(root: str | Path, split: str) -> EvalDataset:
             raise FormatError(f"target {i} names object {t.obj_id}, which is not in "
                               f"{models_dir / 'models_info.json'}", path=targets_path if source == "file" else root)
 
-    scenes: dict[int, SceneData] = {}
     for scene_id in sorted({t.scene_id for t in targets}):
         sdir = bop.scene_dir(root, split, scene_id)
-        gt = bop.read_scene_gt(sdir / "scene_gt.json")
-        gt_info = bop.read_scene_gt_info(sdir / "scene_gt_info.json")
-        camera = bop.read_scene_camera(sdir / "scene_camera.json")
-        scenes[scene_id] = SceneData(gt, gt_info, camera)
-    for t in targets:
-        s, sdir = scenes[t.scene_id], bop.scene_dir(root, split, t.scene_id)
-        if t.im_id not in s.gt:
-            raise FormatError(f"a target names image {t.im_id}, which scene_gt.json does not list", path=sdir / "scene_gt.json")
-        if t.im_id not in s.gt_info or len(s.gt_info[t.im_id]) != len(s.gt[t.im_id]):
-            raise FormatError(f"image {t.im_id}: scene_gt_info does not list one entry per scene_gt instance",
-                              path=sdir / "scene_gt_info.json")
-        if t.im_id not in s.camera:
-            raise FormatError(f"a target names image {t.im_id}, which scene_camera.json does not list",
-                              path=sdir / "scene_camera.json")
+        for name in ("scene_gt.json", "scene_gt_info.json", "scene_camera.json"):
+            if not (sdir / name).is_file():
+                raise FormatError(f"a target names scene {scene_id}, which has no {name}", path=sdir / name)
 
     image_size = None
     if (root / "camera.json").is_file():
         cam = bop.read_camera(root / "camera.json")
         image_size = (cam.width, cam.height)
-    return EvalDataset(root, split, models_dir, infos, targets, source, scenes, image_size, notices)
+    return EvalDataset(root, split, models_dir, infos, targets, source, image_size, notices)

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .. import bop
-from .dataset import EvalDataset
+from .dataset import SceneData
 
 
 @dataclass(frozen=True)
@@ -51,25 +51,22 @@ def valid_gt_ids(gt: list[bop.GtPose], info: list[bop.GtInfo], inst_counts: dict
     return {obj_id: sorted(ids) for obj_id, ids in out.items()}
 
 
-def build_cases(dataset: EvalDataset, estimates: list[bop.PoseEstimate]) -> list[Case]:
-    """One :class:`Case` per target of ``dataset`` (in the targets' order)."""
-    by_key: dict[tuple[int, int, int], list[int]] = {}
+def build_cases(targets: list[bop.Target], scene: SceneData, estimates: list[bop.PoseEstimate]) -> list[Case]:
+    """One :class:`Case` per target (in the targets' order) of one scene: ``targets`` and
+    ``estimates`` are that scene's; ``est_idx`` indexes ``estimates``."""
+    by_key: dict[tuple[int, int], list[int]] = {}
     for i, est in enumerate(estimates):
-        by_key.setdefault((est.scene_id, est.im_id, est.obj_id), []).append(i)
-    per_image: dict[tuple[int, int], dict[int, int]] = {}
-    for t in dataset.targets:
-        per_image.setdefault((t.scene_id, t.im_id), {})[t.obj_id] = t.inst_count
-    valid: dict[tuple[int, int], dict[int, list[int]]] = {}
-    for (scene_id, im_id), counts in per_image.items():
-        s = dataset.scenes[scene_id]
-        valid[(scene_id, im_id)] = valid_gt_ids(s.gt[im_id], s.gt_info[im_id], counts)
+        by_key.setdefault((est.im_id, est.obj_id), []).append(i)
+    per_image: dict[int, dict[int, int]] = {}
+    for t in targets:
+        per_image.setdefault(t.im_id, {})[t.obj_id] = t.inst_count
+    valid = {im_id: valid_gt_ids(scene.gt[im_id], scene.gt_info[im_id], counts) for im_id, counts in per_image.items()}
     cases = []
-    for t in dataset.targets:
-        idx = by_key.get((t.scene_id, t.im_id, t.obj_id), [])
+    for t in targets:
+        idx = by_key.get((t.im_id, t.obj_id), [])
         scores = np.array([estimates[i].score for i in idx], dtype=np.float64)
         order = np.argsort(-scores, kind="stable")[: t.inst_count]
-        cases.append(Case(t, np.array(valid[(t.scene_id, t.im_id)][t.obj_id], dtype=np.int64),
-                          np.array(idx, dtype=np.int64)[order]))
+        cases.append(Case(t, np.array(valid[t.im_id][t.obj_id], dtype=np.int64), np.array(idx, dtype=np.int64)[order]))
     return cases
 
 

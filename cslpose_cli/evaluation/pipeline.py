@@ -16,11 +16,11 @@ import numpy as np
 
 from .. import bop
 from ..errors import FormatError
-from .dataset import EvalDataset
+from .dataset import EvalDataset, SceneData
 from .matching import Case, build_cases, greedy_match
 from .score import (ERROR_TYPES, MSPD_THRESHOLDS, MSSD_THRESHOLDS, VSD_DELTA, VSD_TAUS, VSD_THRESHOLDS, Counts,
                     average_time_per_image, summarise)
-from .workers import ImageTask, default_workers, run_tasks
+from .workers import ErrorPool, ImageTask, default_workers
 
 Progress = Callable[[str, int, int], None]
 
@@ -46,14 +46,23 @@ class CaseErrors:
 
 
 @dataclass
-class EvalResult:
-    """Scores of one results file (``scores``: the JSON content) and the per-pair details."""
+class SceneResult:
+    """One scene's scored targets: ``cases`` (indices into ``estimates``, the scene's estimates in
+    file order) and their ``errors``; ``scene`` its annotations. Handed to ``on_scene`` and dropped."""
 
-    results_path: Path
-    scores: dict
+    scene_id: int
+    scene: SceneData
     estimates: list[bop.PoseEstimate]
     cases: list[Case]
     errors: list[CaseErrors]
+
+
+@dataclass
+class EvalResult:
+    """Scores of one results file (``scores``: the JSON content)."""
+
+    results_path: Path
+    scores: dict
 
 
 def check_estimates(path: Path, estimates: list[bop.PoseEstimate], dataset: EvalDataset) -> None:
@@ -65,48 +74,38 @@ def check_estimates(path: Path, estimates: list[bop.PoseEstimate], dataset: Eval
                               f"(known: {known})", path=path, entry=f"line {est.line}")
 
 
-def compute_errors(dataset: EvalDataset, estimates: list[bop.PoseEstimate], cases: list[Case], config: EvalConfig,
-                   progress: Progress | None = None) -> list[CaseErrors]:
-    """MSSD, MSPD and VSD of every target's (estimate, valid GT) pairs, one task per image."""
+def compute_errors(dataset: EvalDataset, scene_id: int, scene: SceneData, estimates: list[bop.PoseEstimate],
+                   cases: list[Case], pool: ErrorPool, tick: Callable[[int], None] | None = None,
+                   vsd_delta: float = VSD_DELTA) -> list[CaseErrors]:
+    """MSSD, MSPD and VSD of every (estimate, valid GT) pair of one scene's ``cases``, one task per image."""
     errors = [CaseErrors(np.empty((len(c.est_idx), len(c.gt_ids))), np.empty((len(c.est_idx), len(c.gt_ids))),
                          np.ones((len(c.est_idx), len(c.gt_ids), len(VSD_TAUS))),
-                         dataset.image_width_height(c.target.scene_id, c.target.im_id)[0]) for c in cases]
-    tasks: dict[tuple[int, int], dict] = {}
+                         dataset.image_width_height(scene_id, c.target.im_id)[0]) for c in cases]
+    tasks: dict[int, dict] = {}
     for ci, case in enumerate(cases):
         t = case.target
-        gts = dataset.scenes[t.scene_id].gt[t.im_id]
+        gts = scene.gt[t.im_id]
         for i, ei in enumerate(case.est_idx):
             est = estimates[ei]
             for j, gi in enumerate(case.gt_ids):
-                task = tasks.setdefault((t.scene_id, t.im_id), {"poses": [], "index": {}, "pairs": [], "slots": []})
+                task = tasks.setdefault(t.im_id, {"poses": [], "index": {}, "pairs": [], "slots": []})
                 a = _pose_slot(task, ("est", int(ei)), (est.obj_id, est.R, est.t))
                 b = _pose_slot(task, ("gt", int(gi)), (t.obj_id, gts[gi].R_m2c, gts[gi].t_m2c))
                 task["pairs"].append((a, b))
                 task["slots"].append((ci, i, j))
     image_tasks = []
-    for (scene_id, im_id), task in tasks.items():
-        cam = dataset.scenes[scene_id].camera[im_id]
+    for im_id, task in tasks.items():
+        cam = scene.camera[im_id]
         depth_path = dataset.depth_path(scene_id, im_id)
         if not depth_path.is_file():
             raise FormatError("depth image not found (VSD needs the test depth)", path=depth_path)
         image_tasks.append(ImageTask((scene_id, im_id), str(depth_path), cam.depth_scale, cam.K,
                                      dataset.image_width_height(scene_id, im_id), task["poses"],
                                      np.array(task["pairs"], dtype=np.int64).reshape(-1, 2),
-                                     float(config.vsd_delta), VSD_TAUS))
-    for obj_id in sorted({c.target.obj_id for c in cases if len(c.est_idx) and len(c.gt_ids)}):
-        if not dataset.model_path(obj_id).is_file():
-            raise FormatError("model not found", path=dataset.model_path(obj_id))
-    total, done = sum(len(t.pairs) for t in image_tasks), 0
-
-    def tick(n: int) -> None:
-        nonlocal done
-        done += n
-        if progress:
-            progress("errors", done, total)
-
-    results = run_tasks(image_tasks, dataset.models_dir, dataset.infos, workers=config.workers, progress=tick)
-    for key, task in tasks.items():
-        r = results[key]
+                                     float(vsd_delta), VSD_TAUS))
+    results = pool.run(image_tasks, progress=tick)
+    for im_id, task in tasks.items():
+        r = results[(scene_id, im_id)]
         for p, (ci, i, j) in enumerate(task["slots"]):
             errors[ci].mssd[i, j], errors[ci].mspd[i, j], errors[ci].vsd[i, j] = r.mssd[p], r.mspd[p], r.vsd[p]
     return errors
@@ -126,7 +125,7 @@ def normalised_errors(dataset: EvalDataset, case: Case, errs: CaseErrors) -> dic
 
 
 def count_matches(dataset: EvalDataset, cases: list[Case], errors: list[CaseErrors]) -> Counts:
-    """Greedy matching of every target for every threshold setting -> :class:`Counts`."""
+    """Greedy matching of every target for every threshold setting -> :class:`Counts` (a row per target)."""
     T, K = len(VSD_TAUS), len(VSD_THRESHOLDS)
     th = {"vsd": np.tile(VSD_THRESHOLDS, T), "mssd": MSSD_THRESHOLDS, "mspd": MSPD_THRESHOLDS}
     tp = {k: np.zeros((len(cases), len(th[k])), dtype=np.int64) for k in ERROR_TYPES}
@@ -138,23 +137,53 @@ def count_matches(dataset: EvalDataset, cases: list[Case], errors: list[CaseErro
         for k in ERROR_TYPES:
             tp[k][ci] = (greedy_match(per_setting[k], th[k]) >= 0).sum(axis=1)
     return Counts(np.array([c.target.obj_id for c in cases], dtype=np.int64),
-                  np.array([len(c.gt_ids) for c in cases], dtype=np.int64), tp)
+                  np.array([len(c.gt_ids) for c in cases], dtype=np.int64), tp, np.ones(len(cases), dtype=np.int64))
 
 
 def evaluate(results_path: str | Path, dataset: EvalDataset, config: EvalConfig | None = None, *,
-             progress: Progress | None = None) -> EvalResult:
-    """Score one BOP results CSV against ``dataset``. Raises FormatError on bad input."""
+             progress: Progress | None = None, on_scene: Callable[[SceneResult], None] | None = None) -> EvalResult:
+    """Score one BOP results CSV against ``dataset``, one scene at a time (memory holds the
+    estimates and one scene's annotations and errors; per object sums are all that is kept of a
+    scored scene). ``on_scene`` sees each scene's result (the errors CSV is written that way);
+    ``progress("images", done, total)`` counts scored images. Raises FormatError on bad input."""
     config = config or EvalConfig()
     results_path = Path(results_path)
     start = time.perf_counter()
     estimates = bop.read_results(results_path)
     check_estimates(results_path, estimates, dataset)
-    cases = build_cases(dataset, estimates)
-    errors = compute_errors(dataset, estimates, cases, config, progress)
-    counts = count_matches(dataset, cases, errors)
+    targets = dataset.targets_by_scene()
+    by_scene: dict[int, list[bop.PoseEstimate]] = {}
+    for est in estimates:
+        by_scene.setdefault(est.scene_id, []).append(est)
+    for obj_id in sorted({est.obj_id for est in estimates} & {t.obj_id for t in dataset.targets}):
+        if not dataset.model_path(obj_id).is_file():
+            raise FormatError("model not found", path=dataset.model_path(obj_id))
+    total, done, images = len({(t.scene_id, t.im_id) for t in dataset.targets}), 0, 0
+
+    def tick(_pairs: int) -> None:  # one image's errors computed
+        nonlocal done
+        done += 1
+        if progress:
+            progress("images", done, total)
+
+    parts, scored = [], 0
+    with ErrorPool(dataset.models_dir, dataset.infos, config.workers, pairs_hint=len(estimates)) as pool:
+        for scene_id, scene_targets in targets.items():
+            scene = dataset.scene(scene_id)
+            ests = by_scene.get(scene_id, [])
+            cases = build_cases(scene_targets, scene, ests)
+            errors = compute_errors(dataset, scene_id, scene, ests, cases, pool, tick, config.vsd_delta)
+            parts.append(Counts.combine([count_matches(dataset, cases, errors)]))
+            scored += sum(len(c.est_idx) for c in cases)
+            if on_scene:
+                on_scene(SceneResult(scene_id, scene, ests, cases, errors))
+            images += len({t.im_id for t in scene_targets})
+            done = images  # and the images with nothing to score
+            if progress:
+                progress("images", done, total)
+    counts = Counts.combine(parts)
     scores = summarise(counts, dataset.infos)
     scores["bop19_average_time_per_image"] = average_time_per_image(estimates)
-    scored = sum(len(c.est_idx) for c in cases)
     keys = {(t.scene_id, t.im_id, t.obj_id) for t in dataset.targets}
     untargeted = sum((e.scene_id, e.im_id, e.obj_id) not in keys for e in estimates)
     scores = {**{k: scores[k] for k in ("bop19_average_recall", "bop19_average_recall_vsd",
@@ -164,8 +193,8 @@ def evaluate(results_path: str | Path, dataset: EvalDataset, config: EvalConfig 
               "models_dir": str(dataset.models_dir), "targets_source": dataset.targets_source,
               "num_estimates": len(estimates), "num_estimates_scored": scored,
               "num_estimates_without_target": untargeted,
-              "num_targets": len(cases), "num_instances": int(counts.n_valid.sum()),
+              "num_targets": len(dataset.targets), "num_instances": int(counts.n_valid.sum()),
               "vsd_delta": float(config.vsd_delta), "max_sym_disc_step": 0.01,
               **{k: v for k, v in scores.items() if not k.startswith("bop19_")},
               "eval_seconds": round(time.perf_counter() - start, 3)}
-    return EvalResult(results_path, scores, estimates, cases, errors)
+    return EvalResult(results_path, scores)

@@ -10,16 +10,17 @@
 from __future__ import annotations
 
 import csv
-import io
 import json
 import math
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Callable, Iterator
 
 import numpy as np
 
 from ..fileio import atomic_path, write_text_atomic
 from .dataset import EvalDataset
-from .pipeline import EvalResult, normalised_errors
+from .pipeline import SceneResult, normalised_errors
 from .score import VSD_TAUS
 
 
@@ -49,27 +50,30 @@ ERRORS_HEADER = (["scene_id", "im_id", "obj_id", "line", "score", "rank", "gt_id
                   "mssd_mm", "mssd_norm", "mspd_px", "mspd_norm"] + [f"vsd_tau{t:.2f}" for t in VSD_TAUS])
 
 
-def write_errors_csv(path: Path, result: EvalResult, dataset: EvalDataset) -> int:
-    """Per-pair errors (see the module doc); returns the number of rows. mssd_mm is 'inf' when the
+@contextmanager
+def errors_csv(path: Path, dataset: EvalDataset) -> Iterator[Callable[[SceneResult], None]]:
+    """Per-pair errors (see the module doc), written scene by scene: yields the ``on_scene``
+    callback of :func:`~cslpose_cli.evaluation.pipeline.evaluate`. The file appears at ``path``
+    when the block ends without an error (nothing is left otherwise). mssd_mm is 'inf' when the
     model centres are a diameter or more apart (the toolkit does not compute it then)."""
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(ERRORS_HEADER)
-    rows = 0
-    for case, errs in zip(result.cases, result.errors):
-        t = case.target
-        infos = dataset.scenes[t.scene_id].gt_info[t.im_id]
-        norm = normalised_errors(dataset, case, errs)
-        for i, ei in enumerate(case.est_idx):
-            est = result.estimates[ei]
-            for j, gi in enumerate(case.gt_ids):
-                w.writerow([t.scene_id, t.im_id, t.obj_id, est.line, f"{est.score:.6g}", i, int(gi),
-                            f"{infos[gi].visib_fract:.4f}", f"{errs.mssd[i, j]:.10g}", f"{norm['mssd'][i, j]:.10g}",
-                            f"{errs.mspd[i, j]:.10g}", f"{norm['mspd'][i, j]:.10g}",
-                            *(f"{v:.10g}" for v in errs.vsd[i, j])])
-                rows += 1
-    write_text_atomic(path, buf.getvalue())
-    return rows
+    with atomic_path(path) as tmp, open(tmp, "w", newline="", encoding="utf-8") as f:
+        w = csv.writer(f, lineterminator="\n")
+        w.writerow(ERRORS_HEADER)
+
+        def write_scene(r: SceneResult) -> None:
+            for case, errs in zip(r.cases, r.errors):
+                t = case.target
+                infos = r.scene.gt_info[t.im_id]
+                norm = normalised_errors(dataset, case, errs)
+                for i, ei in enumerate(case.est_idx):
+                    est = r.estimates[ei]
+                    for j, gi in enumerate(case.gt_ids):
+                        w.writerow([t.scene_id, t.im_id, t.obj_id, est.line, f"{est.score:.6g}", i, int(gi),
+                                    f"{infos[gi].visib_fract:.4f}", f"{errs.mssd[i, j]:.10g}",
+                                    f"{norm['mssd'][i, j]:.10g}", f"{errs.mspd[i, j]:.10g}",
+                                    f"{norm['mspd'][i, j]:.10g}", *(f"{v:.10g}" for v in errs.vsd[i, j])])
+
+        yield write_scene
 
 
 def plot_recalls(path: Path, scores: dict, title: str = "") -> None:

@@ -45,12 +45,35 @@ def average_time_per_image(estimates: list[bop.PoseEstimate]) -> float:
 
 @dataclass
 class Counts:
-    """Per-target match counts: n_valid (N,) valid GT instances; tp[type] (N, C) matched ones for
-    each threshold setting (VSD: C = taus x thresholds, tau-major); obj_ids (N,)."""
+    """Match counts, one row per target or (summed, :meth:`combine`) per object: obj_ids (N,);
+    n_valid (N,) valid GT instances; tp[type] (N, C) matched ones for each threshold setting (VSD:
+    C = taus x thresholds, tau-major); targets (N,) how many targets a row sums (1 per target)."""
 
     obj_ids: np.ndarray
     n_valid: np.ndarray
     tp: dict[str, np.ndarray]
+    targets: np.ndarray
+
+    @staticmethod
+    def combine(parts: list["Counts"]) -> "Counts":
+        """The rows of ``parts`` summed per object (exact integer sums: the scores do not change)."""
+        obj_ids = np.concatenate([p.obj_ids for p in parts]) if parts else np.zeros(0, np.int64)
+        objs, inv = np.unique(obj_ids, return_inverse=True)
+
+        def total(rows: list[np.ndarray], width: tuple = ()) -> np.ndarray:
+            out = np.zeros((len(objs), *width), dtype=np.int64)
+            if parts:
+                np.add.at(out, inv, np.concatenate(rows))
+            return out
+
+        return Counts(objs.astype(np.int64), total([p.n_valid for p in parts]),
+                      {k: total([p.tp[k] for p in parts], (len(_thresholds(k)),)) for k in ERROR_TYPES},
+                      total([p.targets for p in parts]))
+
+
+def _thresholds(kind: str) -> np.ndarray:
+    """The threshold settings of an error type (VSD: taus x thresholds, tau-major)."""
+    return {"vsd": np.tile(VSD_THRESHOLDS, len(VSD_TAUS)), "mssd": MSSD_THRESHOLDS, "mspd": MSPD_THRESHOLDS}[kind]
 
 
 def _recalls(tp: np.ndarray, n_valid: np.ndarray) -> np.ndarray:
@@ -74,7 +97,7 @@ def summarise(counts: Counts, infos: dict[int, bop.ModelInfo]) -> dict:
 
     def group(mask: np.ndarray) -> dict:
         r = {k: _recalls(counts.tp[k][mask], counts.n_valid[mask]) for k in ERROR_TYPES}
-        g = {"instances": int(counts.n_valid[mask].sum()), "targets": int(mask.sum())}
+        g = {"instances": int(counts.n_valid[mask].sum()), "targets": int(counts.targets[mask].sum())}
         g.update({f"ar_{k}": float(np.mean(r[k])) for k in ERROR_TYPES})
         g["ar"] = float(np.mean([g[f"ar_{k}"] for k in ERROR_TYPES]))
         return g

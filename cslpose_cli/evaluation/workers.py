@@ -189,36 +189,60 @@ def _context():
     return multiprocessing.get_context("spawn")
 
 
-def run_tasks(tasks: list[ImageTask], models_dir: str | Path, infos: dict[int, bop.ModelInfo], *, workers: int = 1,
-              progress: Callable[[int], None] | None = None) -> dict[tuple[int, int], PairErrors]:
-    """Errors of every task: {task.key: PairErrors}. ``workers`` <= 1, or a job too small to share,
-    runs in this process; otherwise that many processes (each with its own GL context).
-    ``progress(n)`` is called with the number of pairs of each finished task."""
-    out: dict[tuple[int, int], PairErrors] = {}
-    total = sum(len(t.pairs) for t in tasks)
-    workers = max(1, min(workers, len(tasks), -(-total // PAIRS_PER_WORKER)))
-    if workers == 1:
-        worker = Worker(models_dir, infos)
-        try:
+class ErrorPool:
+    """Computes the errors of image tasks, batch after batch (one batch per scene), in this process
+    or in worker processes started on first use and kept until :meth:`close` (models load once per
+    process for the whole job). ``workers`` processes at most, fewer for a small job: ``pairs_hint``
+    (about how many pairs the whole job has) / PAIRS_PER_WORKER; one = in this process. Use as a
+    context manager."""
+
+    def __init__(self, models_dir: str | Path, infos: dict[int, bop.ModelInfo], workers: int = 1,
+                 pairs_hint: int = 0):
+        self.models_dir, self.infos = str(models_dir), infos
+        self.workers = max(1, min(workers, -(-pairs_hint // PAIRS_PER_WORKER)))
+        self._worker: Worker | None = None
+        self._pool = None
+
+    def run(self, tasks: list[ImageTask], progress: Callable[[int], None] | None = None
+            ) -> dict[tuple[int, int], PairErrors]:
+        """Errors of every task: {task.key: PairErrors}; ``progress(n)`` gets the number of pairs of
+        each finished task."""
+        out: dict[tuple[int, int], PairErrors] = {}
+        if self.workers == 1:
+            if self._worker is None:
+                self._worker = Worker(self.models_dir, self.infos)
             for task in tasks:
-                key, errs = worker.run(task)
-                out[key] = errs
+                key, out[key] = self._worker.run(task)
                 if progress:
                     progress(len(task.pairs))
-        finally:
-            worker.close()
-        return out
-    from ..render.renderer import select_backend
+            return out
+        if self._pool is None:
+            from ..render.renderer import select_backend
 
-    select_backend()  # probe once here; the workers inherit the choice through the environment
-    order = sorted(tasks, key=lambda t: -len(t.pairs))  # long tasks first: no straggler at the end
-    sizes = {t.key: len(t.pairs) for t in tasks}
-    with _context().Pool(workers, initializer=_init_worker, initargs=(str(models_dir), infos)) as pool:
-        for key, errs in pool.imap_unordered(_run_task, order, chunksize=1):
+            select_backend()  # probe once here; the workers inherit the choice through the environment
+            self._pool = _context().Pool(self.workers, initializer=_init_worker, initargs=(self.models_dir, self.infos))
+        order = sorted(tasks, key=lambda t: -len(t.pairs))  # long tasks first: no straggler at the end
+        sizes = {t.key: len(t.pairs) for t in tasks}
+        for key, errs in self._pool.imap_unordered(_run_task, order, chunksize=1):
             out[key] = errs
             if progress:
                 progress(sizes[key])
-    return out
+        return out
+
+    def close(self) -> None:
+        if self._worker is not None:
+            self._worker.close()
+            self._worker = None
+        if self._pool is not None:
+            self._pool.terminate()
+            self._pool.join()
+            self._pool = None
+
+    def __enter__(self) -> "ErrorPool":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
 
 def default_workers() -> int:
