@@ -30,7 +30,6 @@ def _rel(path: Path) -> str:
 
 
 def main() -> None:
-    from cslpose_cli import bop
     from cslpose_cli.demo import SHIPPED_RUN
     from cslpose_cli.detections import gt_detections
     from cslpose_cli.infer import InferConfig, NetworkPredictor, infer_image, split_jobs

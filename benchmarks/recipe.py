@@ -25,8 +25,8 @@ import os
 import platform
 from pathlib import Path
 
-from sixdof import (ANALYSIS_MARK, ROOT, _command_lines, _finished, _row, cslpose_parallel, last_validation,
-                    prepare_data)
+from sixdof import (ROOT, _finished, _row, cslpose_parallel, last_validation, prepare_data, report_commands,
+                    write_with_analysis)
 
 #: The base recipe of the one-at-a-time comparisons: configs/cpu.yaml with the four changes that the
 #: comparisons singled out (one network per object, a 2x wider network, l1, global context) taken back.
@@ -159,7 +159,6 @@ def write_report(args, work: Path, log: Path, names: list[str]) -> None:
         _plot(work, args.minutes, rows, picture)
     else:
         print(f"the runs 'before' and 'recipe' are not here: {picture} is left as it is")
-    old = args.out.read_text(encoding="utf-8") if args.out.is_file() else ""
     lines = ["# The CPU training recipe: one change at a time, at equal wall time", "",
              f"Each variant is the base recipe (`configs/cpu.yaml` with `BASE` of `benchmarks/recipe.py`: one network "
              "shared by the objects, the narrow widths, l2, no context) with one change, or (`final...`) "
@@ -174,20 +173,10 @@ def write_report(args, work: Path, log: Path, names: list[str]) -> None:
              "![held-out star error against training minutes, and every variant after the budget](../images/recipe-curves.png)", "",
              "## Machine and commands", "",
              f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}. Reproduce: "
-             "`.venv/bin/python benchmarks/recipe.py`, which ran:", "", "```", *_commands(args.out, log), "```", ""]
-    lines += [ANALYSIS_MARK, old.split(ANALYSIS_MARK, 1)[1].lstrip("\n") if ANALYSIS_MARK in old else ""]
-    args.out.write_text("\n".join(lines))
+             "`.venv/bin/python benchmarks/recipe.py`, which ran:", "", "```", *report_commands(args.out, log), "```", ""]
+    write_with_analysis(args.out, lines)
     print("\n".join(table))
     print(f"-> {args.out}, {json_path}, {picture}")
-
-
-def _commands(report: Path, log: Path) -> list[str]:
-    """The command lines of the previous report (runs made before this work folder) and then the
-    logged ones that it does not list yet."""
-    old = report.read_text(encoding="utf-8").split("```") if report.is_file() else []
-    listed = [x for x in old[1].splitlines() if x.strip()] if len(old) > 2 else []
-    seen = {x.split("   # ")[0] for x in listed}
-    return listed + [x for x in _command_lines(log) if x.split("   # ")[0] not in seen]
 
 
 def _plot(work: Path, minutes: float, rows: list[dict], path: Path) -> None:

@@ -41,6 +41,13 @@ INPUTS = ("rgb", "rgbd")
 ANALYSIS_MARK = "<!-- analysis: written by hand, kept when the report is rewritten -->"
 
 
+def write_with_analysis(path: Path, lines: list[str]) -> None:
+    """Write a report: ``lines``, then ANALYSIS_MARK and whatever followed it in the existing file."""
+    old = path.read_text(encoding="utf-8") if path.is_file() else ""
+    kept = old.split(ANALYSIS_MARK, 1)[1].lstrip("\n") if ANALYSIS_MARK in old else ""
+    path.write_text("\n".join([*lines, ANALYSIS_MARK, kept]))
+
+
 def command_text(args) -> str:
     return "cslpose " + " ".join(shlex.quote(str(a)) for a in args)
 
@@ -277,10 +284,8 @@ def write_report(args, work: Path, log: Path, runs) -> None:
              f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}. "
              "Reproduce: `.venv/bin/python benchmarks/sixdof.py` (the defaults are the settings above), which ran "
              "these commands (wall time of each; a rerun skips finished steps):", "",
-             "```", *_command_lines(log), "```", ""]
-    old = args.out.read_text(encoding="utf-8") if args.out.is_file() else ""
-    lines += [ANALYSIS_MARK, old.split(ANALYSIS_MARK, 1)[1].lstrip("\n") if ANALYSIS_MARK in old else ""]
-    args.out.write_text("\n".join(lines))
+             "```", *report_commands(args.out, log), "```", ""]
+    write_with_analysis(args.out, lines)
     print("\n".join(table))
     print(f"-> {args.out}, {json_path}")
 
@@ -293,6 +298,15 @@ def _command_lines(log: Path) -> list[str]:
             entry = json.loads(line)
             runs[entry["cmd"]] = entry["seconds"]
     return [f"{cmd.replace(str(ROOT) + '/', '')}   # {sec / 60:.1f} min" for cmd, sec in runs.items()]
+
+
+def report_commands(report: Path, log: Path) -> list[str]:
+    """The command lines of the previous report (runs made before this work folder) and then the
+    logged ones that it does not list yet."""
+    old = report.read_text(encoding="utf-8").split("```") if report.is_file() else []
+    listed = [x for x in old[1].splitlines() if x.strip()] if len(old) > 2 else []
+    seen = {x.split("   # ")[0] for x in listed}
+    return listed + [x for x in _command_lines(log) if x.split("   # ")[0] not in seen]
 
 
 if __name__ == "__main__":

@@ -28,8 +28,9 @@ import platform
 from pathlib import Path
 
 from cslpose_cli.render.random_parts import MANIFEST, class_name
-from sixdof import (ANALYSIS_MARK, ROOT, _command_lines, _finished, _row, cslpose_parallel, infer_and_score,
-                    last_validation, prepare_data)
+from sixdof import (ROOT, _finished, _row, cslpose_parallel, infer_and_score,
+                    last_validation, prepare_data, report_commands,
+                    write_with_analysis)
 
 INITS = ("trunk", "scratch")
 
@@ -122,10 +123,8 @@ def write_report(args, work: Path, log: Path, runs) -> None:
              *table, "", "## Machine and commands", "",
              f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}. Reproduce: "
              f"`.venv/bin/python benchmarks/trunk.py{' --random-parts %d:%d' % args.random_parts if args.random_parts else ''}`, which ran (wall time of each; a rerun skips finished steps):",
-             "", "```", *_command_lines(log), "```", ""]
-    old = out.read_text(encoding="utf-8") if out.is_file() else ""
-    lines += [ANALYSIS_MARK, old.split(ANALYSIS_MARK, 1)[1].lstrip("\n") if ANALYSIS_MARK in old else ""]
-    out.write_text("\n".join(lines))
+             "", "```", *report_commands(out, log), "```", ""]
+    write_with_analysis(out, lines)
     print("\n".join(table))
     print(f"-> {out}, {out.with_suffix('.json')}")
 

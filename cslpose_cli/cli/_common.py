@@ -41,6 +41,14 @@ def warn(message: str) -> None:
     err_console.print(f"[yellow]warning:[/] {message}", highlight=False, soft_wrap=True)
 
 
+def warn_skips(lines: list[str], more: str = "more", limit: int = 10) -> None:
+    """A warning per skipped item for the first ``limit`` ``lines``, then "... and N {more}"."""
+    for line in lines[:limit]:
+        warn(line)
+    if len(lines) > limit:
+        warn(f"... and {len(lines) - limit} {more}")
+
+
 def track(items: Iterable[T], description: str, total: int | None = None) -> Iterator[T]:
     """Iterate with a rich progress bar on stderr (hidden when stderr is not a terminal)."""
     columns = [TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),

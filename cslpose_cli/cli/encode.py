@@ -9,7 +9,7 @@ from typing import Optional
 import typer
 
 from . import app
-from ._common import console, handle_errors, track, warn
+from ._common import console, handle_errors, track, warn, warn_skips
 
 
 @app.command("encode")
@@ -62,8 +62,7 @@ def encode_cmd(
         skipped.sort(key=lambda s: (s["scene_id"], s["im_id"], s["gt_id"]))
         side = dataset / split / "encode_skipped.json"
         write_text_atomic(side, json.dumps(skipped, indent=1))
-        for s in skipped[:10]:
-            warn(f"skipped {s['path']}: {s['reason']}")
+        warn_skips([f"skipped {s['path']}: {s['reason']}" for s in skipped])
         warn(f"{len(skipped)} instance(s) skipped, see {side}")
         if strict:
             raise FormatError(f"{len(skipped)} instance(s) could not be encoded (--strict)", path=side)

@@ -11,7 +11,7 @@ import typer
 from .. import bop
 from ..errors import FormatError
 from . import app
-from ._common import console, handle_errors, track, warn
+from ._common import console, handle_errors, track, warn, warn_skips
 
 
 @app.command("infer")
@@ -183,13 +183,10 @@ def infer_cmd(
             warn("--vis needs --models DIR for a single image; no overlays written")
         else:
             _write_overlays(out / "vis", ests, models, lambda s, i: image, lambda s, i: jobs[0].K)
-    for (scene_id, im_id), reason in bad_images[:10]:
-        warn(f"skipped scene {scene_id} image {im_id}: {reason}")
-    det_skips = [s for s in skips if not s.image]
-    for s in det_skips[:10]:
-        warn(f"skipped scene {s.scene_id} image {s.im_id} detection {s.det_index} (obj {s.obj_id}): {s.reason}")
-    if len(det_skips) > 10:
-        warn(f"... and {len(det_skips) - 10} more skipped detections (see {stem}.poses.json)")
+    warn_skips([f"skipped scene {scene_id} image {im_id}: {reason}" for (scene_id, im_id), reason in bad_images],
+               "more skipped images")
+    warn_skips([f"skipped scene {s.scene_id} image {s.im_id} detection {s.det_index} (obj {s.obj_id}): {s.reason}"
+                for s in skips if not s.image], f"more skipped detections (see {stem}.poses.json)")
     if bad_images:
         warn(f"{len(bad_images)} image(s) skipped, see {out / (stem + '.poses.json')}")
     mean_ms = writer.mean_ms()

@@ -10,7 +10,7 @@ import typer
 
 from ..errors import ConfigError, FormatError
 from . import app
-from ._common import console, handle_errors, track, warn
+from ._common import console, handle_errors, track, warn, warn_skips
 from .models import parse_id_list
 
 
@@ -104,10 +104,7 @@ def render_gt_cmd(
             pass
         dt = time.perf_counter() - t0
         bad = plan.bad_images
-        for rec in bad[:10]:
-            warn(f"skipped scene {rec['scene_id']} image {rec['im_id']}: {rec['path']}: {rec['reason']}")
-        if len(bad) > 10:
-            warn(f"... and {len(bad) - 10} more")
+        warn_skips([f"skipped scene {r['scene_id']} image {r['im_id']}: {r['path']}: {r['reason']}" for r in bad])
         if bad:
             warn(f"{len(bad)} image(s) skipped, see {dataset / split / SKIPPED_NAME}")
             if len(bad) == n:
