@@ -113,7 +113,8 @@ def write_report(args, work: Path, log: Path, runs) -> None:
              f"csl with `configs/cpu.yaml` on {objects} "
              "6-DoF benchmark's data (`benchmarks/sixdof.py`: 2,000 training images, `val_synth`, 60 test images, GT "
              "visible boxes with a 5 % jitter), one network per object; `train.init: trunk` (the shipped trunk) "
-             "against `train.init: scratch` at equal wall time, the two trainings of a budget side by side with "
+             "against `train.init: scratch` at equal wall time, the two trainings of a budget "
+             + ("side by side" if args.parallel > 1 else "one after the other") + " with "
              "one torch thread each. The trunk: `configs/pretrain-cpu.yaml`, one network shared by "
              f"{src.get('objects')} random parts (`{src.get('dataset')}`, split `{src.get('split')}`), step "
              f"{src.get('step')}" + (f", {src['cpu_hours']:g} CPU hours" if src.get("cpu_hours") is not None else "")
@@ -139,6 +140,8 @@ def main() -> None:
                     help="a second object set: N parts of `cslpose models random --seed SEED` (instead of --objects)")
     ap.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--out", type=Path, help="report (default docs/results/trunk.md, trunk-random.md)")
+    ap.add_argument("--parallel", type=int, default=2, help="trainings side by side (1: one after the other, "
+                    "e.g. beside another job; each has one torch thread either way)")
     ap.add_argument("--report-only", action="store_true")
     args = ap.parse_args()
     if args.random_parts:
@@ -154,7 +157,7 @@ def main() -> None:
         prepare_data(data, log, objects=args.objects, random_parts=args.random_parts)
         todo = [train_command(args, i, b, run_dir(work, i, b), data) for i, b in runs
                 if not _finished(run_dir(work, i, b))]
-        cslpose_parallel(todo, log, 2)
+        cslpose_parallel(todo, log, args.parallel)
         for init, b in runs:
             for inp in ("rgb", "rgbd"):
                 infer_and_score(run_dir(work, init, b), data, *results_dir(work, init, b, inp), inp, log)

@@ -1,6 +1,7 @@
 # cslpose train configs/demo.yaml -- the networks `cslpose demo` ships: the cpu preset (configs/cpu.yaml, its
-# recipe measured in docs/results/recipe.md) for the six built-in objects, one network per object, trained
-# for 60 minutes in all, with the narrower network of docs/results/recipe.md's `final-narrow` (a 5 MB download). `cslpose demo --train` retrains it; by hand:
+# recipe measured in docs/results/recipe.md) for the six built-in objects, one network per object, started from
+# the shipped pretrained trunk (train.init: trunk, docs/results/trunk.md) and trained for 60 minutes in all
+# (docs/results/demo.md). `cslpose demo --train` retrains it; by hand:
 #   cslpose models builtin data/demo && cslpose render-gt data/demo/models --out data/demo -n 1500 --size 400x300 --distance 450-850
 #   cslpose encode data/demo --split train_synth && cslpose train configs/demo.yaml --minutes 60
 # Any key can be overridden on the command line: --set train.batch_size=8 --set data.objects=[1,2]
@@ -38,12 +39,12 @@ augment:
   brightness: 25.6                # brightness offset ~ U(-b, b) (0..255 scale)
 
 model:
-  widths: [16, 32, 48, 64]        # channels of the strided conv of each encoder level (1/2, 1/4, 1/8, 1/16)
+  widths: [32, 64, 96, 128]       # channels of the strided conv of each encoder level (1/2, 1/4, 1/8, 1/16)
   dense_layers: [1, 1, 2, 2]      # dense layers (1x1 then 3x3 conv, concatenated) per encoder level
-  growth: [8, 8, 16, 16]          # channels each dense layer adds, per encoder level
-  decoder_widths: [48, 32, 16]    # channels after each 2x upsampling (1/8, 1/4, 1/2 = output)
+  growth: [16, 16, 32, 32]        # channels each dense layer adds, per encoder level
+  decoder_widths: [96, 64, 32]    # channels after each 2x upsampling (1/8, 1/4, 1/2 = output)
   decoder_layers: [1, 1, 1]       # dense layers per decoder level (after concatenating the skip)
-  decoder_growth: [16, 8, 8]      # growth per decoder level
+  decoder_growth: [32, 16, 16]    # growth per decoder level
   decoders: shared                # separate = one decoder per head (as the authors); shared = one trunk (cheaper)
   coord_scale_mm: 0               # mm per unit of the coordinate outputs; 0 = the object's radius from the data
   norm: batch                     # normalisation after every conv: batch, group or none
@@ -67,8 +68,8 @@ train:
   method: csl                     # csl, or a baseline on plain object points: plain, pmos, imos
   share_objects: false            # one network per object, as the paper (true = one for all objects); with
                                   # --minutes the objects share the time
-  init: scratch                   # start weights: scratch (random); the shipped trunk has configs/cpu.yaml's widths,
-                                  # not these; or a PATH (trunk folder, run folder, checkpoint.pt); see docs/train.md
+  init: trunk                     # start weights: trunk (the pretrained trunk shipped with cslpose: fits these
+                                  # widths), scratch (random) or a PATH (trunk folder, run folder, checkpoint.pt); docs/train.md
   batch_size: 16                  # images per step and per process (torchrun: x the number of processes)
   lr: 0.003                       # Adam learning rate (after the warm-up)
   lr_schedule: cosine             # constant, or cosine: decay from lr to lr_final from decay_start on

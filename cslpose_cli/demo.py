@@ -5,8 +5,8 @@ ground truth (boxes with a 5 % jitter) and with the detector shipped in the pack
 estimates poses with the network shipped in the package (trained by ``cslpose train`` on the
 built-in objects; see ``SHIPPED_RUN``), from RGB and from RGB-D, from either detections, scores them
 with ``cslpose eval`` (and the detector with COCO AP), and leaves overlays to look at. ``--train``
-first renders a training split, encodes it and trains both networks from scratch with the shipped
-runs' configs.
+first renders a training split, encodes it and trains both networks anew with the shipped runs'
+configs (the pose networks from the shipped pretrained trunk, the detector from scratch).
 
 The demo is nothing but these commands, so a user can run each one by hand (the CLI prints them).
 """
@@ -30,7 +30,7 @@ DISTANCE = "450-850"
 
 @dataclass
 class DemoOptions:
-    """out: output folder; train: retrain from scratch first; test_images: images in the test split;
+    """out: output folder; train: retrain both networks first; test_images: images in the test split;
     train_images / train_minutes: size of the training split and training time (with --train; the
     defaults are those of the shipped network); train_steps > 0: train this many steps instead of
     minutes; jitter: relative noise of the GT detection boxes; seed: test split seed."""
@@ -60,7 +60,7 @@ def demo_commands(opt: DemoOptions) -> list[tuple[str, list[str]]]:
                                   "-n", opt.train_images, "--size", IMAGE_SIZE, "--distance", DISTANCE,
                                   "--seed", 1, *j]),
             ("its star/dash maps", ["encode", data, "--split", "train_synth", *j]),
-            ("the network, from scratch", ["train", SHIPPED_RUN / "config.yaml", "--out", run, "--dataset", data,
+            ("the pose networks, from the pretrained trunk", ["train", SHIPPED_RUN / "config.yaml", "--out", run, "--dataset", data,
                                            "--set", "data.split=train_synth", *_budget(opt)]),
             ("the detector, from scratch", ["train", SHIPPED_DETECTOR / "config.yaml", "--out", detector,
                                             "--dataset", data, "--set", "data.split=train_synth",

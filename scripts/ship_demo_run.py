@@ -1,11 +1,13 @@
 """Copy a `cslpose train` run into the package as the demo's shipped network: a pose run to
 cslpose_cli/data/demo-run, a detector run (task: detect) to cslpose_cli/data/demo-detector.
 
-    .venv/bin/python scripts/ship_demo_run.py RUN
+    .venv/bin/python scripts/ship_demo_run.py RUN [--fp16]
 
 Keeps config.yaml, run.json and per network checkpoint.pt, metrics.jsonl and curves.png; the
 checkpoints lose their optimizer state (three times the weights' size, needed only to resume), so
 the shipped run loads for inference and export but cannot be resumed. Refuses an unfinished run.
+``--fp16`` stores the floating-point weights of a pose run in half precision (half the size;
+loading casts them back to fp32, see docs/results/demo.md for what that changes).
 """
 
 from __future__ import annotations
@@ -25,9 +27,10 @@ DATA = Path(__file__).resolve().parents[1] / "cslpose_cli" / "data"
 
 
 def main() -> None:
-    if len(sys.argv) != 2:
+    args = [a for a in sys.argv[1:] if a != "--fp16"]
+    if len(args) != 1:
         raise SystemExit(__doc__)
-    run = Path(sys.argv[1])
+    run, fp16 = Path(args[0]), "--fp16" in sys.argv[1:]
     info = json.loads((run / "run.json").read_text())
     detector = info.get("schema") == DETECTOR_SCHEMA
     TARGET = DATA / ("demo-detector" if detector else "demo-run")
@@ -44,6 +47,8 @@ def main() -> None:
     for net in info["networks"]:
         ckpt = ckpts[net["name"]]
         ckpt["optimizer"] = {}
+        if fp16 and not detector:
+            ckpt["model"] = {k: v.half() if v.is_floating_point() else v for k, v in ckpt["model"].items()}
         (tmp / net["name"]).mkdir()
         save_checkpoint(tmp / net["name"] / "checkpoint.pt", ckpt)
         for name in ("metrics.jsonl", "curves.png"):

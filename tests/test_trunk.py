@@ -76,11 +76,12 @@ def test_training_starts_from_the_trunk_with_fresh_outputs(pretrained, rendered8
 
 def test_widths_that_do_not_match_are_a_clear_error(pretrained, rendered8, tmp_path, cli):
     _, folder = pretrained
-    cfg = _cfg("demo.yaml", rendered8, tmp_path / "ft", "data.objects=[5]", f"train.init={folder}")
+    narrow = "model.widths=[16, 32, 48, 64]"
+    cfg = _cfg("cpu.yaml", rendered8, tmp_path / "ft", "data.objects=[5]", f"train.init={folder}", narrow)
     with pytest.raises(ConfigError, match=r"model\.widths: trunk \[32, 64, 96, 128\], config \[16, 32, 48, 64\]"):
         train(cfg)
     assert not (tmp_path / "ft").exists()  # nothing written
-    proc = cli("train", CONFIGS / "demo.yaml", "--dataset", rendered8, "--out", tmp_path / "ft2",
+    proc = cli("train", CONFIGS / "cpu.yaml", "--dataset", rendered8, "--out", tmp_path / "ft2", "--set", narrow,
                "--set", f"train.init={folder}", "--set", "data.objects=[5]", *sum([["--set", f] for f in FAST], []))
     assert proc.returncode == 1 and "Traceback" not in proc.stderr
     assert "train.init" in proc.stderr and "model.widths" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
