@@ -44,3 +44,16 @@ def test_demo_train_from_scratch(cli, tmp_path):
     assert len(list((out / "run").glob("obj_*/checkpoint.pt"))) == 6  # one network per built-in object
     assert (out / "detector" / "detector" / "checkpoint.pt").exists()
     assert (out / "csl_data-test_scores_bop19.json").exists()
+
+
+def test_a_run_of_the_other_kind_is_named():
+    import pytest
+
+    from cslpose_cli.detect.run import load_detector
+    from cslpose_cli.errors import FormatError
+    from cslpose_cli.nn.run import load_run
+
+    with pytest.raises(FormatError, match=r"a detector run: pass it as --detector"):
+        load_run(SHIPPED_DETECTOR, "cpu")
+    with pytest.raises(FormatError, match=r"a pose run: pass it as --model"):
+        load_detector(SHIPPED_RUN, "cpu")

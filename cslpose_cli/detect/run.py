@@ -10,7 +10,6 @@ cannot be read or whose size is not the camera's.
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,6 +21,7 @@ import torch
 
 from .. import bop
 from ..errors import FormatError
+from ..nn.run import read_run_info
 from .data import STRIDE, image_folder, input_height, prepare_input
 from .model import DenseDetector, decode
 from .train import NAME, RUN_SCHEMA, read_detector_checkpoint, saved_detect_config
@@ -46,17 +46,7 @@ class LoadedDetector:
 def load_detector(run_dir: str | Path, device: str | None = None, threads: int = 0) -> LoadedDetector:
     """Load ``run_dir`` (a detector run folder); FormatError when it is not one or a file is damaged."""
     run_dir = Path(run_dir)
-    info_path = run_dir / "run.json"
-    if not info_path.is_file():
-        raise FormatError("not a cslpose detector run (no run.json)", path=run_dir)
-    try:
-        info = json.loads(info_path.read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError) as err:
-        raise FormatError(f"cannot read run.json ({err})", path=info_path) from None
-    if not isinstance(info, dict) or info.get("schema") != RUN_SCHEMA:
-        got = info.get("schema") if isinstance(info, dict) else None
-        hint = " (a pose run: pass it as --model)" if got == "cslpose.run/1" else ""
-        raise FormatError(f"schema is {got!r}, expected {RUN_SCHEMA!r}{hint}", path=info_path)
+    read_run_info(run_dir, RUN_SCHEMA, "detector run")
     if threads > 0:
         torch.set_num_threads(threads)
     dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))

@@ -58,6 +58,27 @@ def save_checkpoint(path: str | Path, ckpt: dict) -> None:
         torch.save(ckpt, tmp)
 
 
+#: Runs of the other schema, for the error that names them.
+RUN_KINDS = {"cslpose.run/1": "a pose run: pass it as --model", "cslpose.detector-run/1": "a detector run: pass it as --detector"}
+
+
+def read_run_info(run_dir: Path, schema: str, kind: str) -> dict:
+    """``run_dir/run.json`` of a run of ``schema`` (``kind`` names it in errors); FormatError when
+    it is missing, unreadable or of another schema (with a hint when it is the other kind of run)."""
+    info_path = run_dir / "run.json"
+    if not info_path.is_file():
+        raise FormatError(f"not a cslpose {kind} (no run.json)", path=run_dir)
+    try:
+        info = json.loads(info_path.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError) as err:
+        raise FormatError(f"cannot read run.json ({err})", path=info_path) from None
+    got = info.get("schema") if isinstance(info, dict) else None
+    if got != schema:
+        hint = f" ({RUN_KINDS[got]})" if got in RUN_KINDS else ""
+        raise FormatError(f"schema is {got!r}, expected {schema!r}{hint}", path=info_path)
+    return info
+
+
 def read_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict:
     """Read and check a checkpoint (schema string and keys). FormatError on a bad file."""
     path = Path(path)
@@ -147,15 +168,7 @@ def load_run(run_dir: str | Path, device: str | torch.device = "cpu", *, require
     detection box (``box_center_side``, scale 1, no jitter).
     """
     run_dir = Path(run_dir)
-    info_path = run_dir / "run.json"
-    if not info_path.is_file():
-        raise FormatError("not a cslpose training run (no run.json)", path=run_dir)
-    try:
-        info = json.loads(info_path.read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError) as err:
-        raise FormatError(f"cannot read run.json ({err})", path=info_path) from None
-    if info.get("schema") != RUN_SCHEMA:
-        raise FormatError(f"schema is {info.get('schema')!r}, expected {RUN_SCHEMA!r}", path=info_path)
+    info = read_run_info(run_dir, RUN_SCHEMA, "training run")
     from ..config import load_yaml
 
     cfg = train_config_from_dict(load_yaml(run_dir / "config.yaml"), path=str(run_dir / "config.yaml"))
