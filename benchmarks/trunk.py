@@ -11,7 +11,8 @@ For every budget B a `trunk` and a `scratch` training of `configs/cpu.yaml` (`--
 machine; then `cslpose infer` (RGB and RGB-D, the benchmark's jittered GT boxes) and `cslpose eval`
 on its test split (scratch runs are `benchmarks/sixdof.py`'s csl runs: the same command, so
 either script reuses the other's). Writes docs/results/trunk.md and docs/results/trunk.json (a list of {"init",
-"minutes", "steps", "input", "AR", "AR_discrete", "AR_continuous", "val_star_ratio"}). The data
+"minutes", "steps", "input", "AR", "AR_discrete", "AR_continuous", "AR_none" (null: no object of
+the class), "val_star_ratio"}). The data
 are `benchmarks/sixdof.py`'s (made on first use); a rerun skips finished steps and resumes trainings.
 Rows of the report's JSON whose runs are not in the working folder (an earlier machine's) are kept,
 so budgets can be added a few at a time. `--random-parts N:SEED` measures on a second object set
@@ -33,6 +34,7 @@ from sixdof import (ROOT, _finished, _row, cslpose_parallel, infer_and_score,
                     write_with_analysis)
 
 INITS = ("trunk", "scratch")
+CLASSES = ("discrete", "continuous", "none")  # the symmetry classes of `cslpose eval`
 
 
 def run_dir(work: Path, init: str, minutes: float) -> Path:
@@ -72,8 +74,7 @@ def collect(work: Path, runs) -> list[dict]:
             cls = s.get("recall_per_symmetry_class", {})
             out.append({"init": init, "minutes": b, "steps": val.get("steps"), "input": inp,
                         "AR": round(s["bop19_average_recall"], 4),
-                        "AR_discrete": round(cls.get("discrete", {}).get("ar", float("nan")), 4),
-                        "AR_continuous": round(cls.get("continuous", {}).get("ar", float("nan")), 4),
+                        **{f"AR_{c}": round(cls[c]["ar"], 4) if c in cls else None for c in CLASSES},
                         "val_star_ratio": val.get("star_ratio"), "val_seg_iou": val.get("seg_iou"),
                         "trunk_fingerprint": start.get("fingerprint", "")[:12] or None})
     return out
@@ -91,12 +92,14 @@ def write_report(args, work: Path, log: Path, runs) -> None:
     out = Path(args.out)
     rows = merged(collect(work, runs), out.with_suffix(".json"))
     out.with_suffix(".json").write_text(json.dumps(rows, indent=1) + "\n")
-    head = ["init", "input", "minutes", "steps", "AR", "AR discrete", "AR continuous", "held-out star / const",
+    classes = [c for c in CLASSES if any(r.get(f"AR_{c}") is not None for r in rows)]
+    head = ["init", "input", "minutes", "steps", "AR", *(f"AR {c}" for c in classes), "held-out star / const",
             "held-out seg IoU"]
     table = [_row(head), _row(["---"] * len(head))]
     for r in sorted(rows, key=lambda r: (r["minutes"], INITS.index(r["init"]), r["input"])):
         table.append(_row([r["init"], "RGB-D" if r["input"] == "rgbd" else "RGB", f"{r['minutes']:g}", r["steps"],
-                           *(f"{r[k]:.3f}" for k in ("AR", "AR_discrete", "AR_continuous")), r["val_star_ratio"],
+                           *("-" if r.get(k) is None else f"{r[k]:.3f}" for k in ["AR", *(f"AR_{c}" for c in classes)]),
+                           r["val_star_ratio"],
                            r["val_seg_iou"]]))
     trunk = json.loads((ROOT / "cslpose_cli" / "data" / "trunk" / "trunk.json").read_text())
     src = trunk["source"]
@@ -106,7 +109,7 @@ def write_report(args, work: Path, log: Path, runs) -> None:
         kinds = ", ".join(f"obj {k}: {e['family']}, {class_name(e['order'])}"
                           for k, e in sorted(parts.items(), key=lambda kv: int(kv[0])))
         objects = (f"{n} random parts (`cslpose models random {n} --seed {seed}`, a seed pretraining never used; "
-                   f"{kinds}), data made as")
+                   f"{kinds}), data made as the")
     else:
         objects = f"the built-in objects {args.objects} (never in pretraining), the"
     lines = ["# Pretrained trunk: transfer to unseen objects", "",

@@ -29,32 +29,32 @@ augment:
   brightness: 25.6
 model:
   widths:
-  - 16
   - 32
-  - 48
   - 64
+  - 96
+  - 128
   dense_layers:
   - 1
   - 1
   - 2
   - 2
   growth:
-  - 8
-  - 8
   - 16
   - 16
-  decoder_widths:
-  - 48
   - 32
-  - 16
+  - 32
+  decoder_widths:
+  - 96
+  - 64
+  - 32
   decoder_layers:
   - 1
   - 1
   - 1
   decoder_growth:
+  - 32
   - 16
-  - 8
-  - 8
+  - 16
   decoders: shared
   coord_scale_mm: 0.0
   norm: batch
@@ -62,6 +62,7 @@ model:
   output_init: 0.01
   coords: false
   context: add
+  shared_outputs: false
 loss:
   coord: l1
   seg_weight: 1.0
@@ -73,6 +74,7 @@ loss:
 train:
   method: csl
   share_objects: false
+  init: trunk
   batch_size: 16
   lr: 0.003
   lr_schedule: cosine
