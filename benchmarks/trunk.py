@@ -4,7 +4,7 @@ and wall time, on the 6-DoF benchmark's objects (built-in 1, 2, 4, which pretrai
     .venv/bin/python benchmarks/trunk.py                                # budgets 5,10,20,30 (+ scratch 60)
     .venv/bin/python benchmarks/trunk.py --budgets 5,10 --scratch-extra ""
     .venv/bin/python benchmarks/trunk.py --report-only
-    .venv/bin/python benchmarks/trunk.py --random-parts 3:2026 --budgets 10,30 --scratch-extra ""   # a second unseen set
+    .venv/bin/python benchmarks/trunk.py --random-parts 3:2026 --budgets 10,20 --scratch-extra "" --parallel 1   # a second unseen set
 
 For every budget B a `trunk` and a `scratch` training of `configs/cpu.yaml` (`--minutes B`,
 `train.init` set) run side by side with one torch thread each, so both get the same share of the
