@@ -49,13 +49,16 @@ class EvalDataset:
     notices: list[str] = field(default_factory=list)
     _sizes: dict[tuple[int, int], tuple[int, int]] = field(default_factory=dict, repr=False)
     _scene: tuple[int, SceneData] | None = field(default=None, repr=False)
+    _by_scene: dict[int, list[bop.Target]] | None = field(default=None, repr=False)
 
     def targets_by_scene(self) -> dict[int, list[bop.Target]]:
         """The targets per scene_id (ascending), each scene's in the targets' order."""
-        out: dict[int, list[bop.Target]] = {}
-        for t in self.targets:
-            out.setdefault(t.scene_id, []).append(t)
-        return dict(sorted(out.items()))
+        if self._by_scene is None:
+            out: dict[int, list[bop.Target]] = {}
+            for t in self.targets:
+                out.setdefault(t.scene_id, []).append(t)
+            self._by_scene = dict(sorted(out.items()))
+        return self._by_scene
 
     def scene(self, scene_id: int) -> SceneData:
         """One scene's scene_gt, scene_gt_info and scene_camera, checked against its targets
@@ -66,9 +69,7 @@ class EvalDataset:
         sdir = bop.scene_dir(self.root, self.split, scene_id)
         s = SceneData(bop.read_scene_gt(sdir / "scene_gt.json"), bop.read_scene_gt_info(sdir / "scene_gt_info.json"),
                       bop.read_scene_camera(sdir / "scene_camera.json"))
-        for t in self.targets:
-            if t.scene_id != scene_id:
-                continue
+        for t in self.targets_by_scene().get(scene_id, []):
             if t.im_id not in s.gt:
                 raise FormatError(f"a target names image {t.im_id}, which scene_gt.json does not list",
                                   path=sdir / "scene_gt.json")

@@ -19,7 +19,7 @@ from ..errors import FormatError
 from .dataset import EvalDataset, SceneData
 from .matching import Case, build_cases, greedy_match
 from .score import (ERROR_TYPES, MSPD_THRESHOLDS, MSSD_THRESHOLDS, VSD_DELTA, VSD_TAUS, VSD_THRESHOLDS, Counts,
-                    average_time_per_image, summarise)
+                    average_time_per_image, summarise, thresholds)
 from .workers import ErrorPool, ImageTask, default_workers
 
 Progress = Callable[[str, int, int], None]
@@ -126,8 +126,8 @@ def normalised_errors(dataset: EvalDataset, case: Case, errs: CaseErrors) -> dic
 
 def count_matches(dataset: EvalDataset, cases: list[Case], errors: list[CaseErrors]) -> Counts:
     """Greedy matching of every target for every threshold setting -> :class:`Counts` (a row per target)."""
-    T, K = len(VSD_TAUS), len(VSD_THRESHOLDS)
-    th = {"vsd": np.tile(VSD_THRESHOLDS, T), "mssd": MSSD_THRESHOLDS, "mspd": MSPD_THRESHOLDS}
+    K = len(VSD_THRESHOLDS)
+    th = {k: thresholds(k) for k in ERROR_TYPES}
     tp = {k: np.zeros((len(cases), len(th[k])), dtype=np.int64) for k in ERROR_TYPES}
     for ci, (case, errs) in enumerate(zip(cases, errors)):
         n = normalised_errors(dataset, case, errs)

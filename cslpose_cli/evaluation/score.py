@@ -67,11 +67,11 @@ class Counts:
             return out
 
         return Counts(objs.astype(np.int64), total([p.n_valid for p in parts]),
-                      {k: total([p.tp[k] for p in parts], (len(_thresholds(k)),)) for k in ERROR_TYPES},
+                      {k: total([p.tp[k] for p in parts], (len(thresholds(k)),)) for k in ERROR_TYPES},
                       total([p.targets for p in parts]))
 
 
-def _thresholds(kind: str) -> np.ndarray:
+def thresholds(kind: str) -> np.ndarray:
     """The threshold settings of an error type (VSD: taus x thresholds, tau-major)."""
     return {"vsd": np.tile(VSD_THRESHOLDS, len(VSD_TAUS)), "mssd": MSSD_THRESHOLDS, "mspd": MSPD_THRESHOLDS}[kind]
 
