@@ -15,8 +15,9 @@ data:
   prefetch: 4                # batches each loader process prepares ahead (workers > 0)
 model:
   input_width: 160           # images are resized to this width (400x300 -> 160x128 with padding; 640x480 -> 160x128)
-  widths: [16, 24, 48, 96, 128]  # encoder channels at 1/2, 1/4, 1/8, 1/16, 1/32
-  blocks: [0, 1, 2, 2, 1]    # residual blocks per encoder level
+  encoder: trunk             # trunk: the pose networks' encoder from the pretrained trunk (2x the AP50 of own at 6 min); own: widths, blocks
+  widths: [16, 24, 48, 96, 128]  # encoder own: channels at 1/2, 1/4, 1/8, 1/16, 1/32
+  blocks: [0, 1, 2, 2, 1]    # encoder own: residual blocks per level
   decoder_width: 48          # top-down decoder channels (1/32 -> 1/4)
   head_width: 32             # channels of each head's 3x3 conv
 augment:                     # light: at 30 minutes more augmentation measured worse (docs/results/detect.md)

@@ -127,6 +127,37 @@ def test_resume_gives_the_uninterrupted_weights(data, det_run, tmp_path):
     assert all(torch.equal(a[k], b[k]) for k in a)
 
 
+def test_trunk_encoder_starts_from_the_trunk_and_loads_back(data, tmp_path):
+    """model.encoder: trunk: the encoder starts as the shipped trunk's, trains, and the run loads
+    (its checkpoint names the encoder); the shipped one-encoder run (old weight names) loads too."""
+    from cslpose_cli.demo import SHIPPED_DETECTOR
+    from cslpose_cli.detect.config import load_detect_config
+    from cslpose_cli.detect.model import trunk_encoder
+    from cslpose_cli.detect.run import load_detector
+    from cslpose_cli.detect.train import train_detector
+
+    cfg = load_detect_config(_config(tmp_path, data, steps=2), [f"out={tmp_path / 'trunk'}", "model.encoder=trunk",
+                                                                 "val.every=0"])
+    arch, state = trunk_encoder("trunk")
+    assert arch and state
+    res = train_detector(cfg)
+    assert res.finished
+    ckpt = torch.load(tmp_path / "trunk" / "detector" / "checkpoint.pt", weights_only=True)
+    assert ckpt["encoder"] == arch
+    trained = {k[len("encoder."):]: v for k, v in ckpt["model"].items() if k.startswith("encoder.")}
+    assert trained.keys() == state.keys()
+    # two steps away from the trunk: every conv weight still correlates with the trunk's (a random start would not)
+    convs = [k for k in state if k.endswith("weight") and state[k].dim() == 4]
+    assert convs and not all(torch.equal(state[k], trained[k]) for k in convs)
+    for k in convs:
+        assert np.corrcoef(state[k].flatten().numpy(), trained[k].flatten().numpy())[0, 1] > 0.8, k
+    det = load_detector(tmp_path / "trunk", "cpu")
+    assert type(det.model.encoder).__name__ == "Encoder"
+    with torch.no_grad():
+        assert det.model(torch.zeros(1, 1, 64, 64))["cls"].shape[-2:] == (16, 16)
+    assert type(load_detector(SHIPPED_DETECTOR, "cpu").model.encoder).__name__ == "_OwnEncoder"
+
+
 def test_existing_run_needs_resume(data, det_run, cli, tmp_path):
     proc = cli("train", _config(tmp_path, data), "--out", det_run)
     assert proc.returncode == 1 and "--resume" in proc.stderr and "Traceback" not in proc.stderr

@@ -36,10 +36,12 @@ class DetectModelConfig:
 
     input_width: int = _f(160, lo=32, help="images are resized to this width (height by the aspect ratio, "
                           "padded to a multiple of 32)")
+    encoder: str = _f("own", help="own (widths, blocks), trunk (the pose networks' encoder with the weights of the "
+                      "pretrained trunk that ships with cslpose), or PATH of a trunk folder")
     widths: list[int] = _f(factory=lambda: [16, 24, 48, 96, 128], length=5, lo=1,
-                           help="channels of the encoder levels at 1/2, 1/4, 1/8, 1/16, 1/32")
+                           help="encoder own: channels of the levels at 1/2, 1/4, 1/8, 1/16, 1/32")
     blocks: list[int] = _f(factory=lambda: [0, 1, 2, 2, 1], length=5, lo=0,
-                           help="residual 3 x 3 blocks after each level's strided conv")
+                           help="encoder own: residual 3 x 3 blocks after each level's strided conv")
     decoder_width: int = _f(48, lo=1, help="channels of the decoder (1/16 -> 1/4)")
     head_width: int = _f(32, lo=1, help="channels of each head's 3 x 3 conv")
 

@@ -9,10 +9,13 @@ input (``data.STRIDE``), one tensor per head:
   the left, top, right, bottom edge of that object's visible box;
 * ``ctr`` (B, 1, Ho, Wo): centre-ness logit (how central the cell is in its object's box).
 
-Encoder: five levels at 1/2 .. 1/32, each a strided 3 x 3 conv and residual 3 x 3 blocks (BatchNorm,
-ReLU, He init); decoder: 1 x 1 lateral convs and nearest upsampling from 1/32 to 1/4 (a feature
-pyramid's top-down path), a 3 x 3 conv; heads: 3 x 3 conv, ReLU, 1 x 1 conv. The class bias starts
-at logit(0.01) (focal-loss practice: most cells are background).
+Encoder (``model.encoder: own``): five levels at 1/2 .. 1/32, each a strided 3 x 3 conv and
+residual 3 x 3 blocks (BatchNorm, ReLU, He init); or (``trunk``, or a trunk folder) the pose
+networks' encoder (:class:`cslpose_cli.nn.model.Encoder`, four levels to 1/16) with the weights of
+the pretrained trunk (:mod:`cslpose_cli.nn.trunk`). Decoder: 1 x 1 lateral convs and nearest
+upsampling from the coarsest level to 1/4 (a feature pyramid's top-down path), a 3 x 3 conv; heads:
+3 x 3 conv, ReLU, 1 x 1 conv. The class bias starts at logit(0.01) (focal-loss practice: most cells
+are background).
 """
 
 from __future__ import annotations
@@ -26,6 +29,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from ..config import ModelConfig
+from ..nn.model import Encoder
 from .config import DetectModelConfig
 from .data import STRIDE
 
@@ -48,18 +53,39 @@ def _head(c_in: int, width: int, c_out: int) -> nn.Sequential:
     return nn.Sequential(nn.Conv2d(c_in, width, 3, 1, 1), nn.ReLU(inplace=True), nn.Conv2d(width, c_out, 1))
 
 
-class DenseDetector(nn.Module):
-    """See the module docstring; ``categories``: the number of object categories C."""
+class _OwnEncoder(nn.Module):
+    """``model.encoder: own``: per level a strided 3 x 3 conv and residual blocks; features at 1/2 .. 1/32."""
 
-    def __init__(self, cfg: DetectModelConfig, categories: int):
+    def __init__(self, cfg: DetectModelConfig):
         super().__init__()
         self.levels = nn.ModuleList()
         c = 1
         for w, n in zip(cfg.widths, cfg.blocks):
             self.levels.append(nn.Sequential(_cbr(c, w, 3, 2), *[_Residual(w) for _ in range(n)]))
             c = w
+        self.channels = list(cfg.widths)
+
+    def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
+        feats = []
+        for level in self.levels:
+            x = level(x)
+            feats.append(x)
+        return feats
+
+
+class DenseDetector(nn.Module):
+    """See the module docstring; ``categories``: the number of object categories C; ``trunk``: the
+    pose model keys of a trunk encoder (:data:`cslpose_cli.nn.trunk.ARCH_KEYS`) for ``model.encoder``
+    other than ``own`` (its weights are loaded apart: :func:`trunk_encoder`)."""
+
+    def __init__(self, cfg: DetectModelConfig, categories: int, trunk: dict | None = None):
+        super().__init__()
+        if trunk is not None:
+            self.encoder = Encoder(ModelConfig(**trunk))
+        else:
+            self.encoder = _OwnEncoder(cfg)
         d = cfg.decoder_width
-        self.lateral = nn.ModuleList([nn.Conv2d(w, d, 1) for w in cfg.widths[1:]])  # 1/4 .. 1/32
+        self.lateral = nn.ModuleList([nn.Conv2d(c, d, 1) for c in self.encoder.channels[1:]])  # 1/4 .. coarsest
         self.smooth = _cbr(d, d)
         self.cls = _head(d, cfg.head_width, categories)
         self.box = _head(d, cfg.head_width, 5)  # 4 log distances + the centre-ness logit
@@ -71,12 +97,13 @@ class DenseDetector(nn.Module):
         nn.init.constant_(self.cls[-1].bias, -math.log(99.0))  # sigmoid = 0.01
         nn.init.normal_(self.box[-1].weight, 0.0, 0.01)
 
+    def load_state_dict(self, state, *args, **kwargs):
+        """As nn.Module's; also takes the weights of runs from before ``model.encoder`` (keys ``levels.*``)."""
+        state = {("encoder." + k if k.startswith("levels.") else k): v for k, v in state.items()}
+        return super().load_state_dict(state, *args, **kwargs)
+
     def forward(self, image: torch.Tensor) -> dict[str, torch.Tensor]:
-        feats = []
-        x = image
-        for level in self.levels:
-            x = level(x)
-            feats.append(x)
+        feats = self.encoder(image)
         y = self.lateral[-1](feats[-1])
         for lat, f in zip(reversed(self.lateral[:-1]), reversed(feats[1:-1])):
             y = F.interpolate(y, size=f.shape[-2:], mode="nearest") + lat(f)
@@ -84,6 +111,16 @@ class DenseDetector(nn.Module):
         box = self.box(y)
         cls = self.cls(y)
         return {"cls": cls, "probs": torch.sigmoid(cls.float()), "box": box[:, :4], "ctr": box[:, 4:]}
+
+
+def trunk_encoder(encoder: str) -> tuple[dict | None, dict[str, torch.Tensor]]:
+    """``model.encoder`` -> (the trunk encoder's pose model keys, its weights), or (None, {}) for ``own``."""
+    from ..nn.trunk import read_trunk, resolve_init
+
+    if encoder == "own":
+        return None, {}
+    trunk = read_trunk(resolve_init(encoder))
+    return dict(trunk.arch), {k[len("encoder."):]: v for k, v in trunk.state.items() if k.startswith("encoder.")}
 
 
 @dataclass

@@ -52,7 +52,7 @@ def load_detector(run_dir: str | Path, device: str | None = None, threads: int =
     dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
     cfg = saved_detect_config(run_dir)
     ckpt = read_detector_checkpoint(run_dir / NAME / "checkpoint.pt")
-    model = DenseDetector(cfg.model, len(ckpt["categories"]))
+    model = DenseDetector(cfg.model, len(ckpt["categories"]), ckpt.get("encoder"))
     try:
         model.load_state_dict(ckpt["model"])
     except RuntimeError as err:

@@ -29,7 +29,7 @@ from ..nn.loop import Job, Outcome, Progress, check_run_folder, lr_at, read_budg
     setup_distributed
 from .config import DetectRunConfig, detect_config_from_dict
 from .data import STRIDE, DetectDataset, index_images, split_categories
-from .model import DenseDetector, decode
+from .model import DenseDetector, decode, trunk_encoder
 
 RUN_SCHEMA = "cslpose.detector-run/1"
 CHECKPOINT_SCHEMA = "cslpose.detector-checkpoint/1"
@@ -107,7 +107,11 @@ class DetectorJob(Job):
         self.ckpt_file, self.metrics_file = out / NAME / "checkpoint.pt", out / NAME / "metrics.jsonl"
         self.categories = categories
         torch.manual_seed(cfg.train.seed)
-        self.model = DenseDetector(cfg.model, len(categories)).to(dist.device)
+        self.encoder, state = trunk_encoder(cfg.model.encoder)
+        self.model = DenseDetector(cfg.model, len(categories), self.encoder)
+        if state:  # a resumed run then loads its own checkpoint over it
+            self.model.encoder.load_state_dict(state)
+        self.model.to(dist.device)
         self.opt = self.new_optimizer(self.model.parameters())
         mk = lambda items, train: DetectDataset(items, categories, cfg.data, cfg.model.input_width,  # noqa: E731
                                                 cfg.augment, cfg.train.seed, train=train)
@@ -157,7 +161,7 @@ class DetectorJob(Job):
 
     def checkpoint_keys(self) -> dict:
         return {"schema": CHECKPOINT_SCHEMA, "categories": self.categories, "image_size": list(self.ds.size),
-                "input_size": list(self.ds.input_size)}
+                "input_size": list(self.ds.input_size), "encoder": self.encoder}
 
     def plot(self) -> None:
         plot_detector(self.metrics_file, self.metrics_file.parent / "curves.png")
