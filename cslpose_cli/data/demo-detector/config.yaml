@@ -1,7 +1,7 @@
 task: detect
-out: /work/exp/det/big
+out: /work/exp/det/full
 data:
-  dataset: /work/exp/demo/data
+  dataset: /work/exp/det/data
   split: train_det
   objects: null
   image: auto
@@ -10,6 +10,7 @@ data:
   prefetch: 4
 model:
   input_width: 160
+  encoder: trunk
   widths:
   - 16
   - 24
