@@ -129,10 +129,10 @@ def test_resume_gives_the_uninterrupted_weights(data, det_run, tmp_path):
 
 def test_trunk_encoder_starts_from_the_trunk_and_loads_back(data, tmp_path):
     """model.encoder: trunk: the encoder starts as the shipped trunk's, trains, and the run loads
-    (its checkpoint names the encoder); the shipped one-encoder run (old weight names) loads too."""
+    (its checkpoint names the encoder); weights of runs from before (named levels.*) load too."""
     from cslpose_cli.demo import SHIPPED_DETECTOR
     from cslpose_cli.detect.config import load_detect_config
-    from cslpose_cli.detect.model import trunk_encoder
+    from cslpose_cli.detect.model import DenseDetector, trunk_encoder
     from cslpose_cli.detect.run import load_detector
     from cslpose_cli.detect.train import train_detector
 
@@ -155,7 +155,14 @@ def test_trunk_encoder_starts_from_the_trunk_and_loads_back(data, tmp_path):
     assert type(det.model.encoder).__name__ == "Encoder"
     with torch.no_grad():
         assert det.model(torch.zeros(1, 1, 64, 64))["cls"].shape[-2:] == (16, 16)
-    assert type(load_detector(SHIPPED_DETECTOR, "cpu").model.encoder).__name__ == "_OwnEncoder"
+    assert type(load_detector(SHIPPED_DETECTOR, "cpu").model.encoder).__name__ == "Encoder"  # the shipped one too
+    # weights of a run from before model.encoder (own encoder, named levels.*) load into today's network
+    own = DenseDetector(cfg.model, 2)
+    old_names = {k.replace("encoder.levels.", "levels.", 1): v for k, v in own.state_dict().items()}
+    assert any(k.startswith("levels.") for k in old_names)
+    again = DenseDetector(cfg.model, 2)
+    again.load_state_dict(old_names)
+    assert all(torch.equal(again.state_dict()[k], v) for k, v in own.state_dict().items())
 
 
 def test_existing_run_needs_resume(data, det_run, cli, tmp_path):
