@@ -53,24 +53,18 @@ def _head(c_in: int, width: int, c_out: int) -> nn.Sequential:
     return nn.Sequential(nn.Conv2d(c_in, width, 3, 1, 1), nn.ReLU(inplace=True), nn.Conv2d(width, c_out, 1))
 
 
-class _OwnEncoder(nn.Module):
-    """``model.encoder: own``: per level a strided 3 x 3 conv and residual blocks; features at 1/2 .. 1/32."""
+class _OwnEncoder(Encoder):
+    """``model.encoder: own``: per level a strided 3 x 3 conv and residual blocks; features at 1/2 .. 1/32
+    (the pose Encoder's ``levels`` / ``channels`` / ``forward``, other levels)."""
 
     def __init__(self, cfg: DetectModelConfig):
-        super().__init__()
+        nn.Module.__init__(self)
         self.levels = nn.ModuleList()
         c = 1
         for w, n in zip(cfg.widths, cfg.blocks):
             self.levels.append(nn.Sequential(_cbr(c, w, 3, 2), *[_Residual(w) for _ in range(n)]))
             c = w
         self.channels = list(cfg.widths)
-
-    def forward(self, x: torch.Tensor) -> list[torch.Tensor]:
-        feats = []
-        for level in self.levels:
-            x = level(x)
-            feats.append(x)
-        return feats
 
 
 class DenseDetector(nn.Module):
