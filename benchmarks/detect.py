@@ -6,8 +6,9 @@ with its detections next to AR with the GT boxes (same pose network).
 --data holds (or gets) a test split of the built-in objects rendered with a seed the detector's
 training never used (render-gt --seed 2000, 400 x 300 as the demo). Every figure is computed by the
 suite's own commands (detect, eval --detections, gt-detections, infer, eval), run here as a user
-would; the timing loop calls the detector in-process on 2 threads. Prints the figures and writes
-docs/results/detect.json (merged by detector run name) and the table in docs/results/detect.md.
+would; the timing loop calls the detector in-process on 2 threads. Prints the figures and writes them to
+docs/results/detect.json (one row per --label, default the run folder's name; a row of the same label
+is replaced). The tables of docs/results/detect.md are written by hand from it.
 """
 
 from __future__ import annotations

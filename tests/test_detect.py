@@ -175,6 +175,12 @@ def test_unknown_key_is_one_line(data, cli, tmp_path):
     assert proc.returncode == 1 and "model.widht" in proc.stderr and "Traceback" not in proc.stderr
 
 
+def test_bad_encoder_is_one_line(data, cli, tmp_path):
+    proc = cli("train", _config(tmp_path, data), "--set", "model.encoder=scratch", "--out", tmp_path / "r")
+    assert proc.returncode == 1 and "model.encoder" in proc.stderr and "Traceback" not in proc.stderr
+    assert not (tmp_path / "r" / "detector" / "checkpoint.pt").exists()
+
+
 # ------------------------------------------------------------------------------------------------
 # Running: both forms, read back by infer, infer --detector, eval --detections
 

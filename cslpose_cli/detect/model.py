@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -30,6 +31,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from ..config import ModelConfig
+from ..errors import ConfigError
 from ..nn.model import Encoder
 from .config import DetectModelConfig
 from .data import STRIDE
@@ -108,11 +110,15 @@ class DenseDetector(nn.Module):
 
 
 def trunk_encoder(encoder: str) -> tuple[dict | None, dict[str, torch.Tensor]]:
-    """``model.encoder`` -> (the trunk encoder's pose model keys, its weights), or (None, {}) for ``own``."""
+    """``model.encoder`` -> (the trunk encoder's pose model keys, its weights), or (None, {}) for ``own``.
+    ConfigError naming ``model.encoder`` for a value that is none of own, trunk or an existing path."""
     from ..nn.trunk import read_trunk, resolve_init
 
     if encoder == "own":
         return None, {}
+    if encoder != "trunk" and not Path(encoder).exists():
+        raise ConfigError(f"{encoder!r} is not own, trunk, or a trunk folder, run folder or checkpoint.pt",
+                          entry="model.encoder")
     trunk = read_trunk(resolve_init(encoder))
     return dict(trunk.arch), {k[len("encoder."):]: v for k, v in trunk.state.items() if k.startswith("encoder.")}
 
