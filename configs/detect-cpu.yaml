@@ -14,7 +14,7 @@ data:
   workers: 0                 # loader processes (0 = a loading thread: best on 2 cores)
   prefetch: 4                # batches each loader process prepares ahead (workers > 0)
 model:
-  input_width: 160           # images are resized to this width (400x300 -> 160x128 with padding; 640x480 -> 160x128)
+  input_width: 224           # images are resized to this width (400x300 -> 224x192 with padding; 640x480 -> 224x192); 160: 1.5x the steps, lower AP at 30 min
   encoder: trunk             # trunk: the pose networks' encoder from the pretrained trunk (2x the AP50 of own at 6 min); own: widths, blocks
   widths: [16, 24, 48, 96, 128]  # encoder own: channels at 1/2, 1/4, 1/8, 1/16, 1/32
   blocks: [0, 1, 2, 2, 1]    # encoder own: residual blocks per level
@@ -36,7 +36,7 @@ train:
   batch_size: 8              # images per step
   steps: 3000                # steps when minutes is 0
   minutes: 0                 # > 0: train for about this long (--minutes overrides; kept on --resume)
-  lr: 0.005                  # AdamW learning rate after the warm-up
+  lr: 0.01                   # AdamW learning rate after the warm-up (0.005: as good at 160 px, docs/results/detect.md)
   lr_schedule: cosine        # cosine decay to lr_final from decay_start on
   lr_final: 0.00002          # the last step's lr of the cosine decay
   warmup_steps: 200          # linear warm-up steps

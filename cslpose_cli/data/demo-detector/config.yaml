@@ -1,5 +1,5 @@
 task: detect
-out: /work/exp/det/full
+out: /work/exp/det2/w224lr01
 data:
   dataset: /work/exp/det/data
   split: train_det
@@ -9,7 +9,7 @@ data:
   workers: 0
   prefetch: 4
 model:
-  input_width: 160
+  input_width: 224
   encoder: trunk
   widths:
   - 16
@@ -47,7 +47,7 @@ train:
   batch_size: 8
   steps: 3000
   minutes: 30.0
-  lr: 0.005
+  lr: 0.01
   lr_schedule: cosine
   lr_final: 2.0e-05
   warmup_steps: 200
