@@ -14,7 +14,7 @@ data:
   workers: 0                 # loader processes (0 = a loading thread: best on 2 cores)
   prefetch: 4                # batches each loader process prepares ahead (workers > 0)
 model:
-  input_width: 224           # images are resized to this width (400x300 -> 224x192 with padding; 640x480 -> 224x192); 160: 1.5x the steps, lower AP at 30 min
+  input_width: 256           # images are resized to this width (400x300 -> 256x192 with padding; 640x480 -> 256x192); 160: 2x the steps, lower AP at 30 min
   encoder: trunk             # trunk: the pose networks' encoder from the pretrained trunk (2x the AP50 of own at 6 min); own: widths, blocks
   widths: [16, 24, 48, 96, 128]  # encoder own: channels at 1/2, 1/4, 1/8, 1/16, 1/32
   blocks: [0, 1, 2, 2, 1]    # encoder own: residual blocks per level

@@ -1,5 +1,5 @@
 task: detect
-out: /work/exp/det2/w224lr01
+out: /work/exp/det2/w256lr01
 data:
   dataset: /work/exp/det/data
   split: train_det
@@ -9,7 +9,7 @@ data:
   workers: 0
   prefetch: 4
 model:
-  input_width: 224
+  input_width: 256
   encoder: trunk
   widths:
   - 16
