@@ -9,6 +9,12 @@ suite's own commands (detect, eval --detections, gt-detections, infer, eval), ru
 would; the timing loop calls the detector in-process on 2 threads. Prints the figures and writes them to
 docs/results/detect.json (one row per --label, default the run folder's name; a row of the same label
 is replaced). The tables of docs/results/detect.md are written by hand from it.
+
+Besides COCO AP it rescores the same detections to say where the AP is lost (``diagnose``): the
+boxes alone (class-agnostic: every detection one category, overlaps of IoU > 0.6 across categories
+suppressed), the same boxes with the category of the GT box they overlap most (oracle categories),
+the share of GT boxes that some class-agnostic box hits at IoU 0.5 / 0.7, and per object how often
+the best-scoring detection on its box (IoU >= 0.5) has the right category.
 """
 
 from __future__ import annotations
@@ -27,6 +33,53 @@ RESULTS = REPO / "docs" / "results"
 
 def cli(*args) -> None:
     subprocess.run([sys.executable, "-m", "cslpose_cli", *map(str, args)], check=True, stdout=subprocess.DEVNULL)
+
+
+def _iou(a, b) -> float:
+    """IoU of two [x, y, w, h] boxes."""
+    ix = max(0.0, min(a[0] + a[2], b[0] + b[2]) - max(a[0], b[0]))
+    iy = max(0.0, min(a[1] + a[3], b[1] + b[3]) - max(a[1], b[1]))
+    inter = ix * iy
+    return inter / max(a[2] * a[3] + b[2] * b[3] - inter, 1e-9)
+
+
+def diagnose(gt: dict, dets: list) -> dict:
+    """Class-agnostic and oracle-category AP, class-agnostic box recall, right-category rate per object
+    (see the module docstring); ``gt``: evaluation.detection.gt_coco, ``dets``: bop.Detection list."""
+    from collections import defaultdict
+    from dataclasses import replace
+
+    import cv2
+    import numpy as np
+
+    from cslpose_cli.evaluation.detection import coco_ap, coco_image_id
+
+    anns = defaultdict(list)
+    for a in gt["annotations"]:
+        anns[a["image_id"]].append(a)
+    per_image = defaultdict(list)
+    for d in dets:
+        per_image[coco_image_id(d.scene_id, d.im_id)].append(d)
+    agnostic = {}
+    for image_id, ds in per_image.items():
+        keep = cv2.dnn.NMSBoxes([list(d.bbox) for d in ds], [d.score for d in ds], 0.0, 0.6)
+        agnostic[image_id] = [ds[j] for j in np.asarray(keep).reshape(-1)]
+    one = {**gt, "annotations": [{**a, "category_id": 0} for a in gt["annotations"]], "categories": [{"id": 0}]}
+    agn = coco_ap(one, [replace(d, obj_id=0) for ds in agnostic.values() for d in ds])
+    oracle = [replace(d, obj_id=max(anns[i], key=lambda a: _iou(a["bbox"], d.bbox))["category_id"])
+              for i, ds in agnostic.items() if anns[i] for d in ds]
+    orc = coco_ap(gt, oracle)
+    targets = [(i, a) for i, lst in anns.items() for a in lst if not a["iscrowd"]]
+    recall = {str(t): round(sum(any(_iou(a["bbox"], d.bbox) >= t for d in agnostic.get(i, [])) for i, a in targets)
+                            / max(len(targets), 1), 4) for t in (0.5, 0.7)}
+    right, total = defaultdict(int), defaultdict(int)
+    for i, a in targets:
+        hits = [d for d in per_image.get(i, []) if _iou(a["bbox"], d.bbox) >= 0.5]
+        total[a["category_id"]] += 1
+        right[a["category_id"]] += bool(hits) and max(hits, key=lambda d: d.score).obj_id == a["category_id"]
+    return {"agnostic_AP": round(agn["AP"], 4), "agnostic_AP50": round(agn["AP50"], 4),
+            "oracle_category_AP": round(orc["AP"], 4), "oracle_category_AP50": round(orc["AP50"], 4),
+            "box_recall": recall, "right_category": {str(c): round(right[c] / total[c], 3) for c in sorted(total)}}
 
 
 def main() -> None:
@@ -84,6 +137,9 @@ def main() -> None:
             t0 = time.perf_counter()
             detect_image(det, img)
             times.append(time.perf_counter() - t0)
+    from cslpose_cli.evaluation.detection import gt_coco
+
+    diag = diagnose(gt_coco(data, "test"), bop.read_detections(dets))
     b = coco["bbox"]
     row = {"detector": str(a.detector), "label": a.label or a.detector.name, "test_images": a.images,
            "det_threshold": a.det_threshold,
@@ -95,6 +151,7 @@ def main() -> None:
            "s_per_image_gt_rgb": round(ar[("gt", "RGB", "time")], 3),
            "s_per_image_det_rgb": round(ar[("det", "RGB", "time")], 3),
            "per_object_AP50": {o: round(v["AP50"], 4) for o, v in b["per_object"].items()}}
+    row.update(diag)
     row["AR_ratio_rgb"] = round(row["AR_det_rgb"] / row["AR_gt_rgb"], 3) if row["AR_gt_rgb"] else None
     row["AR_ratio_rgbd"] = round(row["AR_det_rgbd"] / row["AR_gt_rgbd"], 3) if row["AR_gt_rgbd"] else None
     print(json.dumps(row, indent=1))

@@ -32,6 +32,7 @@ loss:
   cls_weight: 1.0            # sigmoid focal loss of the per-cell categories
   box_weight: 1.0            # GIoU loss of the boxes of object cells
   ctr_weight: 1.0            # BCE of the centre-ness of object cells
+  category_weight: 0.0       # softmax cross-entropy among the categories on object cells (0 = off)
 train:
   batch_size: 8              # images per step
   steps: 3000                # steps when minutes is 0

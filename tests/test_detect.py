@@ -127,6 +127,39 @@ def test_resume_gives_the_uninterrupted_weights(data, det_run, tmp_path):
     assert all(torch.equal(a[k], b[k]) for k in a)
 
 
+def test_category_loss_is_the_cross_entropy_of_object_cells():
+    """loss.category_weight: softmax cross-entropy among the categories on the object cells only:
+    ln C for equal logits, ~0 for a confident right category, large for a confident wrong one."""
+    from cslpose_cli.detect.config import detect_config_from_dict
+    from cslpose_cli.detect.train import detection_losses
+
+    cfg = detect_config_from_dict({"task": "detect", "data": {"dataset": "unused"},
+                                   "loss": {"category_weight": 2.0}})
+    C, H, W = 3, 4, 5
+    gt = torch.zeros(1, C, H, W)
+    gt[0, 2, 1:3, 1:4] = 1.0  # six cells of category 2, the rest background
+    batch = {"cls": gt, "weight": torch.ones(1, H, W), "ltrb": torch.ones(1, 4, H, W) * 8.0,
+             "ctr": torch.ones(1, H, W)}
+
+    def losses(cls_logits):
+        out = {"cls": cls_logits, "box": torch.zeros(1, 4, H, W) + np.log(2.0), "ctr": torch.zeros(1, 1, H, W)}
+        return detection_losses(out, batch, cfg)
+
+    assert losses(torch.zeros(1, C, H, W))["cat"] == pytest.approx(np.log(C), abs=1e-5)
+    right = torch.zeros(1, C, H, W)
+    right[0, 2] = 20.0
+    right[0, 0, 0, 0] = 50.0  # a background cell's logits do not count
+    assert losses(right)["cat"] < 1e-6
+    wrong = torch.zeros(1, C, H, W)
+    wrong[0, 0] = 20.0
+    assert losses(wrong)["cat"] == pytest.approx(20.0, abs=1e-3)
+    base = {**cfg.loss.__dict__, "category_weight": 0.0}
+    cfg0 = detect_config_from_dict({"task": "detect", "data": {"dataset": "unused"}, "loss": base})
+    out = {"cls": wrong, "box": torch.zeros(1, 4, H, W), "ctr": torch.zeros(1, 1, H, W)}
+    assert (detection_losses(out, batch, cfg)["loss"] - detection_losses(out, batch, cfg0)["loss"]).item() == \
+        pytest.approx(2.0 * 20.0, abs=1e-2)
+
+
 def test_trunk_encoder_starts_from_the_trunk_and_loads_back(data, tmp_path):
     """model.encoder: trunk: the encoder starts as the shipped trunk's, trains, and the run loads
     (its checkpoint names the encoder); weights of runs from before (named levels.*) load too."""

@@ -65,6 +65,8 @@ class DetectLossConfig:
     cls_weight: float = _f(1.0, lo=0.0, help="sigmoid focal loss of the per-cell categories")
     box_weight: float = _f(1.0, lo=0.0, help="GIoU loss of the boxes of object cells (weighted by centre-ness)")
     ctr_weight: float = _f(1.0, lo=0.0, help="binary cross-entropy of the centre-ness of object cells")
+    category_weight: float = _f(0.0, lo=0.0, help="softmax cross-entropy among the categories on object cells "
+                                "(which part it is, apart from whether it is one)")
 
 
 @dataclass

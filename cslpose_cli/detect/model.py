@@ -155,7 +155,7 @@ def decode(out: dict[str, torch.Tensor], *, top_k: int = 100, threshold: float =
         score[:, :, rows:] = 0.0
     peaks = score * (F.max_pool2d(score, 3, 1, 1) == score)
     b, c, ho, wo = score.shape
-    vals, idx = peaks.view(b, -1).topk(min(4 * top_k, c * ho * wo))
+    vals, idx = peaks.reshape(b, -1).topk(min(4 * top_k, c * ho * wo))
     dist = torch.exp(out["box"].float().clamp(max=10.0)) * STRIDE
     result = []
     for i in range(b):

@@ -41,7 +41,8 @@ RESUMABLE_CHANGES = {"out", "data.workers", "data.prefetch", "train.device", "tr
 def detection_losses(out: dict, batch: dict, cfg: DetectRunConfig) -> dict:
     """FCOS's losses on the cells: sigmoid focal loss of the categories (alpha 0.25, gamma 2, over the
     cells of weight 1, per object cell), GIoU of the boxes and BCE of the centre-ness on object cells
-    (the GIoU weighted by the centre-ness target). {"loss" (tensor), "cls", "box", "ctr"} (floats)."""
+    (the GIoU weighted by the centre-ness target), and (``loss.category_weight``) softmax cross-entropy
+    among the categories on object cells. {"loss" (tensor), "cls", "box", "ctr", "cat"} (floats)."""
     x = out["cls"].float()
     gt = batch["cls"]
     pos = gt.amax(1)  # (B, Ho, Wo): an object cell
@@ -60,11 +61,13 @@ def detection_losses(out: dict, batch: dict, cfg: DetectRunConfig) -> dict:
         ctr_t = batch["ctr"][m]
         box = (giou_loss(dp, dg) * ctr_t).sum() / ctr_t.sum().clamp(min=1e-6)
         ctr = F.binary_cross_entropy_with_logits(out["ctr"].float()[:, 0][m], ctr_t)
+        cat = F.cross_entropy(x.permute(0, 2, 3, 1)[m], gt.permute(0, 2, 3, 1)[m].argmax(1))
     else:
-        box = ctr = d_pred.sum() * 0.0
+        box = ctr = cat = d_pred.sum() * 0.0
     L = cfg.loss
-    total = L.cls_weight * cls + L.box_weight * box + L.ctr_weight * ctr
-    return {"loss": total, "cls": float(cls.detach()), "box": float(box.detach()), "ctr": float(ctr.detach())}
+    total = L.cls_weight * cls + L.box_weight * box + L.ctr_weight * ctr + L.category_weight * cat
+    return {"loss": total, "cls": float(cls.detach()), "box": float(box.detach()), "ctr": float(ctr.detach()),
+            "cat": float(cat.detach())}
 
 
 def giou_loss(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -111,7 +114,7 @@ class DetectorJob(Job):
         self.model = DenseDetector(cfg.model, len(categories), self.encoder)
         if state:  # a resumed run then loads its own checkpoint over it
             self.model.encoder.load_state_dict(state)
-        self.model.to(dist.device)
+        self.model.to(dist.device).to(memory_format=torch.channels_last)  # 1.4x the steps on CPU (oneDNN)
         self.opt = self.new_optimizer(self.model.parameters())
         mk = lambda items, train: DetectDataset(items, categories, cfg.data, cfg.model.input_width,  # noqa: E731
                                                 cfg.augment, cfg.train.seed, train=train)
@@ -136,7 +139,7 @@ class DetectorJob(Job):
         dev = self.dist.device
         batch = {k: v.to(dev, non_blocking=True) for k, v in batch.items()}
         with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=self.precision == "bf16"):
-            out = net(batch["image"])
+            out = net(batch["image"].contiguous(memory_format=torch.channels_last))
         losses = detection_losses(out, batch, self.cfg)
         for group in opt.param_groups:
             group["lr"] = lr_at(self.cfg, step, total)
@@ -199,7 +202,7 @@ def plot_detector(metrics: Path, out_png: Path) -> None:
         return
     steps = [r["step"] for r in rows]
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.4))
-    for key in ("loss", "cls", "box", "ctr"):
+    for key in ("loss", "cls", "box", "ctr", "cat"):
         if key in rows[0]:
             axes[0].plot(steps, [r.get(key, float("nan")) for r in rows], lw=1.2 if key == "loss" else 0.9, label=key)
     axes[0].set_yscale("log")
