@@ -36,11 +36,10 @@ def cli(*args) -> None:
 
 
 def _iou(a, b) -> float:
-    """IoU of two [x, y, w, h] boxes."""
-    ix = max(0.0, min(a[0] + a[2], b[0] + b[2]) - max(a[0], b[0]))
-    iy = max(0.0, min(a[1] + a[3], b[1] + b[3]) - max(a[1], b[1]))
-    inter = ix * iy
-    return inter / max(a[2] * a[3] + b[2] * b[3] - inter, 1e-9)
+    """IoU of two [x, y, w, h] boxes (pycocotools)."""
+    from pycocotools import mask as mask_util
+
+    return float(mask_util.iou([list(a)], [list(b)], [0])[0, 0])
 
 
 def diagnose(gt: dict, dets: list) -> dict:

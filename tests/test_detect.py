@@ -153,8 +153,7 @@ def test_category_loss_is_the_cross_entropy_of_object_cells():
     wrong = torch.zeros(1, C, H, W)
     wrong[0, 0] = 20.0
     assert losses(wrong)["cat"] == pytest.approx(20.0, abs=1e-3)
-    base = {**cfg.loss.__dict__, "category_weight": 0.0}
-    cfg0 = detect_config_from_dict({"task": "detect", "data": {"dataset": "unused"}, "loss": base})
+    cfg0 = detect_config_from_dict({"task": "detect", "data": {"dataset": "unused"}})  # category_weight 0
     out = {"cls": wrong, "box": torch.zeros(1, 4, H, W), "ctr": torch.zeros(1, 1, H, W)}
     assert (detection_losses(out, batch, cfg)["loss"] - detection_losses(out, batch, cfg0)["loss"]).item() == \
         pytest.approx(2.0 * 20.0, abs=1e-2)
