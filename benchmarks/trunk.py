@@ -81,8 +81,9 @@ def collect(work: Path, runs) -> list[dict]:
 
 
 def merged(new: list[dict], old_json: Path) -> list[dict]:
-    """``new`` rows plus the rows of ``old_json`` (an earlier report) that ``new`` does not replace."""
-    key = lambda r: (r["init"], r["minutes"], r["input"])  # noqa: E731
+    """``new`` rows plus the rows of ``old_json`` (an earlier report) that ``new`` does not replace (a row of
+    another trunk, by its fingerprint, is kept beside the new one)."""
+    key = lambda r: (r["init"], r["minutes"], r["input"], r.get("trunk_fingerprint"))  # noqa: E731
     done = {key(r) for r in new}
     old = json.loads(old_json.read_text()) if old_json.is_file() else []
     return new + [r for r in old if key(r) not in done]
@@ -93,11 +94,12 @@ def write_report(args, work: Path, log: Path, runs) -> None:
     rows = merged(collect(work, runs), out.with_suffix(".json"))
     out.with_suffix(".json").write_text(json.dumps(rows, indent=1) + "\n")
     classes = [c for c in CLASSES if any(r.get(f"AR_{c}") is not None for r in rows)]
-    head = ["init", "input", "minutes", "steps", "AR", *(f"AR {c}" for c in classes), "held-out star / const",
+    head = ["init", "trunk", "input", "minutes", "steps", "AR", *(f"AR {c}" for c in classes), "held-out star / const",
             "held-out seg IoU"]
     table = [_row(head), _row(["---"] * len(head))]
-    for r in sorted(rows, key=lambda r: (r["minutes"], INITS.index(r["init"]), r["input"])):
-        table.append(_row([r["init"], "RGB-D" if r["input"] == "rgbd" else "RGB", f"{r['minutes']:g}", r["steps"],
+    for r in sorted(rows, key=lambda r: (r["minutes"], INITS.index(r["init"]), r.get("trunk_fingerprint") or "",
+                                         r["input"])):
+        table.append(_row([r["init"], r.get("trunk_fingerprint") or "-", "RGB-D" if r["input"] == "rgbd" else "RGB", f"{r['minutes']:g}", r["steps"],
                            *("-" if r.get(k) is None else f"{r[k]:.3f}" for k in ["AR", *(f"AR_{c}" for c in classes)]),
                            r["val_star_ratio"],
                            r["val_seg_iou"]]))
@@ -121,7 +123,7 @@ def write_report(args, work: Path, log: Path, runs) -> None:
              "one torch thread each. The trunk: `configs/pretrain-cpu.yaml`, one network shared by "
              f"{src.get('objects')} random parts (`{src.get('dataset')}`, split `{src.get('split')}`), step "
              f"{src.get('step')}" + (f", {src['cpu_hours']:g} CPU hours" if src.get("cpu_hours") is not None else "")
-             + f", fingerprint `{trunk['fingerprint'][:12]}`. `held-out star / const` is the last validation's star "
+             + f", fingerprint `{trunk['fingerprint'][:12]}` (column `trunk`: the trunk a row started from). `held-out star / const` is the last validation's star "
              f"error as a fraction of the best constant output's. Figures also in `{out.with_suffix('.json').name}`; "
              "rows whose runs were not in this working folder are kept from it.", "",
              *table, "", "## Machine and commands", "",
