@@ -179,10 +179,18 @@ def test_network_inference_writes_results_eval_accepts(data, run_dir, tmp_path, 
     assert len(ests) + len(poses["skipped"]) == len(dets) + len(bad)
     assert {e.score for e in ests} <= {d.score for d in dets}  # the real detection scores
     assert all(e.time > 0 for e in ests)
-    assert list((out / "vis").glob("*.png")) and list((out / "maps").rglob("*.npz"))
+    # One overlay per image with detections, whether or not any of them gave a pose.
+    assert len(list((out / "vis").glob("*.png"))) == len({(d.scene_id, d.im_id) for d in dets + bad})
+    assert list((out / "maps").rglob("*.npz"))
     maps.read_encoded(next((out / "maps").rglob("*.npz")))  # the encode schema
     cli("eval", out / "csl_ds-test.csv", "--dataset", data, "--split", "test", "--out", tmp_path, check=True)
     assert "skipped" in proc.stderr
+    # An image none of whose detections gives a pose still gets its overlay (with no outline).
+    bop.write_detections(tmp_path / "unknown.json", [bop.Detection(0, 0, 99, 0.5, (10.0, 10.0, 30.0, 30.0))])
+    cli("infer", "--dataset", data, "--split", "test", "--detections", tmp_path / "unknown.json", "--model", run_dir,
+        "--out", tmp_path / "none", "--vis", check=True)
+    assert not bop.read_results(tmp_path / "none" / "csl_ds-test.csv")
+    assert [p.name for p in (tmp_path / "none" / "vis").glob("*.png")] == ["000000_000000.png"]
 
 
 def test_onnx_export_gives_the_same_outputs(data, run_dir, tmp_path, cli):

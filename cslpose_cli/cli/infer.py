@@ -44,7 +44,8 @@ def infer_cmd(
     shard: Optional[str] = typer.Option(None, "--shard", help="K/N: process every N-th image of the split, starting "
                                         "at the K-th (1-based), for array jobs; see docs/formats.md to merge."),
     save_maps: bool = typer.Option(False, "--save-maps", help="Also write the predicted maps (encode NPZ schema)."),
-    vis: bool = typer.Option(False, "--vis", help="Write overlays: model contours at the estimated poses."),
+    vis: bool = typer.Option(False, "--vis",
+                             help="Write overlays (one per image): model contours at the estimated poses."),
     models: Optional[Path] = typer.Option(None, "--models", help="Models folder for --vis (default DATASET/models)."),
     seg_threshold: float = typer.Option(0.75, "--seg-threshold", min=0.0, max=1.0,
                                         help="Segmentation probability for a pixel to count."),
@@ -168,6 +169,8 @@ def infer_cmd(
         progress.remove()  # the outputs are complete
     ests = writer.kept
     if vis:
+        bad = dict(bad_images)
+        shown = [(j.scene_id, j.im_id) for j in jobs if (j.scene_id, j.im_id) not in bad]
         if dataset is not None:
             cams = core.SplitCameras(dataset, split)
 
@@ -178,11 +181,11 @@ def infer_cmd(
                 p = bop.image_path(dataset, split, scene_id, im_id, "rgb")
                 return p if p.exists() else bop.image_path(dataset, split, scene_id, im_id, "gray")
 
-            _write_overlays(out / "vis", ests, models or dataset / "models", image_of, camera_of)
+            _write_overlays(out / "vis", shown, ests, models or dataset / "models", image_of, camera_of)
         elif models is None:
             warn("--vis needs --models DIR for a single image; no overlays written")
         else:
-            _write_overlays(out / "vis", ests, models, lambda s, i: image, lambda s, i: jobs[0].K)
+            _write_overlays(out / "vis", shown, ests, models, lambda s, i: image, lambda s, i: jobs[0].K)
     warn_skips([f"skipped scene {scene_id} image {im_id}: {reason}" for (scene_id, im_id), reason in bad_images],
                "more skipped images")
     warn_skips([f"skipped scene {s.scene_id} image {s.im_id} detection {s.det_index} (obj {s.obj_id}): {s.reason}"
@@ -241,8 +244,9 @@ def _maps_writer(root: Path, predictor):
     return for_job
 
 
-def _write_overlays(folder: Path, ests, models: Path, image_of, camera_of) -> None:
-    """One PNG per image: the image with the model's silhouette contour at each estimated pose.
+def _write_overlays(folder: Path, images, ests, models: Path, image_of, camera_of) -> None:
+    """One PNG per image of ``images`` ((scene_id, im_id) pairs): the image with the model's silhouette
+    contour at each estimated pose (none drawn where no detection gave a pose).
 
     image_of(scene_id, im_id) -> image path; camera_of(scene_id, im_id) -> K (3, 3).
     """
@@ -251,7 +255,7 @@ def _write_overlays(folder: Path, ests, models: Path, image_of, camera_of) -> No
     from ..vis import color_of, draw_masks
 
     loaded = load_models(models)
-    by_image: dict[tuple[int, int], list] = {}
+    by_image: dict[tuple[int, int], list] = {key: [] for key in images}
     for e in ests:
         by_image.setdefault((e.scene_id, e.im_id), []).append(e)
     renderer = None
