@@ -94,12 +94,13 @@ def write_report(args, work: Path, log: Path, runs) -> None:
     rows = merged(collect(work, runs), out.with_suffix(".json"))
     out.with_suffix(".json").write_text(json.dumps(rows, indent=1) + "\n")
     classes = [c for c in CLASSES if any(r.get(f"AR_{c}") is not None for r in rows)]
-    head = ["init", "trunk", "input", "minutes", "steps", "AR", *(f"AR {c}" for c in classes), "held-out star / const",
-            "held-out seg IoU"]
+    head = ["init", "trunk", "input", "minutes", "steps", "AR", *(f"AR {c}" for c in classes),
+            "held-out star / const", "held-out seg IoU"]
     table = [_row(head), _row(["---"] * len(head))]
     for r in sorted(rows, key=lambda r: (r["minutes"], INITS.index(r["init"]), r.get("trunk_fingerprint") or "",
                                          r["input"])):
-        table.append(_row([r["init"], r.get("trunk_fingerprint") or "-", "RGB-D" if r["input"] == "rgbd" else "RGB", f"{r['minutes']:g}", r["steps"],
+        table.append(_row([r["init"], r.get("trunk_fingerprint") or "-", "RGB-D" if r["input"] == "rgbd" else "RGB",
+                           f"{r['minutes']:g}", r["steps"],
                            *("-" if r.get(k) is None else f"{r[k]:.3f}" for k in ["AR", *(f"AR_{c}" for c in classes)]),
                            r["val_star_ratio"],
                            r["val_seg_iou"]]))
@@ -123,7 +124,8 @@ def write_report(args, work: Path, log: Path, runs) -> None:
              "one torch thread each. The trunk: `configs/pretrain-cpu.yaml`, one network shared by "
              f"{src.get('objects')} random parts (`{src.get('dataset')}`, split `{src.get('split')}`), step "
              f"{src.get('step')}" + (f", {src['cpu_hours']:g} CPU hours" if src.get("cpu_hours") is not None else "")
-             + f", fingerprint `{trunk['fingerprint'][:12]}` (column `trunk`: the trunk a row started from). `held-out star / const` is the last validation's star "
+             + f", fingerprint `{trunk['fingerprint'][:12]}` (column `trunk`: the trunk a row started from). "
+             "`held-out star / const` is the last validation's star "
              f"error as a fraction of the best constant output's. Figures also in `{out.with_suffix('.json').name}`; "
              "rows whose runs were not in this working folder are kept from it.", "",
              *table, "", "## Machine and commands", "",
