@@ -35,11 +35,14 @@ def cli(*args) -> None:
     subprocess.run([sys.executable, "-m", "cslpose_cli", *map(str, args)], check=True, stdout=subprocess.DEVNULL)
 
 
-def _iou(a, b) -> float:
-    """IoU of two [x, y, w, h] boxes (pycocotools)."""
+def _ious(anns: list, dets: list):
+    """(len(anns), len(dets)) IoU of the GT annotations' and the detections' [x, y, w, h] boxes (pycocotools)."""
+    import numpy as np
     from pycocotools import mask as mask_util
 
-    return float(mask_util.iou([list(a)], [list(b)], [0])[0, 0])
+    if not anns or not dets:
+        return np.zeros((len(anns), len(dets)))
+    return np.asarray(mask_util.iou([list(a["bbox"]) for a in anns], [list(d.bbox) for d in dets], [0] * len(dets)))
 
 
 def diagnose(gt: dict, dets: list) -> dict:
@@ -65,17 +68,22 @@ def diagnose(gt: dict, dets: list) -> dict:
         agnostic[image_id] = [ds[j] for j in np.asarray(keep).reshape(-1)]
     one = {**gt, "annotations": [{**a, "category_id": 0} for a in gt["annotations"]], "categories": [{"id": 0}]}
     agn = coco_ap(one, [replace(d, obj_id=0) for ds in agnostic.values() for d in ds])
-    oracle = [replace(d, obj_id=max(anns[i], key=lambda a: _iou(a["bbox"], d.bbox))["category_id"])
-              for i, ds in agnostic.items() if anns[i] for d in ds]
+    oracle, hit_iou, right, total = [], {0.5: [], 0.7: []}, defaultdict(int), defaultdict(int)
+    for image_id, lst in anns.items():
+        ag, ds = agnostic.get(image_id, []), per_image.get(image_id, [])
+        iou_ag, iou_all = _ious(lst, ag), _ious(lst, ds)
+        oracle += [replace(d, obj_id=lst[int(iou_ag[:, j].argmax())]["category_id"]) for j, d in enumerate(ag)]
+        for k, a in enumerate(lst):
+            if a["iscrowd"]:
+                continue
+            best = float(iou_ag[k].max()) if ag else 0.0
+            for t in hit_iou:
+                hit_iou[t].append(best >= t)
+            hits = [d for d, v in zip(ds, iou_all[k]) if v >= 0.5]
+            total[a["category_id"]] += 1
+            right[a["category_id"]] += bool(hits) and max(hits, key=lambda d: d.score).obj_id == a["category_id"]
     orc = coco_ap(gt, oracle)
-    targets = [(i, a) for i, lst in anns.items() for a in lst if not a["iscrowd"]]
-    recall = {str(t): round(sum(any(_iou(a["bbox"], d.bbox) >= t for d in agnostic.get(i, [])) for i, a in targets)
-                            / max(len(targets), 1), 4) for t in (0.5, 0.7)}
-    right, total = defaultdict(int), defaultdict(int)
-    for i, a in targets:
-        hits = [d for d in per_image.get(i, []) if _iou(a["bbox"], d.bbox) >= 0.5]
-        total[a["category_id"]] += 1
-        right[a["category_id"]] += bool(hits) and max(hits, key=lambda d: d.score).obj_id == a["category_id"]
+    recall = {str(t): round(sum(h) / max(len(h), 1), 4) for t, h in hit_iou.items()}
     return {"agnostic_AP": round(agn["AP"], 4), "agnostic_AP50": round(agn["AP50"], 4),
             "oracle_category_AP": round(orc["AP"], 4), "oracle_category_AP50": round(orc["AP50"], 4),
             "box_recall": recall, "right_category": {str(c): round(right[c] / total[c], 3) for c in sorted(total)}}
