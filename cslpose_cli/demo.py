@@ -6,7 +6,7 @@ estimates poses with the network shipped in the package (trained by ``cslpose tr
 built-in objects; see ``SHIPPED_RUN``), from RGB and from RGB-D, from either detections, scores them
 with ``cslpose eval`` (and the detector with COCO AP), and leaves overlays to look at. ``--train``
 first renders a training split, encodes it and trains both networks anew with the shipped runs'
-configs (the pose networks from the shipped pretrained trunk, the detector from scratch).
+configs (the pose networks and the detector's encoder from the shipped pretrained trunk).
 
 The demo is nothing but these commands, so a user can run each one by hand (the CLI prints them).
 """
@@ -60,11 +60,12 @@ def demo_commands(opt: DemoOptions) -> list[tuple[str, list[str]]]:
                                   "-n", opt.train_images, "--size", IMAGE_SIZE, "--distance", DISTANCE,
                                   "--seed", 1, *j]),
             ("its star/dash maps", ["encode", data, "--split", "train_synth", *j]),
-            ("the pose networks, from the pretrained trunk", ["train", SHIPPED_RUN / "config.yaml", "--out", run, "--dataset", data,
-                                           "--set", "data.split=train_synth", *_budget(opt)]),
-            ("the detector, from scratch", ["train", SHIPPED_DETECTOR / "config.yaml", "--out", detector,
-                                            "--dataset", data, "--set", "data.split=train_synth",
-                                            *_detector_budget(opt)]),
+            ("the pose networks, from the pretrained trunk",
+             ["train", SHIPPED_RUN / "config.yaml", "--out", run, "--dataset", data,
+              "--set", "data.split=train_synth", *_budget(opt)]),
+            ("the detector, its encoder from the trunk",
+             ["train", SHIPPED_DETECTOR / "config.yaml", "--out", detector, "--dataset", data,
+              "--set", "data.split=train_synth", *_detector_budget(opt)]),
         ]
     dets = data / "test_detections.json"
     infer = ["infer", "--dataset", data, "--split", "test", "--detections", dets, "--model", run]

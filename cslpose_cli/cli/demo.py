@@ -20,7 +20,7 @@ from ._common import console, handle_errors
 def demo_cmd(
     out: Path = typer.Option(Path("demo-out"), "--out", help="Output folder (data, poses, overlays, scores)."),
     train: bool = typer.Option(False, "--train", help="Train the networks first (pose networks from the shipped "
-                               "pretrained trunk, the detector from scratch) instead of using the shipped ones (see "
+                               "pretrained trunk, the detector's encoder too) instead of using the shipped ones (see "
                                "README for the time it takes)."),
     test_images: int = typer.Option(10, "--test-images", min=1, help="Images in the test split."),
     train_images: int = typer.Option(1500, "--train-images", min=10, help="With --train: training images "
