@@ -26,7 +26,8 @@ def demo_cmd(
     train_images: int = typer.Option(1500, "--train-images", min=10, help="With --train: training images "
                                      "(the shipped network saw 1500)."),
     train_minutes: float = typer.Option(60.0, "--train-minutes", min=0.1, help="With --train: training time "
-                                        "(the shipped network: 60 minutes on the 2-core development machine)."),
+                                        "in one training (the shipped networks: two trainings of 100 minutes side "
+                                        "by side on the 2-core development machine, docs/results/demo.md)."),
     detector_minutes: float = typer.Option(30.0, "--detector-minutes", min=0.1, help="With --train: the "
                                            "detector's training time (the shipped one: 30 minutes)."),
     train_steps: int = typer.Option(0, "--train-steps", min=0, help="With --train: train this many steps of 16 "

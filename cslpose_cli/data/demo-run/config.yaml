@@ -1,8 +1,14 @@
-out: /work/exp/demo/run
+out: /work/exp/demo/run-a
 data:
   dataset: /work/exp/demo/data
   split: train_synth
-  objects: null
+  objects:
+  - 1
+  - 2
+  - 3
+  - 4
+  - 5
+  - 6
   models_info: ''
   image: auto
   min_visib_fract: 0.3
@@ -81,7 +87,7 @@ train:
   lr_final: 3.0e-05
   warmup_steps: 200
   decay_start: 0.5
-  minutes: 60.0
+  minutes: 100.0
   precision: auto
   amsgrad: true
   unit: steps
