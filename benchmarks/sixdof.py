@@ -52,9 +52,9 @@ def command_text(args) -> str:
     return "cslpose " + " ".join(shlex.quote(str(a)) for a in args)
 
 
-def log_command(log: Path, text: str, seconds: float) -> None:
+def log_command(log: Path, text: str, seconds: float, **extra) -> None:
     with open(log, "a", encoding="utf-8") as f:
-        f.write(json.dumps({"cmd": text.replace(str(ROOT) + "/", ""), "seconds": round(seconds, 1)}) + "\n")
+        f.write(json.dumps({"cmd": text.replace(str(ROOT) + "/", ""), "seconds": round(seconds, 1), **extra}) + "\n")
 
 
 def cslpose(*args, log: Path) -> None:
@@ -67,27 +67,30 @@ def cslpose(*args, log: Path) -> None:
 
 
 def cslpose_parallel(commands: list[list], log: Path, parallel: int) -> None:
-    """Run cslpose commands ``parallel`` at a time (each logged with its wall time); stop at the first failure."""
+    """Run cslpose commands ``parallel`` at a time; stop at the first failure. Each is logged with its
+    wall time and ``at_once``: the most commands that ran at the same time while it ran (itself included)."""
     pending = list(commands)
-    running: list[tuple[subprocess.Popen, str, float]] = []
+    running: list[list] = []  # [process, text, start time, at_once]
     while pending or running:
         while pending and len(running) < parallel:
             args = pending.pop(0)
             text = command_text(args)
             print("$", text, flush=True)
-            running.append((subprocess.Popen([sys.executable, "-m", "cslpose_cli", *map(str, args)], cwd=ROOT,
-                                             stdout=subprocess.DEVNULL), text, time.time()))
+            running.append([subprocess.Popen([sys.executable, "-m", "cslpose_cli", *map(str, args)], cwd=ROOT,
+                                             stdout=subprocess.DEVNULL), text, time.time(), 0])
+        for item in running:
+            item[3] = max(item[3], len(running))
         time.sleep(2)
         for item in list(running):
-            proc, text, t0 = item
+            proc, text, t0, at_once = item
             if proc.poll() is None:
                 continue
             running.remove(item)
             if proc.returncode != 0:
-                for other, _, _ in running:
-                    other.terminate()
+                for other in running:
+                    other[0].terminate()
                 raise SystemExit(f"failed ({proc.returncode}): {text}")
-            log_command(log, text, time.time() - t0)
+            log_command(log, text, time.time() - t0, at_once=at_once)
 
 
 def prepare_data(data: Path, log: Path, *, train_images: int = 2000, test_images: int = 60,

@@ -58,7 +58,18 @@ def train_command(args, init: str, minutes: float, run: Path, data: Path) -> lis
     return cmd + (["--resume"] if (run / "run.json").exists() else [])
 
 
-def collect(work: Path, runs) -> list[dict]:
+def trainings_at_once(log: Path, run: Path) -> int | None:
+    """How many trainings ran at the same time as the last `cslpose train` of ``run`` in the command log."""
+    out = f"--out {str(run).replace(str(ROOT) + '/', '')} "
+    found = None
+    for line in log.read_text().splitlines() if log.is_file() else []:
+        entry = json.loads(line)
+        if entry["cmd"].startswith("cslpose train ") and out in entry["cmd"] + " ":
+            found = entry.get("at_once", found)
+    return found
+
+
+def collect(work: Path, log: Path, runs) -> list[dict]:
     out = []
     for init, b in runs:
         run = run_dir(work, init, b)
@@ -73,6 +84,7 @@ def collect(work: Path, runs) -> list[dict]:
             s = json.loads(files[0].read_text())
             cls = s.get("recall_per_symmetry_class", {})
             out.append({"init": init, "minutes": b, "steps": val.get("steps"), "input": inp,
+                        "at_once": trainings_at_once(log, run),
                         "AR": round(s["bop19_average_recall"], 4),
                         **{f"AR_{c}": round(cls[c]["ar"], 4) if c in cls else None for c in CLASSES},
                         "val_star_ratio": val.get("star_ratio"), "val_seg_iou": val.get("seg_iou"),
@@ -91,16 +103,16 @@ def merged(new: list[dict], old_json: Path) -> list[dict]:
 
 def write_report(args, work: Path, log: Path, runs) -> None:
     out = Path(args.out)
-    rows = merged(collect(work, runs), out.with_suffix(".json"))
+    rows = merged(collect(work, log, runs), out.with_suffix(".json"))
     out.with_suffix(".json").write_text(json.dumps(rows, indent=1) + "\n")
     classes = [c for c in CLASSES if any(r.get(f"AR_{c}") is not None for r in rows)]
-    head = ["init", "trunk", "input", "minutes", "steps", "AR", *(f"AR {c}" for c in classes),
+    head = ["init", "trunk", "input", "minutes", "steps", "at once", "AR", *(f"AR {c}" for c in classes),
             "held-out star / const", "held-out seg IoU"]
     table = [_row(head), _row(["---"] * len(head))]
     for r in sorted(rows, key=lambda r: (r["minutes"], INITS.index(r["init"]), r.get("trunk_fingerprint") or "",
                                          r["input"])):
         table.append(_row([r["init"], r.get("trunk_fingerprint") or "-", "RGB-D" if r["input"] == "rgbd" else "RGB",
-                           f"{r['minutes']:g}", r["steps"],
+                           f"{r['minutes']:g}", r["steps"], r.get("at_once") or "-",
                            *("-" if r.get(k) is None else f"{r[k]:.3f}" for k in ["AR", *(f"AR_{c}" for c in classes)]),
                            r["val_star_ratio"],
                            r["val_seg_iou"]]))
@@ -119,9 +131,9 @@ def write_report(args, work: Path, log: Path, runs) -> None:
              f"csl with `configs/cpu.yaml` on {objects} "
              "6-DoF benchmark's data (`benchmarks/sixdof.py`: 2,000 training images, `val_synth`, 60 test images, GT "
              "visible boxes with a 5 % jitter), one network per object; `train.init: trunk` (the shipped trunk) "
-             "against `train.init: scratch` at equal wall time, the two trainings of a budget "
-             + ("side by side" if args.parallel > 1 else "one after the other") + " with "
-             "one torch thread each. The trunk: `configs/pretrain-cpu.yaml`, one network shared by "
+             "against `train.init: scratch` at equal wall time, each training with one torch thread, side by side "
+             "with another or one after the other (column `at once`: the trainings that ran at the same time, 2 "
+             "or 1). The trunk: `configs/pretrain-cpu.yaml`, one network shared by "
              f"{src.get('objects')} random parts (`{src.get('dataset')}`, split `{src.get('split')}`), step "
              f"{src.get('step')}" + (f", {src['cpu_hours']:g} CPU hours" if src.get("cpu_hours") is not None else "")
              + f", fingerprint `{trunk['fingerprint'][:12]}` (column `trunk`: the trunk a row started from). "
