@@ -58,18 +58,18 @@ def train_command(args, init: str, minutes: float, run: Path, data: Path) -> lis
     return cmd + (["--resume"] if (run / "run.json").exists() else [])
 
 
-def trainings_at_once(log: Path, run: Path) -> int | None:
+def trainings_at_once(log: list[dict], run: Path) -> int | None:
     """How many trainings ran at the same time as the last `cslpose train` of ``run`` in the command log."""
     out = f"--out {str(run).replace(str(ROOT) + '/', '')} "
     found = None
-    for line in log.read_text().splitlines() if log.is_file() else []:
-        entry = json.loads(line)
+    for entry in log:
         if entry["cmd"].startswith("cslpose train ") and out in entry["cmd"] + " ":
             found = entry.get("at_once", found)
     return found
 
 
 def collect(work: Path, log: Path, runs) -> list[dict]:
+    entries = [json.loads(line) for line in log.read_text().splitlines()] if log.is_file() else []
     out = []
     for init, b in runs:
         run = run_dir(work, init, b)
@@ -77,6 +77,7 @@ def collect(work: Path, log: Path, runs) -> list[dict]:
             continue
         val = last_validation(run) or {}
         start = json.loads((run / "run.json").read_text()).get("init", {})
+        at_once = trainings_at_once(entries, run)
         for inp in ("rgb", "rgbd"):
             files = sorted(results_dir(work, init, b, inp)[0].glob("*_scores_bop19.json"))
             if not files:
@@ -84,7 +85,7 @@ def collect(work: Path, log: Path, runs) -> list[dict]:
             s = json.loads(files[0].read_text())
             cls = s.get("recall_per_symmetry_class", {})
             out.append({"init": init, "minutes": b, "steps": val.get("steps"), "input": inp,
-                        "at_once": trainings_at_once(log, run),
+                        "at_once": at_once,
                         "AR": round(s["bop19_average_recall"], 4),
                         **{f"AR_{c}": round(cls[c]["ar"], 4) if c in cls else None for c in CLASSES},
                         "val_star_ratio": val.get("star_ratio"), "val_seg_iou": val.get("seg_iou"),

@@ -31,12 +31,14 @@ from cslpose_cli.nn.run import read_checkpoint, save_checkpoint
 DATA = Path(__file__).resolve().parents[1] / "cslpose_cli" / "data"
 
 
-def merged(runs: list[Path]) -> tuple[dict, dict]:
-    """(config, run.json) of the runs as one: refuses runs that differ in more than their objects."""
+def merged(runs: list[Path]) -> tuple[dict, dict, dict[str, Path]]:
+    """(config, run.json, {network name: its run folder}) of the runs as one: refuses runs that differ
+    in more than their objects."""
     configs = [yaml.safe_load((r / "config.yaml").read_text()) for r in runs]
     infos = [json.loads((r / "run.json").read_text()) for r in runs]
+    folder = {net["name"]: run for run, info in zip(runs, infos) for net in info["networks"]}
     if len(runs) == 1:
-        return configs[0], infos[0]
+        return configs[0], infos[0], folder
 
     def same(d: dict, drop: set[str]) -> dict:
         return {k: v for k, v in d.items() if k not in drop}
@@ -56,14 +58,13 @@ def merged(runs: list[Path]) -> tuple[dict, dict]:
     if len(set(names)) != len(names):
         raise SystemExit(f"the runs {', '.join(map(str, runs))} train the same network twice")
     config = dict(configs[0], data=dict(configs[0]["data"], objects=sorted(o for n in networks for o in n["objects"])))
-    return config, dict(infos[0], networks=sorted(networks, key=lambda n: n["name"]))
+    return config, dict(infos[0], networks=sorted(networks, key=lambda n: n["name"])), folder
 
 
 def ship(runs: list[Path], fp16: bool = False, target: Path | None = None) -> Path:
     """Write the runs as one run folder without optimizer state to ``target`` (default: the package's
     demo-run or demo-detector); returns it."""
-    config, info = merged(runs)
-    folder = {net["name"]: run for run in runs for net in json.loads((run / "run.json").read_text())["networks"]}
+    config, info, folder = merged(runs)
     detector = info.get("schema") == DETECTOR_SCHEMA
     target = target or DATA / ("demo-detector" if detector else "demo-run")
     read = read_detector_checkpoint if detector else read_checkpoint
