@@ -151,27 +151,31 @@ def test_bad_K_and_unknown_model(renderer):
 
 
 def test_osmesa_backend_renders_the_same(renderer, tmp_path):
-    """The fallback backend (OSMesa, chosen by PYOPENGL_PLATFORM) gives the same depth as EGL."""
+    """The fallback backend (OSMesa, chosen by PYOPENGL_PLATFORM) gives the same depth as EGL; the
+    shading's shader folder is the one this process uses (shared, not one left behind per process)."""
     import os
     import subprocess
     import sys
+
+    from cslpose_cli.render.renderer import _normal_shader_dir
 
     R = Rotation.from_euler("xyz", POSES[1][0], degrees=True).as_matrix()
     t = np.array(POSES[1][1])
     out = tmp_path / "osmesa.npz"
     code = ("import numpy as np, trimesh, sys\n"
-            "from cslpose_cli.render.renderer import Renderer, Instance\n"
+            "from cslpose_cli.render.renderer import Renderer, Instance, _SHADER_DIR\n"
             f"r = Renderer({W}, {H}); r.add_model(1, trimesh.creation.box(extents={list(2 * HALF)}))\n"
             f"K, R, t = np.array({K0.tolist()}), np.array({R.tolist()}), np.array({t.tolist()})\n"
             "w = r.render_depth(1, K, R, t, window=(20, 25, 70, 50))\n"  # resizes the viewport
             "s = r.render_scene(K, [Instance(1, R, t)], shade=True)\n"
             "d = r.render_depth(1, K, R, t)\n"
-            f"np.savez({str(out)!r}, d=d, w=w, g=s.gray); print(r.backend)\n")
+            f"np.savez({str(out)!r}, d=d, w=w, g=s.gray); print(r.backend); print(_SHADER_DIR[0])\n")
     env = {k: v for k, v in os.environ.items() if k not in ("PYOPENGL_PLATFORM", "EGL_PLATFORM")}
     env["PYOPENGL_PLATFORM"] = "osmesa"
     proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr[-2000:]
-    assert proc.stdout.strip() == "osmesa"
+    backend, shaders = proc.stdout.split()
+    assert backend == "osmesa" and shaders == _normal_shader_dir()
     z = np.load(out)
     d_egl = renderer.render_depth(1, K0, R, t)
     w_egl = renderer.render_depth(1, K0, R, t, window=(20, 25, 70, 50))

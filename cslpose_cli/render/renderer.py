@@ -118,14 +118,28 @@ _SHADER_DIR: list[str] = []
 
 
 def _normal_shader_dir() -> str:
+    """The folder of the normal shader's files (pyrender reads shaders from files): one per user and
+    shader text, written once and shared by every process (render workers included), so nothing is
+    left behind per process."""
     if not _SHADER_DIR:
+        import hashlib
+        import shutil
         import tempfile
 
-        d = tempfile.mkdtemp(prefix="cslpose-shaders-")
-        with open(os.path.join(d, "mesh.vert"), "w") as f:
-            f.write(_NORMAL_VERT)
-        with open(os.path.join(d, "mesh.frag"), "w") as f:
-            f.write(_NORMAL_FRAG)
+        key = hashlib.sha1((_NORMAL_VERT + _NORMAL_FRAG).encode()).hexdigest()[:12]
+        d = os.path.join(tempfile.gettempdir(), f"cslpose-shaders-{getattr(os, 'getuid', lambda: 0)()}-{key}")
+        if not os.path.isfile(os.path.join(d, "mesh.frag")):
+            tmp = tempfile.mkdtemp(prefix="cslpose-shaders-tmp-")
+            for name, text in (("mesh.vert", _NORMAL_VERT), ("mesh.frag", _NORMAL_FRAG)):
+                with open(os.path.join(tmp, name), "w") as f:
+                    f.write(text)
+            try:
+                os.rename(tmp, d)  # atomic: a process that finds d finds both files
+            except OSError:  # another process was first, or d is a broken leftover: then keep our own
+                if os.path.isfile(os.path.join(d, "mesh.frag")):
+                    shutil.rmtree(tmp, ignore_errors=True)
+                else:
+                    d = tmp
         _SHADER_DIR.append(d)
     return _SHADER_DIR[0]
 
