@@ -32,6 +32,7 @@ import shlex
 import subprocess
 import sys
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -66,31 +67,38 @@ def cslpose(*args, log: Path) -> None:
     log_command(log, text, time.time() - t0)
 
 
+@dataclass
+class _Running:
+    """A command of cslpose_parallel while it runs."""
+
+    proc: subprocess.Popen
+    text: str
+    start: float
+    at_once: int = 0
+
+
 def cslpose_parallel(commands: list[list], log: Path, parallel: int) -> None:
     """Run cslpose commands ``parallel`` at a time; stop at the first failure. Each is logged with its
     wall time and ``at_once``: the most commands that ran at the same time while it ran (itself included)."""
     pending = list(commands)
-    running: list[list] = []  # [process, text, start time, at_once]
+    running: list[_Running] = []
     while pending or running:
         while pending and len(running) < parallel:
-            args = pending.pop(0)
-            text = command_text(args)
+            text = command_text(pending[0])
             print("$", text, flush=True)
-            running.append([subprocess.Popen([sys.executable, "-m", "cslpose_cli", *map(str, args)], cwd=ROOT,
-                                             stdout=subprocess.DEVNULL), text, time.time(), 0])
-        for item in running:
-            item[3] = max(item[3], len(running))
+            proc = subprocess.Popen([sys.executable, "-m", "cslpose_cli", *map(str, pending.pop(0))], cwd=ROOT,
+                                    stdout=subprocess.DEVNULL)
+            running.append(_Running(proc, text, time.time()))
+        for r in running:
+            r.at_once = max(r.at_once, len(running))
         time.sleep(2)
-        for item in list(running):
-            proc, text, t0, at_once = item
-            if proc.poll() is None:
-                continue
-            running.remove(item)
-            if proc.returncode != 0:
+        for r in [r for r in running if r.proc.poll() is not None]:
+            running.remove(r)
+            if r.proc.returncode != 0:
                 for other in running:
-                    other[0].terminate()
-                raise SystemExit(f"failed ({proc.returncode}): {text}")
-            log_command(log, text, time.time() - t0, at_once=at_once)
+                    other.proc.terminate()
+                raise SystemExit(f"failed ({r.proc.returncode}): {r.text}")
+            log_command(log, r.text, time.time() - r.start, at_once=r.at_once)
 
 
 def prepare_data(data: Path, log: Path, *, train_images: int = 2000, test_images: int = 60,
