@@ -197,6 +197,28 @@ def test_trunk_encoder_starts_from_the_trunk_and_loads_back(data, tmp_path):
     assert all(torch.equal(again.state_dict()[k], v) for k, v in own.state_dict().items())
 
 
+def test_frozen_levels_keep_the_trunks_weights_and_statistics(data, tmp_path):
+    """model.freeze_levels: 1: after training, the first encoder level (weights and BatchNorm running
+    statistics) is exactly the trunk's, the second has moved; eval mode stays on it while training."""
+    from cslpose_cli.detect.config import load_detect_config
+    from cslpose_cli.detect.model import DenseDetector, trunk_encoder
+    from cslpose_cli.detect.train import train_detector
+
+    cfg = load_detect_config(_config(tmp_path, data, steps=2), [f"out={tmp_path / 'frozen'}", "model.encoder=trunk",
+                                                                 "model.freeze_levels=1", "val.every=0"])
+    assert train_detector(cfg).finished
+    arch, state = trunk_encoder("trunk")
+    ckpt = torch.load(tmp_path / "frozen" / "detector" / "checkpoint.pt", weights_only=True)
+    trained = {k[len("encoder."):]: v for k, v in ckpt["model"].items() if k.startswith("encoder.")}
+    first = [k for k in state if k.startswith("levels.0.") and not k.endswith("num_batches_tracked")]
+    second = [k for k in state if k.startswith("levels.1.") and k.endswith("weight")]
+    assert first and all(torch.equal(trained[k], state[k]) for k in first)
+    assert any(not torch.equal(trained[k], state[k]) for k in second)
+    net = DenseDetector(cfg.model, 2, arch).train()
+    assert not net.encoder.levels[0].training and net.encoder.levels[1].training
+    assert not any(p.requires_grad for p in net.encoder.levels[0].parameters())
+
+
 def test_existing_run_needs_resume(data, det_run, cli, tmp_path):
     proc = cli("train", _config(tmp_path, data), "--out", det_run)
     assert proc.returncode == 1 and "--resume" in proc.stderr and "Traceback" not in proc.stderr

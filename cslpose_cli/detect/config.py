@@ -44,6 +44,8 @@ class DetectModelConfig:
                            help="encoder own: residual 3 x 3 blocks after each level's strided conv")
     decoder_width: int = _f(48, lo=1, help="channels of the decoder (1/16 -> 1/4)")
     head_width: int = _f(32, lo=1, help="channels of each head's 3 x 3 conv")
+    freeze_levels: int = _f(0, lo=0, hi=5, help="encoder levels (from the finest) whose weights and "
+                            "BatchNorm statistics stay as they start (the trunk's): fewer gradients per step")
 
 
 @dataclass

@@ -92,6 +92,14 @@ class DenseDetector(nn.Module):
                     nn.init.zeros_(m.bias)
         nn.init.constant_(self.cls[-1].bias, -math.log(99.0))  # sigmoid = 0.01
         nn.init.normal_(self.box[-1].weight, 0.0, 0.01)
+        self.frozen = self.encoder.levels[:cfg.freeze_levels]
+        self.frozen.requires_grad_(False)
+
+    def train(self, mode: bool = True):
+        """As nn.Module's, but the frozen encoder levels (``model.freeze_levels``) stay in eval mode."""
+        super().train(mode)
+        self.frozen.eval()
+        return self
 
     def load_state_dict(self, state, *args, **kwargs):
         """As nn.Module's; also takes the weights of runs from before ``model.encoder`` (keys ``levels.*``)."""
