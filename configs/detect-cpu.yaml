@@ -20,7 +20,7 @@ model:
   blocks: [0, 1, 2, 2, 1]    # encoder own: residual blocks per level
   decoder_width: 48          # top-down decoder channels (1/32 -> 1/4)
   head_width: 32             # channels of each head's 3x3 conv
-  freeze_levels: 0           # encoder levels (finest first) kept as they start, weights and BatchNorm statistics: fewer gradients a step
+  freeze_levels: 2           # encoder levels (finest first) kept as the trunk's (weights, BatchNorm statistics): 1.6x the steps, higher AP at 30 min
 augment:                     # light: at 30 minutes more augmentation measured worse (docs/results/detect.md)
   enabled: true              # photometric and zoom augmentation on/off
   scale: [0.9, 1.1]          # zoom about a random centre
