@@ -7,6 +7,7 @@ benchmark's job (docs/results/detect.md).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 
@@ -213,6 +214,8 @@ def test_frozen_levels_keep_the_trunks_weights_and_statistics(data, tmp_path):
     first = [k for k in state if k.startswith("levels.0.") and not k.endswith("num_batches_tracked")]
     second = [k for k in state if k.startswith("levels.1.") and k.endswith("weight")]
     assert first and all(torch.equal(trained[k], state[k]) for k in first)
+    unfrozen = DenseDetector(dataclasses.replace(cfg.model, freeze_levels=0), 2, arch)
+    assert ckpt["model"].keys() == unfrozen.state_dict().keys()  # each weight once: freezing adds no keys
     assert any(not torch.equal(trained[k], state[k]) for k in second)
     net = DenseDetector(cfg.model, 2, arch).train()
     assert not net.encoder.levels[0].training and net.encoder.levels[1].training

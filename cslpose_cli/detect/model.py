@@ -92,13 +92,18 @@ class DenseDetector(nn.Module):
                     nn.init.zeros_(m.bias)
         nn.init.constant_(self.cls[-1].bias, -math.log(99.0))  # sigmoid = 0.01
         nn.init.normal_(self.box[-1].weight, 0.0, 0.01)
-        self.frozen = self.encoder.levels[:cfg.freeze_levels]
-        self.frozen.requires_grad_(False)
+        self.freeze_levels = cfg.freeze_levels  # a count, not a submodule: the weights stay in the state dict once
+        for level in self._frozen():
+            level.requires_grad_(False)
+
+    def _frozen(self) -> list[nn.Module]:
+        return list(self.encoder.levels[:self.freeze_levels])
 
     def train(self, mode: bool = True):
         """As nn.Module's, but the frozen encoder levels (``model.freeze_levels``) stay in eval mode."""
         super().train(mode)
-        self.frozen.eval()
+        for level in self._frozen():
+            level.eval()
         return self
 
     def load_state_dict(self, state, *args, **kwargs):
