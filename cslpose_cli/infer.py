@@ -46,7 +46,9 @@ class InferConfig:
     refinement with the predicted Omega (else identity); depth_sigma_mm: depth noise assumed when the
     network gives no depth uncertainty (from-maps); score_mode: "det" (the detection score) or
     "det*conf" (times the pose confidence = RANSAC inlier fraction); batch_size: crops per forward;
-    use_det_masks: where a detection carries a COCO RLE segmentation, keep only the pixels inside it.
+    use_det_masks: where a detection carries a COCO RLE segmentation, keep only the pixels inside it
+    (off by default: the demo detector's masks, coarse at 1/4 of its input, lost 0.03 AR RGB-D and
+    exact visible masks gained 0.006; docs/results/detect.md).
     """
 
     seg_threshold: float = 0.75
@@ -56,7 +58,7 @@ class InferConfig:
     depth_sigma_mm: float = 5.0
     score_mode: str = "det"
     batch_size: int = 8
-    use_det_masks: bool = True
+    use_det_masks: bool = False
 
 
 @dataclass

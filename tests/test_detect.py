@@ -236,6 +236,11 @@ def test_bad_encoder_is_one_line(data, cli, tmp_path):
     proc = cli("train", _config(tmp_path, data), "--set", "model.encoder=scratch", "--out", tmp_path / "r")
     assert proc.returncode == 1 and "model.encoder" in proc.stderr and "Traceback" not in proc.stderr
     assert not (tmp_path / "r" / "detector" / "checkpoint.pt").exists()
+    # The trunk's encoder has 4 levels: freezing 5 is an error, not all 4 frozen in silence.
+    proc = cli("train", _config(tmp_path, data), "--set", "model.encoder=trunk", "--set", "model.freeze_levels=5",
+               "--out", tmp_path / "r5")
+    assert proc.returncode == 1 and "model.freeze_levels" in proc.stderr and "4 levels" in proc.stderr
+    assert "Traceback" not in proc.stderr and not (tmp_path / "r5" / "detector" / "checkpoint.pt").exists()
 
 
 # ------------------------------------------------------------------------------------------------

@@ -158,7 +158,8 @@ def test_network_inference_writes_results_eval_accepts(data, run_dir, tmp_path, 
     bad = [bop.Detection(0, 0, dets[0].obj_id, 0.5, (10.0, 10.0, 0.0, 5.0)),
            bop.Detection(0, 0, dets[0].obj_id, 0.5, (5000.0, 10.0, 20.0, 20.0)),
            bop.Detection(0, 0, 99, 0.5, (10.0, 10.0, 30.0, 30.0))]
-    # A detection mask (COCO RLE) restricts the pixels: an empty one leaves none, a wrong size is a reason.
+    # With --det-masks a detection mask (COCO RLE) restricts the pixels: an empty one leaves none, a
+    # wrong size is a reason.
     from pycocotools import mask as mask_util
 
     H, W = bop.read_image(bop.image_path(data, "test", 0, 0, "rgb")).shape[:2]
@@ -170,7 +171,8 @@ def test_network_inference_writes_results_eval_accepts(data, run_dir, tmp_path, 
         bad.append(bop.Detection(0, 0, first.obj_id, 0.5, first.bbox, rle))
     bop.write_detections(tmp_path / "dets.json", dets + bad)
     proc = cli("infer", "--dataset", data, "--split", "test", "--detections", tmp_path / "dets.json", "--model",
-               run_dir, "--out", out, "--seg-threshold", "0.0", "--vis", "--save-maps", check=True)
+               run_dir, "--out", out, "--seg-threshold", "0.0", "--vis", "--save-maps", "--det-masks",
+               check=True)
     poses = json.loads((out / "csl_ds-test.poses.json").read_text())
     reasons = " | ".join(s["reason"] for s in poses["skipped"])
     assert "zero area" in reasons and "outside" in reasons and "object 99" in reasons, reasons
@@ -191,6 +193,28 @@ def test_network_inference_writes_results_eval_accepts(data, run_dir, tmp_path, 
         "--out", tmp_path / "none", "--vis", check=True)
     assert not bop.read_results(tmp_path / "none" / "csl_ds-test.csv")
     assert [p.name for p in (tmp_path / "none" / "vis").glob("*.png")] == ["000000_000000.png"]
+
+
+def test_detection_masks_are_used_only_on_request(data, run_dir):
+    """By default the network's own segmentation picks the pixels (a detection's mask is ignored);
+    with use_det_masks an empty mask leaves no pixels."""
+    from pycocotools import mask as mask_util
+
+    from cslpose_cli.infer import ImageJob, NetworkPredictor, infer_image
+
+    det = next(d for d in bop.read_detections(data / "dets.json") if d.im_id == 0)
+    image = bop.image_path(data, "test", 0, 0, "rgb")
+    H, W = bop.read_image(image).shape[:2]
+    rle = mask_util.encode(np.zeros((H, W), np.uint8, order="F"))
+    rle["counts"] = rle["counts"].decode()
+    det = bop.Detection(0, 0, det.obj_id, det.score, det.bbox, rle)
+    K = bop.read_scene_camera(bop.scene_dir(data, "test", 0) / "scene_camera.json")[0].K
+    job = ImageJob(0, 0, image, K, None, 1.0, [(0, det)])
+    predictor = NetworkPredictor(run_dir, device="cpu")
+    ests, skips = infer_image(job, predictor, InferConfig(seg_threshold=0.0))
+    assert len(ests) == 1 and not skips
+    ests, skips = infer_image(job, predictor, InferConfig(seg_threshold=0.0, use_det_masks=True))
+    assert not ests and "only 0 valid pixels" in skips[0].reason
 
 
 def test_onnx_export_gives_the_same_outputs(data, run_dir, tmp_path, cli):

@@ -52,8 +52,9 @@ def infer_cmd(
     score_mode: str = typer.Option("det", "--score", help="det: the detection score; det*conf: times the pose "
                                    "confidence (RANSAC inlier fraction)."),
     no_uncertainty: bool = typer.Option(False, "--no-uncertainty", help="Unweighted refinement (ignore Omega)."),
-    det_masks: bool = typer.Option(True, "--det-masks/--no-det-masks", help="Keep only pixels inside a "
-                                   "detection's COCO RLE segmentation, where it has one."),
+    det_masks: bool = typer.Option(False, "--det-masks/--no-det-masks", help="Keep only pixels inside a "
+                                   "detection's COCO RLE segmentation, where it has one (off: the network's own "
+                                   "segmentation decides; coarse masks such as `cslpose detect`'s cost AR)."),
     device: Optional[str] = typer.Option(None, "--device", help="torch device (default: cuda when present, else cpu)."),
     threads: int = typer.Option(1, "--threads", min=0, help="torch CPU threads (0 = torch's default)."),
     strict: bool = typer.Option(False, "--strict", help="Split mode: fail (exit 1, nothing written) when an image "

@@ -80,6 +80,9 @@ class DenseDetector(nn.Module):
             self.encoder = Encoder(ModelConfig(**trunk))
         else:
             self.encoder = _OwnEncoder(cfg)
+        if cfg.freeze_levels > len(self.encoder.levels):
+            raise ConfigError(f"is {cfg.freeze_levels}, but the encoder has {len(self.encoder.levels)} levels",
+                              entry="model.freeze_levels")
         d = cfg.decoder_width
         self.lateral = nn.ModuleList([nn.Conv2d(c, d, 1) for c in self.encoder.channels[1:]])  # 1/4 .. coarsest
         self.smooth = _cbr(d, d)
