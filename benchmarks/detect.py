@@ -1,7 +1,7 @@
 """The detector against its targets: COCO AP on a test split, time per 640 x 480 image, and pose AR
 with its detections next to AR with the GT boxes (same pose network).
 
-    .venv/bin/python benchmarks/detect.py --detector RUN [--data DIR] [--pose-run RUN] [--images 100]
+    .venv/bin/python benchmarks/detect.py --detector RUN [--data DIR] [--pose-run RUN] [--images 100] [--det-masks]
 
 --data holds (or gets) a test split of the built-in objects rendered with a seed the detector's
 training never used (render-gt --seed 2000, 400 x 300 as the demo). Every figure is computed by the
@@ -101,6 +101,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=2000)
     ap.add_argument("--label", default="")
     ap.add_argument("--det-threshold", type=float, default=None, help="infer --det-threshold (default: infer's)")
+    ap.add_argument("--det-masks", action="store_true", help="infer --det-masks: the poses use only the pixels "
+                    "inside the detections' masks (off, infer's default since 2026-12-21)")
     a = ap.parse_args()
     data, out = a.data, a.data / "out"
     if not (data / "test" / "000000" / "scene_gt_info.json").is_file():
@@ -117,6 +119,7 @@ def main() -> None:
     common = ["infer", "--dataset", data, "--split", "test", "--model", a.pose_run]
     ar = {}
     thr = [] if a.det_threshold is None else ["--det-threshold", a.det_threshold]
+    thr += ["--det-masks"] if a.det_masks else []
     for name, src in (("gt", ["--detections", gt]), ("det", ["--detector", a.detector, *thr])):
         for inp, extra in (("RGB", []), ("RGB-D", ["--use-depth"])):
             tag = f"csl-{name}-{inp.lower().replace('-', '')}"
@@ -149,7 +152,7 @@ def main() -> None:
     diag = diagnose(gt_coco(data, "test"), bop.read_detections(dets))
     b = coco["bbox"]
     row = {"detector": str(a.detector), "label": a.label or a.detector.name, "test_images": a.images,
-           "det_threshold": a.det_threshold,
+           "det_threshold": a.det_threshold, "det_masks": a.det_masks,
            "AP": round(b["AP"], 4), "AP50": round(b["AP50"], 4), "AP75": round(b["AP75"], 4),
            "mask_AP": round(coco["segm"]["AP"], 4) if "segm" in coco else None,
            "ms_per_640x480": round(1e3 * statistics.median(times), 1),
