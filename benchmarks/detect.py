@@ -118,9 +118,9 @@ def main() -> None:
     cli("gt-detections", data, "--split", "test", "--out", gt)
     common = ["infer", "--dataset", data, "--split", "test", "--model", a.pose_run]
     ar = {}
-    thr = [] if a.det_threshold is None else ["--det-threshold", a.det_threshold]
-    thr += ["--det-masks"] if a.det_masks else []
-    for name, src in (("gt", ["--detections", gt]), ("det", ["--detector", a.detector, *thr])):
+    det_flags = [] if a.det_threshold is None else ["--det-threshold", a.det_threshold]
+    det_flags += ["--det-masks"] if a.det_masks else []
+    for name, src in (("gt", ["--detections", gt]), ("det", ["--detector", a.detector, *det_flags])):
         for inp, extra in (("RGB", []), ("RGB-D", ["--use-depth"])):
             tag = f"csl-{name}-{inp.lower().replace('-', '')}"
             cli(*common, *src, *extra, "--name", tag, "--out", out / tag)
