@@ -14,7 +14,10 @@ Besides COCO AP it rescores the same detections to say where the AP is lost (``d
 boxes alone (class-agnostic: every detection one category, overlaps of IoU > 0.6 across categories
 suppressed), the same boxes with the category of the GT box they overlap most (oracle categories),
 the share of GT boxes that some class-agnostic box hits at IoU 0.5 / 0.7, and per object how often
-the best-scoring detection on its box (IoU >= 0.5) has the right category.
+the best-scoring detection on its box (IoU >= 0.5) has the right category; the same per visible
+fraction of the object (``right_category_by_visib``: per GT category and bin, [right, all]), and
+which category it has (``confusion``: per GT category, the count of each best-scoring category, "0"
+where no detection hits the box).
 """
 
 from __future__ import annotations
@@ -69,6 +72,9 @@ def diagnose(gt: dict, dets: list) -> dict:
     one = {**gt, "annotations": [{**a, "category_id": 0} for a in gt["annotations"]], "categories": [{"id": 0}]}
     agn = coco_ap(one, [replace(d, obj_id=0) for ds in agnostic.values() for d in ds])
     oracle, hit_iou, right, total = [], {0.5: [], 0.7: []}, defaultdict(int), defaultdict(int)
+    confusion = defaultdict(lambda: defaultdict(int))
+    bins = {"0.1-0.3": 0.3, "0.3-0.5": 0.5, "0.5-0.8": 0.8, "0.8-1": 1.01}  # visible fraction: upper edges
+    by_visib = defaultdict(lambda: {label: [0, 0] for label in bins})  # category -> bin -> [right, all]
     for image_id, lst in anns.items():
         ag, ds = agnostic.get(image_id, []), per_image.get(image_id, [])
         iou_ag, iou_all = _ious(lst, ag), _ious(lst, ds)
@@ -80,13 +86,22 @@ def diagnose(gt: dict, dets: list) -> dict:
             for t in hit_iou:
                 hit_iou[t].append(best >= t)
             hits = [d for d, v in zip(ds, iou_all[k]) if v >= 0.5]
+            guess = max(hits, key=lambda d: d.score).obj_id if hits else 0
+            ok = guess == a["category_id"]
             total[a["category_id"]] += 1
-            right[a["category_id"]] += bool(hits) and max(hits, key=lambda d: d.score).obj_id == a["category_id"]
+            right[a["category_id"]] += ok
+            confusion[a["category_id"]][guess] += 1
+            label = next(label for label, hi in bins.items() if a["visib_fract"] < hi)
+            by_visib[a["category_id"]][label][0] += ok
+            by_visib[a["category_id"]][label][1] += 1
     orc = coco_ap(gt, oracle)
     recall = {str(t): round(sum(h) / max(len(h), 1), 4) for t, h in hit_iou.items()}
     return {"agnostic_AP": round(agn["AP"], 4), "agnostic_AP50": round(agn["AP50"], 4),
             "oracle_category_AP": round(orc["AP"], 4), "oracle_category_AP50": round(orc["AP50"], 4),
-            "box_recall": recall, "right_category": {str(c): round(right[c] / total[c], 3) for c in sorted(total)}}
+            "box_recall": recall, "right_category": {str(c): round(right[c] / total[c], 3) for c in sorted(total)},
+            "right_category_by_visib": {str(c): {label: [ok, n] for label, (ok, n) in by_visib[c].items()}
+                                        for c in sorted(by_visib)},
+            "confusion": {str(c): {str(g): n for g, n in sorted(confusion[c].items())} for c in sorted(confusion)}}
 
 
 def main() -> None:

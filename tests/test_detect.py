@@ -78,6 +78,7 @@ def _gt_dets(ds, split="test", shift=0.0):
 
 def test_ap_of_perfect_and_shifted_boxes(data):
     gt = gt_coco(data, "test")
+    assert all(a["iscrowd"] == (a["visib_fract"] < 0.1) for a in gt["annotations"])  # too little visible: ignored
     dets = _gt_dets(data)
     assert dets
     perfect = coco_ap(gt, dets)

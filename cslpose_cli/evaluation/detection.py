@@ -23,7 +23,8 @@ from .. import bop
 
 def gt_coco(dataset: str | Path, split: str, *, images: set[tuple[int, int]] | None = None, segm: bool = False,
             min_visib_fract: float = 0.1) -> dict:
-    """The split's ground truth as a COCO dataset dict (image id = scene_id * 1,000,000 + im_id)."""
+    """The split's ground truth as a COCO dataset dict (image id = scene_id * 1,000,000 + im_id); each
+    annotation also carries the instance's ``visib_fract`` (pycocotools ignores it)."""
     from pycocotools import mask as mask_util
 
     imgs, anns, cats = [], [], set()
@@ -48,7 +49,8 @@ def gt_coco(dataset: str | Path, split: str, *, images: set[tuple[int, int]] | N
                 if w <= 0 or h <= 0:
                     continue
                 ann = {"id": len(anns) + 1, "image_id": image_id, "category_id": gt.obj_id, "bbox": [x, y, w, h],
-                       "area": w * h, "iscrowd": int(info.visib_fract < min_visib_fract)}
+                       "area": w * h, "iscrowd": int(info.visib_fract < min_visib_fract),
+                       "visib_fract": float(info.visib_fract)}
                 if segm:
                     m = bop.read_mask(bop.mask_path(dataset, split, scene_id, im_id, gt_id, visib=True))
                     rle = mask_util.encode(np.asfortranarray(m.astype(np.uint8)))
