@@ -59,8 +59,7 @@ def with_visible_masks(dets: list[dict], data: Path) -> list[dict]:
         gts, infos = cache[s]
         cands = [k for k, g in enumerate(gts[i]) if g.obj_id == int(d["category_id"])]
         k = min(cands, key=lambda k: float(np.abs(np.subtract(infos[i][k].bbox_visib, d["bbox"])).sum()))
-        mask = bop.read_image(sd / "mask_visib" / f"{i:06d}_{k:06d}.png", gray=True) > 0
-        out.append({**d, "segmentation": _rle(mask)})
+        out.append({**d, "segmentation": _rle(bop.read_mask(bop.mask_path(data, "test", s, i, k, visib=True)))})
     return out
 
 

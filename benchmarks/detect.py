@@ -71,8 +71,8 @@ def diagnose(gt: dict, dets: list) -> dict:
         agnostic[image_id] = [ds[j] for j in np.asarray(keep).reshape(-1)]
     one = {**gt, "annotations": [{**a, "category_id": 0} for a in gt["annotations"]], "categories": [{"id": 0}]}
     agn = coco_ap(one, [replace(d, obj_id=0) for ds in agnostic.values() for d in ds])
-    oracle, hit_iou, right, total = [], {0.5: [], 0.7: []}, defaultdict(int), defaultdict(int)
-    confusion = defaultdict(lambda: defaultdict(int))
+    oracle, hit_iou = [], {0.5: [], 0.7: []}
+    confusion = defaultdict(lambda: defaultdict(int))  # GT category -> best-scoring category on its box -> count
     bins = {"0.1-0.3": 0.3, "0.3-0.5": 0.5, "0.5-0.8": 0.8, "0.8-1": 1.01}  # visible fraction: upper edges
     by_visib = defaultdict(lambda: {label: [0, 0] for label in bins})  # category -> bin -> [right, all]
     for image_id, lst in anns.items():
@@ -88,8 +88,6 @@ def diagnose(gt: dict, dets: list) -> dict:
             hits = [d for d, v in zip(ds, iou_all[k]) if v >= 0.5]
             guess = max(hits, key=lambda d: d.score).obj_id if hits else 0
             ok = guess == a["category_id"]
-            total[a["category_id"]] += 1
-            right[a["category_id"]] += ok
             confusion[a["category_id"]][guess] += 1
             label = next(label for label, hi in bins.items() if a["visib_fract"] < hi)
             by_visib[a["category_id"]][label][0] += ok
@@ -98,7 +96,9 @@ def diagnose(gt: dict, dets: list) -> dict:
     recall = {str(t): round(sum(h) / max(len(h), 1), 4) for t, h in hit_iou.items()}
     return {"agnostic_AP": round(agn["AP"], 4), "agnostic_AP50": round(agn["AP50"], 4),
             "oracle_category_AP": round(orc["AP"], 4), "oracle_category_AP50": round(orc["AP50"], 4),
-            "box_recall": recall, "right_category": {str(c): round(right[c] / total[c], 3) for c in sorted(total)},
+            "box_recall": recall,
+            "right_category": {str(c): round(confusion[c].get(c, 0) / sum(confusion[c].values()), 3)
+                               for c in sorted(confusion)},
             "right_category_by_visib": {str(c): {label: [ok, n] for label, (ok, n) in by_visib[c].items()}
                                         for c in sorted(by_visib)},
             "confusion": {str(c): {str(g): n for g, n in sorted(confusion[c].items())} for c in sorted(confusion)}}
