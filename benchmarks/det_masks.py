@@ -21,18 +21,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from detect import REPO, RESULTS, cli  # noqa: E402  (the suite's commands, run as a user would)
 
 
-def _rle(mask) -> dict:
-    import numpy as np
-    from pycocotools import mask as mask_util
-
-    rle = mask_util.encode(np.asfortranarray(mask.astype(np.uint8)))
-    return {"size": [int(v) for v in rle["size"]], "counts": rle["counts"].decode("ascii")}
-
-
 def dilated(dets: list[dict], px: int) -> list[dict]:
     """The detections with each COCO RLE mask dilated by ``px`` pixels (elliptic kernel)."""
     import cv2
 
+    from cslpose_cli import bop
     from cslpose_cli.infer import decode_rle
 
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * px + 1, 2 * px + 1))
@@ -40,7 +33,7 @@ def dilated(dets: list[dict], px: int) -> list[dict]:
     for d in dets:
         seg = d["segmentation"]
         m = decode_rle(seg, tuple(seg["size"])).astype("uint8")
-        out.append({**d, "segmentation": _rle(cv2.dilate(m, kernel) > 0)})
+        out.append({**d, "segmentation": bop.encode_rle(cv2.dilate(m, kernel) > 0)})
     return out
 
 
@@ -59,7 +52,7 @@ def with_visible_masks(dets: list[dict], data: Path) -> list[dict]:
         gts, infos = cache[s]
         cands = [k for k, g in enumerate(gts[i]) if g.obj_id == int(d["category_id"])]
         k = min(cands, key=lambda k: float(np.abs(np.subtract(infos[i][k].bbox_visib, d["bbox"])).sum()))
-        out.append({**d, "segmentation": _rle(bop.read_mask(bop.mask_path(data, "test", s, i, k, visib=True)))})
+        out.append({**d, "segmentation": bop.encode_rle(bop.read_mask(bop.mask_path(data, "test", s, i, k, visib=True)))})
     return out
 
 

@@ -668,6 +668,15 @@ def write_mask(path: PathLike, mask: np.ndarray) -> None:
             raise FormatError("cannot write mask", path=path)
 
 
+def encode_rle(mask: np.ndarray) -> dict:
+    """(H, W) bool mask -> COCO RLE ``{"size": [h, w], "counts": str}``: the JSON form of a
+    detection's ``segmentation`` (docs/formats.md)."""
+    from pycocotools import mask as mask_util
+
+    rle = mask_util.encode(np.asfortranarray(np.asarray(mask, dtype=np.uint8)))
+    return {"size": [int(v) for v in rle["size"]], "counts": rle["counts"].decode("ascii")}
+
+
 # ----------------------------------------------------------------------------------------------
 # PLY models
 

@@ -115,6 +115,19 @@ def test_detections_roundtrip(tmp_path):
     assert bop.read_detections(tmp_path / "d.json") == dets
 
 
+def test_rle_roundtrip_through_detections_json(tmp_path):
+    """A mask encoded as a detection's segmentation survives the JSON file and decodes to itself."""
+    from cslpose_cli.infer import decode_rle
+
+    rng = np.random.default_rng(3)
+    mask = rng.random((30, 41)) > 0.6
+    seg = bop.encode_rle(mask)
+    assert seg["size"] == [30, 41] and isinstance(seg["counts"], str)
+    bop.write_detections(tmp_path / "d.json", [bop.Detection(0, 1, 2, 0.5, (0.0, 0.0, 41.0, 30.0), seg)])
+    back = bop.read_detections(tmp_path / "d.json")[0].segmentation
+    assert np.array_equal(decode_rle(back, (30, 41)), mask)
+
+
 def test_images_depth_masks_roundtrip(tmp_path):
     rng = np.random.default_rng(0)
     rgb = rng.integers(0, 255, (12, 16, 3), dtype=np.uint8)

@@ -25,8 +25,6 @@ def gt_coco(dataset: str | Path, split: str, *, images: set[tuple[int, int]] | N
             min_visib_fract: float = 0.1) -> dict:
     """The split's ground truth as a COCO dataset dict (image id = scene_id * 1,000,000 + im_id); each
     annotation also carries the instance's ``visib_fract`` (pycocotools ignores it)."""
-    from pycocotools import mask as mask_util
-
     imgs, anns, cats = [], [], set()
     cam = Path(dataset) / "camera.json"
     size = (bop.read_camera(cam).width, bop.read_camera(cam).height) if cam.is_file() else None
@@ -53,9 +51,7 @@ def gt_coco(dataset: str | Path, split: str, *, images: set[tuple[int, int]] | N
                        "visib_fract": float(info.visib_fract)}
                 if segm:
                     m = bop.read_mask(bop.mask_path(dataset, split, scene_id, im_id, gt_id, visib=True))
-                    rle = mask_util.encode(np.asfortranarray(m.astype(np.uint8)))
-                    rle["counts"] = rle["counts"].decode("ascii")
-                    ann["segmentation"], ann["area"] = rle, float(m.sum())
+                    ann["segmentation"], ann["area"] = bop.encode_rle(m), float(m.sum())
                 anns.append(ann)
     return {"images": imgs, "annotations": anns, "categories": [{"id": c} for c in sorted(cats)]}
 
