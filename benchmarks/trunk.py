@@ -12,7 +12,8 @@ machine; then `cslpose infer` (RGB and RGB-D, the benchmark's jittered GT boxes)
 on its test split (scratch runs are `benchmarks/sixdof.py`'s csl runs: the same command, so
 either script reuses the other's). Writes docs/results/trunk.md and docs/results/trunk.json (a list of {"init",
 "minutes", "steps", "input", "AR", "AR_discrete", "AR_continuous", "AR_none" (null: no object of
-the class), "val_star_ratio"}). The data
+the class), "val_star_ratio", "precision" (the run's train.precision as run.json says: bf16 or fp32; null in rows
+of runs from before it was recorded)}). The data
 are `benchmarks/sixdof.py`'s (made on first use); a rerun skips finished steps and resumes trainings.
 Rows of the report's JSON whose runs are not in the working folder (an earlier machine's) are kept,
 so budgets can be added a few at a time. `--random-parts N:SEED` measures on a second object set
@@ -76,7 +77,8 @@ def collect(work: Path, log: Path, runs) -> list[dict]:
         if not (run / "run.json").is_file():
             continue
         val = last_validation(run) or {}
-        start = json.loads((run / "run.json").read_text()).get("init", {})
+        info = json.loads((run / "run.json").read_text())
+        start = info.get("init", {})
         at_once = trainings_at_once(entries, run)
         for inp in ("rgb", "rgbd"):
             files = sorted(results_dir(work, init, b, inp)[0].glob("*_scores_bop19.json"))
@@ -85,7 +87,7 @@ def collect(work: Path, log: Path, runs) -> list[dict]:
             s = json.loads(files[0].read_text())
             cls = s.get("recall_per_symmetry_class", {})
             out.append({"init": init, "minutes": b, "steps": val.get("steps"), "input": inp,
-                        "at_once": at_once,
+                        "at_once": at_once, "precision": info.get("precision"),
                         "AR": round(s["bop19_average_recall"], 4),
                         **{f"AR_{c}": round(cls[c]["ar"], 4) if c in cls else None for c in CLASSES},
                         "val_star_ratio": val.get("star_ratio"), "val_seg_iou": val.get("seg_iou"),
@@ -107,13 +109,13 @@ def write_report(args, work: Path, log: Path, runs) -> None:
     rows = merged(collect(work, log, runs), out.with_suffix(".json"))
     out.with_suffix(".json").write_text(json.dumps(rows, indent=1) + "\n")
     classes = [c for c in CLASSES if any(r.get(f"AR_{c}") is not None for r in rows)]
-    head = ["init", "trunk", "input", "minutes", "steps", "at once", "AR", *(f"AR {c}" for c in classes),
+    head = ["init", "trunk", "input", "minutes", "steps", "precision", "at once", "AR", *(f"AR {c}" for c in classes),
             "held-out star / const", "held-out seg IoU"]
     table = [_row(head), _row(["---"] * len(head))]
     for r in sorted(rows, key=lambda r: (r["minutes"], INITS.index(r["init"]), r.get("trunk_fingerprint") or "",
                                          r["input"])):
         table.append(_row([r["init"], r.get("trunk_fingerprint") or "-", "RGB-D" if r["input"] == "rgbd" else "RGB",
-                           f"{r['minutes']:g}", r["steps"], r.get("at_once") or "-",
+                           f"{r['minutes']:g}", r["steps"], r.get("precision") or "-", r.get("at_once") or "-",
                            *("-" if r.get(k) is None else f"{r[k]:.3f}" for k in ["AR", *(f"AR_{c}" for c in classes)]),
                            r["val_star_ratio"],
                            r["val_seg_iou"]]))
@@ -134,7 +136,9 @@ def write_report(args, work: Path, log: Path, runs) -> None:
              "visible boxes with a 5 % jitter), one network per object; `train.init: trunk` (the shipped trunk) "
              "against `train.init: scratch` at equal wall time, each training with one torch thread, side by side "
              "with another or one after the other (column `at once`: the trainings that ran at the same time, 2 "
-             "or 1). The trunk: `configs/pretrain-cpu.yaml`, one network shared by "
+             "or 1; column `precision`: `train.precision: auto` gave bf16 on the AMX CPU of some sessions, fp32 on "
+             "others, and the bf16 rows made about twice the steps per minute: compare rows by steps as well as "
+             "by minutes). The trunk: `configs/pretrain-cpu.yaml`, one network shared by "
              f"{src.get('objects')} random parts (`{src.get('dataset')}`, split `{src.get('split')}`), step "
              f"{src.get('step')}" + (f", {src['cpu_hours']:g} CPU hours" if src.get("cpu_hours") is not None else "")
              + f", fingerprint `{trunk['fingerprint'][:12]}` (column `trunk`: the trunk a row started from). "
