@@ -29,10 +29,12 @@ from typing import Callable, Iterator
 import numpy as np
 
 from . import bop, maps
-from .errors import CslposeError, FormatError, GeometryError
+from .errors import ConfigError, CslposeError, FormatError, GeometryError
 from .fileio import file_mode
-from .geometry import destar, refine_pose, solve_pnp_ransac
-from .geometry.camera import check_K, pixel_grid
+from .geometry import destar, refine_pose
+from .geometry.camera import backproject, check_K, pixel_grid
+from .geometry.pnp import pnp_hypotheses
+from .geometry.refine import SurfaceCloud, agreement, icp, place_by_depth, render_points
 from .geometry.symmetry import SymmetrySpec
 
 
@@ -56,9 +58,13 @@ class InferConfig:
     ransac_px: float = 3.0
     use_uncertainty: bool = True
     depth_sigma_mm: float = 5.0
-    score_mode: str = "det"
+    score_mode: str = "auto"
     batch_size: int = 8
     use_det_masks: bool = False
+    refine: str = "none"
+    hypotheses: int = 1
+    verify_tol: float = 0.05
+    icp_top: int = 2
 
 
 @dataclass
@@ -77,13 +83,15 @@ class Estimate:
     n_inliers: int
     time: float = -1.0
     timings: dict = field(default_factory=dict)
+    refine: dict = field(default_factory=dict)
 
     def as_dict(self) -> dict:
         return {"scene_id": self.scene_id, "im_id": self.im_id, "obj_id": self.obj_id, "det_index": self.det_index,
                 "score": float(self.score), "R": [float(x) for x in self.R.ravel()],
                 "t": [float(x) for x in self.t], "cov": [[float(x) for x in row] for row in self.cov],
                 "n_points": self.n_points, "n_inliers": self.n_inliers, "time": float(self.time),
-                "timings_ms": {k: round(1e3 * v, 3) for k, v in self.timings.items()}}
+                "timings_ms": {k: round(1e3 * v, 3) for k, v in self.timings.items()},
+                **({"refine": self.refine} if self.refine else {})}
 
 
 @dataclass
@@ -103,17 +111,81 @@ class Skip:
         return {**d, "image_skipped": True} if self.image else d
 
 
+@dataclass
+class Decoded:
+    """What :func:`decode_instance` found for one instance.
+
+    R (3, 3), t (3,) mm, cov (6, 6) as :class:`Estimate`; n_points valid pixels, n_inliers RANSAC
+    inliers (of the chosen hypothesis); agreement in [0, 1] of the chosen pose with the observation
+    (:func:`geometry.refine.agreement`; None when no hypothesis was verified); timings s per stage;
+    refine: what the depth steps did (``Estimate.refine``, docs/formats.md).
+    """
+
+    R: np.ndarray
+    t: np.ndarray
+    cov: np.ndarray
+    n_points: int
+    n_inliers: int
+    agreement: float | None
+    timings: dict
+    refine: dict
+
+
+def _place_and_fuse(points, q, K, info, d, di, R, t, cfg: InferConfig) -> tuple:
+    """Depth placement (``cfg.refine`` != "none") and the gated depth fusion of one pose hypothesis.
+
+    points (N, 3) mm, q (N, 2) px its RANSAC inliers; info (N, 2, 2) or None; d (N,) mm observed
+    depth at q (0 = none), di (N,) 1/mm^2; R, t the hypothesis. Returns (R, t, cov, record)."""
+    rec: dict = {"method": cfg.refine}
+    if cfg.refine != "none":
+        try:
+            t, moved = place_by_depth(points, d, R, t)
+            rec["placed_mm"] = round(moved, 2)
+        except GeometryError as err:
+            rec["placed_mm"], rec["place_skipped"] = 0.0, str(err)
+    # Gate depth outliers (occluders, holes) against the pose before fusing.
+    z = (points @ R.T + t)[:, 2]
+    gate = np.abs(z - d) > max(3 * cfg.depth_sigma_mm, 0.05 * float(np.median(z)))
+    ref = refine_pose(points, q, K, R, t, info=info, depth=np.where(gate, 0.0, d), depth_info=di)
+    return ref.R_m2c, ref.t_m2c, ref.cov, rec
+
+
+def _icp_step(R, t, cloud, x_obs, rec: dict) -> tuple[np.ndarray, np.ndarray, dict]:
+    """ICP of one pose against the instance's depth points x_obs (M, 3) mm; the pose is kept (and
+    the reason recorded) when ICP cannot run or does not improve the depth fit."""
+    rec = dict(rec)
+    if cloud is None:
+        return R, t, {**rec, "ok": False, "reason": "no model to align"}
+    if len(x_obs) < 20:
+        return R, t, {**rec, "ok": False, "reason": f"only {len(x_obs)} depth pixels in the mask"}
+    try:
+        res = icp(cloud, R, t, x_obs)
+    except GeometryError as err:
+        return R, t, {**rec, "ok": False, "reason": str(err)}
+    better = res.fit.inlier_fraction > res.fit_before.inlier_fraction
+    rec.update(ok=bool(better), iterations=res.iterations,
+               inlier_fraction=round(res.fit.inlier_fraction, 4), rms_mm=round(res.fit.rms_mm, 3),
+               inlier_fraction_before=round(res.fit_before.inlier_fraction, 4),
+               rms_mm_before=round(res.fit_before.rms_mm, 3))
+    if not better:
+        rec["reason"] = "the depth fit got no better"
+        return R, t, rec
+    return res.R, res.t, rec
+
+
 def decode_instance(coords: np.ndarray, dash: np.ndarray | None, mask: np.ndarray, uv: np.ndarray, K: np.ndarray,
                     spec: SymmetrySpec, cfg: InferConfig, *, info: np.ndarray | None = None,
                     depth: np.ndarray | None = None, depth_info: np.ndarray | None = None,
-                    pixel_size: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, int, dict]:
+                    pixel_size: float = 1.0, cloud: SurfaceCloud | None = None) -> Decoded:
     """Maps of one instance -> pose.
 
-    coords (..., 3) mm: star (csl, with ``dash``) or object coordinates (baselines, ``dash=None``);
-    mask (...) bool; uv (..., 2) px of the original image; K (3, 3); info (..., 2, 2) 1/px^2;
-    depth (...) mm z-depth at each pixel (0 = none); depth_info (...) 1/mm^2; pixel_size: original
-    pixels per map pixel (widens the RANSAC threshold for coarse maps).
-    Returns (R (3, 3), t (3,), cov (6, 6), n_points, n_inliers, timings s). Raises GeometryError.
+    coords (h, w, 3) mm: star (csl, with ``dash``) or object coordinates (baselines, ``dash=None``);
+    mask (h, w) bool; uv (h, w, 2) px of the original image, a regular grid (a crop's output grid or
+    a map window); K (3, 3); info (h, w, 2, 2) 1/px^2; depth (h, w) mm z-depth at each pixel
+    (0 = none); depth_info (h, w) 1/mm^2; pixel_size: original pixels per map pixel (widens the
+    RANSAC threshold for coarse maps); cloud: the model's surface points, needed by ICP
+    (``cfg.refine == "icp"``) and by the verification of ``cfg.hypotheses`` > 1 poses.
+    Returns :class:`Decoded`. Raises GeometryError.
     """
     t0 = time.perf_counter()
     mask = np.asarray(mask, dtype=bool) & np.all(np.isfinite(coords), -1)
@@ -130,25 +202,117 @@ def decode_instance(coords: np.ndarray, dash: np.ndarray | None, mask: np.ndarra
     spread = np.linalg.svd(q - q.mean(0), compute_uv=False) / np.sqrt(len(q))
     if spread[-1] < 1.0:
         raise GeometryError(f"the {len(q)} valid pixels lie on a line (spread {spread[-1]:.2f} px): no pose")
-    pnp = solve_pnp_ransac(points, q, K, reproj_px=max(cfg.ransac_px, 2.0 * pixel_size))
-    inl = pnp.inliers
-    if inl.sum() < cfg.min_points // 2:
-        raise GeometryError(f"only {int(inl.sum())} RANSAC inliers of {n_points} points")
-    Om = None
-    if info is not None and cfg.use_uncertainty:
-        Om = np.asarray(info, dtype=np.float64)[valid][inl]
-    d = di = None
-    if depth is not None:
-        d = np.asarray(depth, dtype=np.float64)[valid][inl]
-        di = (np.full(len(d), 1.0 / cfg.depth_sigma_mm**2) if depth_info is None or not cfg.use_uncertainty
-              else np.asarray(depth_info, dtype=np.float64)[valid][inl])
-        # Gate depth outliers (occluders, holes) against the RGB pose before fusing.
-        z = (points[inl] @ pnp.R_m2c.T + pnp.t_m2c)[:, 2]
-        gate = np.abs(z - d) > max(3 * cfg.depth_sigma_mm, 0.05 * float(np.median(z)))
-        d = np.where(gate, 0.0, d)
-    ref = refine_pose(points[inl], q[inl], K, pnp.R_m2c, pnp.t_m2c, info=Om, depth=d, depth_info=di)
+    verify = cfg.hypotheses > 1 and cloud is not None  # (no model: the first hypothesis, unverified)
+    hyps = pnp_hypotheses(points, q, K, cfg.hypotheses if verify else 1, reproj_px=max(cfg.ransac_px, 2.0 * pixel_size))
+    hyps = [h for h in hyps if h.inliers.sum() >= cfg.min_points // 2]
+    if not hyps:
+        raise GeometryError(f"fewer than {cfg.min_points // 2} RANSAC inliers of {n_points} points")
     t2 = time.perf_counter()
-    return ref.R_m2c, ref.t_m2c, ref.cov, n_points, int(inl.sum()), {"destar": t1 - t0, "pnp": t2 - t1}
+    Om = np.asarray(info, dtype=np.float64)[valid] if info is not None and cfg.use_uncertainty else None
+    d = di = x_obs = d_grid = None
+    if depth is not None:
+        d = np.asarray(depth, dtype=np.float64)[valid]
+        di = (np.full(len(d), 1.0 / cfg.depth_sigma_mm**2) if depth_info is None or not cfg.use_uncertainty
+              else np.asarray(depth_info, dtype=np.float64)[valid])
+        d_grid = np.asarray(depth, dtype=np.float64)
+        has = mask & (d_grid > 0)
+        x_obs = backproject(d_grid[has], np.rint(np.asarray(uv)[has]), K)
+    results = []
+    for h in hyps:
+        inl = h.inliers
+        if d is None:
+            ref = refine_pose(points[inl], q[inl], K, h.R_m2c, h.t_m2c, info=None if Om is None else Om[inl])
+            results.append([ref.R_m2c, ref.t_m2c, ref.cov, int(inl.sum()), {}])
+        else:
+            R, t, cov, rec = _place_and_fuse(points[inl], q[inl], K, None if Om is None else Om[inl], d[inl], di[inl],
+                                             h.R_m2c, h.t_m2c, cfg)
+            results.append([R, t, cov, int(inl.sum()), rec])
+    timings = {"destar": t1 - t0, "pnp": t2 - t1}
+    if verify:
+        uv = np.asarray(uv, dtype=np.float64)
+        a = float(uv[0, 1, 0] - uv[0, 0, 0]) if uv.shape[1] > 1 else 1.0
+        grid = (a, float(uv[0, 0, 0]), float(uv[0, 0, 1]))
+        tol = cfg.verify_tol * cloud.diameter
+
+        def agree(R, t):
+            return agreement(render_points(cloud, R, t, K, grid, mask.shape), mask, d_grid, tol)
+    t3 = time.perf_counter()
+    agreements = [agree(r[0], r[1]) for r in results] if verify else [0.0]
+    t4 = time.perf_counter()
+    order = [int(i) for i in np.argsort(agreements, kind="stable")[::-1]]
+    if d is not None and cfg.refine == "icp":
+        # ICP for the best few (it is the costly step), then they are verified again.
+        for i in order[:cfg.icp_top]:
+            r = results[i]
+            r[0], r[1], r[4] = _icp_step(r[0], r[1], cloud, x_obs, r[4])
+            if verify:
+                agreements[i] = agree(r[0], r[1])
+        order = [int(i) for i in np.argsort(agreements, kind="stable")[::-1]]
+    t5 = time.perf_counter()
+    timings["refine"] = (t3 - t2) + (t5 - t4)
+    if verify:
+        timings["verify"] = t4 - t3
+    best = order[0]
+    R, t, cov, n_inl, rec = results[best]
+    if verify:
+        rec = {**rec, "hypotheses": len(results), "chosen": best, "agreements": [round(v, 4) for v in agreements]}
+    return Decoded(R, t, cov, n_points, n_inl, agreements[best] if verify else None, timings, rec)
+
+
+def _estimate(scene_id: int, im_id: int, obj_id: int, det_index: int, det_score: float, dec: Decoded,
+              cfg: InferConfig, timings: dict) -> Estimate:
+    """An :class:`Estimate` from a decoded instance; its score by ``cfg.score_mode`` (docs/formats.md)."""
+    score = det_score
+    if cfg.score_mode == "det*conf":
+        score *= dec.n_inliers / max(dec.n_points, 1)
+    elif cfg.score_mode == "auto" and dec.agreement is not None:
+        score *= dec.agreement
+    return Estimate(scene_id, im_id, obj_id, det_index, score, dec.R, dec.t, dec.cov, dec.n_points, dec.n_inliers,
+                    timings=timings, refine=dec.refine)
+
+
+#: Pose hypotheses verified per detection when ``--hypotheses`` is not given (docs/results/refine.md).
+DEFAULT_HYPOTHESES = 5
+REFINE_MODES = ("icp", "place", "none")
+
+
+def refinement_plan(refine: str | None, hypotheses: int | None, has_depth: bool,
+                    models_dir: Path | None) -> tuple[str, int, str | None]:
+    """The refinement ``infer`` runs: (refine mode, hypotheses, a warning or None).
+
+    refine None: "icp" with depth, else "none"; hypotheses None: DEFAULT_HYPOTHESES. ICP and the
+    verification of several hypotheses need the objects' models (``models_dir`` with a
+    models_info.json): without them, options left at their defaults fall back to depth placement and
+    one hypothesis (the warning says so), options given explicitly are an error. ConfigError for a
+    mode that needs depth without it, or an unknown mode.
+    """
+    if refine is not None and refine not in REFINE_MODES:
+        raise ConfigError(f"--refine must be one of {', '.join(REFINE_MODES)}, got {refine!r}")
+    if refine in ("icp", "place") and not has_depth:
+        raise ConfigError(f"--refine {refine} needs depth (--use-depth for a split, --depth for one image)")
+    if hypotheses is not None and hypotheses < 1:
+        raise ConfigError(f"--hypotheses must be >= 1, got {hypotheses}")
+    mode = refine or ("icp" if has_depth else "none")
+    k = DEFAULT_HYPOTHESES if hypotheses is None else hypotheses
+    have_models = models_dir is not None and (Path(models_dir) / "models_info.json").is_file()
+    if have_models or (mode != "icp" and k == 1):
+        return mode, k, None
+    where = f"{models_dir} has no models_info.json" if models_dir is not None else "no models folder given"
+    if refine == "icp" or (hypotheses or 1) > 1:
+        raise ConfigError(f"ICP and pose verification need the objects' models ({where}): give --models DIR, "
+                          "or --refine place/none and --hypotheses 1")
+    return ("place" if mode == "icp" else mode), 1, (f"{where}: no ICP and no verified hypotheses (give --models "
+                                                      "DIR for them)")
+
+
+def load_clouds(models_dir: str | Path, obj_ids=None) -> dict[int, SurfaceCloud]:
+    """The surface clouds of ``obj_ids`` (default: every object models_info.json lists) from a BOP
+    models folder, for ICP and the verification. FormatError names a missing or bad file."""
+    from .geometry.refine import surface_cloud
+    from .render.jobs import load_models
+
+    return {o: surface_cloud(m.mesh.vertices, m.mesh.faces, m.info.diameter)
+            for o, m in load_models(models_dir, obj_ids).items()}
 
 
 def sample_depth(depth: np.ndarray, uv: np.ndarray) -> np.ndarray:
@@ -317,7 +481,8 @@ def read_job_images(job: ImageJob) -> tuple[np.ndarray, np.ndarray | None]:
 
 def infer_image(job: ImageJob, predictor: NetworkPredictor, cfg: InferConfig, *,
                 save_maps: Callable[[int, bop.Detection, dict, np.ndarray], None] | None = None,
-                skip_unreadable: bool = False) -> tuple[list[Estimate], list[Skip]]:
+                skip_unreadable: bool = False,
+                clouds: dict[int, SurfaceCloud] | None = None) -> tuple[list[Estimate], list[Skip]]:
     """All detections of one image -> estimates and skips. The per-image time (written into every
     estimate) is the wall time of this call plus the detector's own time when the detections
     carry one. With ``skip_unreadable`` an image (or depth) that cannot be used skips all its
@@ -361,15 +526,13 @@ def infer_image(job: ImageJob, predictor: NetworkPredictor, cfg: InferConfig, *,
             try:
                 if det.segmentation is not None and cfg.use_det_masks:
                     mask &= sample_mask(decode_rle(det.segmentation, (H, W)), uv)
-                R, t, cov, n, n_inl, tm = decode_instance(coords, dash, mask, uv, job.K, spec, cfg, info=info,
-                                                          depth=d, depth_info=dinfo, pixel_size=a)
+                dec = decode_instance(coords, dash, mask, uv, job.K, spec, cfg, info=info, depth=d,
+                                      depth_info=dinfo, pixel_size=a, cloud=(clouds or {}).get(det.obj_id))
             except GeometryError as err:
                 skips.append(Skip(job.scene_id, job.im_id, det.obj_id, k, str(err)))
                 continue
-            score = det.score * (n_inl / max(n, 1) if cfg.score_mode == "det*conf" else 1.0)
-            tm = {"crop": (t1 - t0) / len(batch), "network": (t2 - t1) / len(batch), **tm}
-            estimates.append(Estimate(job.scene_id, job.im_id, det.obj_id, k, score, R, t, cov, n, n_inl,
-                                      timings=tm))
+            tm = {"crop": (t1 - t0) / len(batch), "network": (t2 - t1) / len(batch), **dec.timings}
+            estimates.append(_estimate(job.scene_id, job.im_id, det.obj_id, k, det.score, dec, cfg, tm))
     elapsed = time.perf_counter() - t_start
     det_times = [det.time for _, det in job.detections if det.time >= 0]
     total = elapsed + (max(det_times) if det_times else 0.0)
@@ -450,7 +613,8 @@ def find_map_files(maps_dir: Path, split: str | None = None) -> list[tuple[int, 
 
 
 def infer_from_maps(maps_dir: Path, dataset: Path, split: str, cfg: InferConfig, *, use_depth: bool = False,
-                    shard: tuple[int, int] | None = None) -> Iterator[tuple[list[Estimate], list[Skip]]]:
+                    shard: tuple[int, int] | None = None,
+                    clouds: dict[int, SurfaceCloud] | None = None) -> Iterator[tuple[list[Estimate], list[Skip]]]:
     """Decode every encoded NPZ under ``maps_dir`` (one estimate each, score 1), image by image.
 
     Cameras (and depth with ``use_depth``) come from ``dataset/split``. Yields per image
@@ -474,11 +638,12 @@ def infer_from_maps(maps_dir: Path, dataset: Path, split: str, cfg: InferConfig,
             uv = pixel_grid(tuple(int(v) for v in m.bbox))
             d = sample_depth(depth, uv) if depth is not None else None
             try:
-                R, t, cov, n, n_inl, tm = decode_instance(m.star, m.dash, m.mask, uv, cam.K, m.sym, cfg, depth=d)
+                dec = decode_instance(m.star, m.dash, m.mask, uv, cam.K, m.sym, cfg, depth=d,
+                                      cloud=(clouds or {}).get(m.obj_id))
             except GeometryError as err:
                 skips.append(Skip(scene_id, im_id, m.obj_id, k, str(err)))
                 continue
-            ests.append(Estimate(scene_id, im_id, m.obj_id, k, 1.0, R, t, cov, n, n_inl, timings=tm))
+            ests.append(_estimate(scene_id, im_id, m.obj_id, k, 1.0, dec, cfg, dec.timings))
         elapsed = time.perf_counter() - t0
         for e in ests:
             e.time = elapsed
@@ -553,6 +718,6 @@ class ResultsWriter:
             tmp.unlink(missing_ok=True)
 
     def mean_ms(self) -> dict[str, float]:
-        """Mean time per detection of each stage that ran (crop, network, destar, pnp), ms."""
-        return {k: 1e3 * self.timing_sums[k][0] / self.timing_sums[k][1] for k in ("crop", "network", "destar", "pnp")
+        """Mean time per detection of each stage that ran (crop, network, destar, pnp, refine, verify), ms."""
+        return {k: 1e3 * self.timing_sums[k][0] / self.timing_sums[k][1] for k in ("crop", "network", "destar", "pnp", "refine", "verify")
                 if self.timing_sums.get(k, [0, 0])[1]}

@@ -210,13 +210,13 @@ class Validator:
         for k in range(len(seg)):
             o = int(vs.obj_ids[k])
             try:
-                R, t, *_ = decode_instance(coords[k], None if dash is None else dash[k], seg[k], vs.uv[k], vs.K[k],
-                                           self._specs[o], self.infer_cfg, info=info[k], pixel_size=vs.pixel[k])
+                dec = decode_instance(coords[k], None if dash is None else dash[k], seg[k], vs.uv[k], vs.K[k],
+                                      self._specs[o], self.infer_cfg, info=info[k], pixel_size=vs.pixel[k])
             except GeometryError:
                 continue
             g = self._geometry(o)
-            e_mssd[k] = mssd(g, R, t, vs.R[k], vs.t[k]) / g.diameter
-            e_mspd[k] = mspd(g, vs.K[k], R, t, vs.R[k], vs.t[k]) / (vs.width[k] / 640.0)
+            e_mssd[k] = mssd(g, dec.R, dec.t, vs.R[k], vs.t[k]) / g.diameter
+            e_mspd[k] = mspd(g, vs.K[k], dec.R, dec.t, vs.R[k], vs.t[k]) / (vs.width[k] / 640.0)
         ar_mssd = float(np.mean([(e_mssd < th).mean() for th in MSSD_THRESHOLDS]))
         ar_mspd = float(np.mean([(e_mspd < th).mean() for th in MSPD_THRESHOLDS]))
         return {"ar_mssd": round(ar_mssd, 4), "ar_mspd": round(ar_mspd, 4),

@@ -111,7 +111,8 @@ def test_refinement_with_uncertainty_beats_ransac_alone(data):
         info = np.eye(2) / ((sigma * K[0, 0] / z) ** 2)[..., None, None]
         res = destar(star, dash, m.mask, uv, K, m.sym)
         pnp = solve_pnp_ransac(res.points[res.valid], uv[res.valid], K, reproj_px=10.0)
-        R, t, *_ = decode_instance(star, dash, m.mask, uv, K, m.sym, InferConfig(ransac_px=10.0), info=info)
+        dec = decode_instance(star, dash, m.mask, uv, K, m.sym, InferConfig(ransac_px=10.0), info=info)
+        R, t = dec.R, dec.t
         e_ransac.append(_pose_error(pnp.R_m2c, pnp.t_m2c, g.R_m2c, g.t_m2c, infos[m.obj_id])[1])
         e_refined.append(_pose_error(R, t, g.R_m2c, g.t_m2c, infos[m.obj_id])[1])
     assert cfg.use_uncertainty
@@ -133,7 +134,8 @@ def test_depth_fusion_reduces_the_error_along_the_ray(data):
         c_true = g.R_m2c @ m.sym.center + g.t_m2c
         ray = c_true / np.linalg.norm(c_true)
         for out, kw in ((along_rgb, {}), (along_rgbd, {"depth": sample_depth(depth, uv)})):
-            R, t, *_ = decode_instance(star, dash, m.mask, uv, K, m.sym, InferConfig(), **kw)
+            dec = decode_instance(star, dash, m.mask, uv, K, m.sym, InferConfig(), **kw)
+            R, t = dec.R, dec.t
             out.append(abs(ray @ (R @ m.sym.center + t - c_true)))
     assert np.mean(along_rgbd) < 0.5 * np.mean(along_rgb), (along_rgb, along_rgbd)
 
@@ -179,7 +181,12 @@ def test_network_inference_writes_results_eval_accepts(data, run_dir, tmp_path, 
     assert "only 0 valid pixels" in reasons and "segmentation is" in reasons, reasons
     ests = bop.read_results(out / "csl_ds-test.csv")
     assert len(ests) + len(poses["skipped"]) == len(dets) + len(bad)
-    assert {e.score for e in ests} <= {d.score for d in dets}  # the real detection scores
+    # The score: the real detection score times the verified pose's agreement with the image.
+    all_dets = dets + bad
+    for e in poses["estimates"]:
+        ref = e["refine"]
+        assert len(ref["agreements"]) == ref["hypotheses"] >= 1
+        assert e["score"] == pytest.approx(all_dets[e["det_index"]].score * ref["agreements"][ref["chosen"]], abs=1e-4)
     assert all(e.time > 0 for e in ests)
     # One overlay per image with detections, whether or not any of them gave a pose.
     assert len(list((out / "vis").glob("*.png"))) == len({(d.scene_id, d.im_id) for d in dets + bad})

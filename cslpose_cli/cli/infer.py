@@ -46,11 +46,21 @@ def infer_cmd(
     save_maps: bool = typer.Option(False, "--save-maps", help="Also write the predicted maps (encode NPZ schema)."),
     vis: bool = typer.Option(False, "--vis",
                              help="Write overlays (one per image): model contours at the estimated poses."),
-    models: Optional[Path] = typer.Option(None, "--models", help="Models folder for --vis (default DATASET/models)."),
+    models: Optional[Path] = typer.Option(None, "--models", help="Models folder (PLYs + models_info.json) for ICP, "
+                                          "the verification and --vis (default DATASET/models)."),
+    refine: Optional[str] = typer.Option(None, "--refine", help="With depth: icp (place the part along its ray by the "
+                                         "depth, then point-to-plane ICP against the depth pixels), place (the "
+                                         "placement alone) or none (depth only in the PnP fusion). Default: icp "
+                                         "with depth, none without."),
+    hypotheses: Optional[int] = typer.Option(None, "--hypotheses", help="Pose hypotheses per detection (RANSAC's "
+                                             "best distinct ones), each rendered and checked against the "
+                                             "segmentation (and the depth); the best is kept. 1 = no check. "
+                                             "Default: 5 (4 without models: see --models)."),
     seg_threshold: float = typer.Option(0.75, "--seg-threshold", min=0.0, max=1.0,
                                         help="Segmentation probability for a pixel to count."),
-    score_mode: str = typer.Option("det", "--score", help="det: the detection score; det*conf: times the pose "
-                                   "confidence (RANSAC inlier fraction)."),
+    score_mode: str = typer.Option("auto", "--score", help="auto: the detection score times the verified pose's "
+                                   "agreement with the image (the detection score alone with --hypotheses 1); "
+                                   "det: the detection score; det*conf: times the RANSAC inlier fraction."),
     no_uncertainty: bool = typer.Option(False, "--no-uncertainty", help="Unweighted refinement (ignore Omega)."),
     det_masks: bool = typer.Option(False, "--det-masks/--no-det-masks", help="Keep only pixels inside a "
                                    "detection's COCO RLE segmentation, where it has one (off: the network's own "
@@ -81,18 +91,23 @@ def infer_cmd(
 
     if "_" in name:
         raise FormatError(f"--name must not contain '_' (BOP results are METHOD_DATASET-SPLIT.csv), got {name!r}")
-    if score_mode not in ("det", "det*conf"):
-        raise FormatError(f"--score must be det or det*conf, got {score_mode!r}")
+    if score_mode not in ("auto", "det", "det*conf"):
+        raise FormatError(f"--score must be auto, det or det*conf, got {score_mode!r}")
+    models_dir = models if models is not None else dataset / "models" if dataset is not None else None
+    mode, k, why = core.refinement_plan(refine, hypotheses, use_depth or depth is not None, models_dir)
+    if why:
+        warn(why)
     cfg = core.InferConfig(seg_threshold=seg_threshold, score_mode=score_mode, use_uncertainty=not no_uncertainty,
-                           use_det_masks=det_masks)
+                           use_det_masks=det_masks, refine=mode, hypotheses=k)
+    clouds = core.load_clouds(models_dir) if mode == "icp" or k > 1 else None
     shard_kn = parse_shard(shard) if shard else None
     progress = None
 
     if from_maps is not None:
         if dataset is None:
             raise FormatError("--from-maps needs --dataset (for the cameras)")
-        results = track(core.infer_from_maps(from_maps, dataset, split, cfg, use_depth=use_depth, shard=shard_kn),
-                        "decoding maps")
+        results = track(core.infer_from_maps(from_maps, dataset, split, cfg, use_depth=use_depth, shard=shard_kn,
+                                             clouds=clouds), "decoding maps")
         stem = core.results_name(dataset, split, name)[:-4]
         if shard_kn is not None:
             stem += f"_shard{shard_kn[0]}of{shard_kn[1]}"
@@ -138,15 +153,15 @@ def infer_cmd(
 
             def run(job):
                 res = core.infer_image(job, predictor, cfg, save_maps=maps_writer(job) if maps_writer else None,
-                                       skip_unreadable=True)
+                                       skip_unreadable=True, clouds=clouds)
                 progress.record(job.scene_id, job.im_id, *res)
 
             for _ in track(map(run, todo), "inferring", total=len(todo)):
                 pass
             results = (progress.get(j.scene_id, j.im_id) for j in jobs)  # read back one image at a time
         else:
-            results = (core.infer_image(job, predictor, cfg, save_maps=maps_writer(job) if maps_writer else None)
-                       for job in jobs)
+            results = (core.infer_image(job, predictor, cfg, save_maps=maps_writer(job) if maps_writer else None,
+                                        clouds=clouds) for job in jobs)
     out.mkdir(parents=True, exist_ok=True)
     csv_path = out / f"{stem}.csv"
     writer = core.ResultsWriter(csv_path, out / f"{stem}.poses.json", keep=vis)

@@ -61,6 +61,10 @@ def render_gt_cmd(
                                            "test_targets_bop19.json (default: for test* splits, when missing)."),
     pixel_convention: str = typer.Option("opencv", "--pixel-convention", help="Masks and scene_gt_info: 'opencv' "
                                          "(exact) or 'bop' (the BOP toolkit's renderer, half a pixel up-left)."),
+    depth_noise: str = typer.Option("none", "--depth-noise", help="Synthesis: sensor noise of the written depth: "
+                                    "none (exact) or primesense (a structured-light sensor like T-LESS's: noise "
+                                    "growing with distance, quantised, holes at edges and grazing surfaces; "
+                                    "masks and GT stay exact)."),
     delta: float = typer.Option(15.0, "--delta", help="Visibility tolerance, mm (BOP: 15; 5 for PBR 2020, ITODD)."),
     workers: int = typer.Option(0, "--workers", "-j", help="Worker processes (0 = one per core)."),
     shard: Optional[str] = typer.Option(None, "--shard", help="K/N: only every N-th scene, starting with the K-th "
@@ -132,7 +136,7 @@ def render_gt_cmd(
                       obj_ids=parse_id_list(objects, "--objects") if objects else None, seed=seed,
                       images_per_scene=per_scene, objects_per_image=_range(per_image, "--objects-per-image", int),
                       clutter_per_image=_range(clutter, "--clutter", int), distance=_range(distance, "--distance"),
-                      delta=delta, pixel_convention=pixel_convention)
+                      delta=delta, pixel_convention=pixel_convention, depth_noise=depth_noise)
     name = split or DEFAULT_SPLIT
     plan = plan_synthesis(models_dir, out, cfg, split=name, shard=shard_kn, overview=overview, overwrite=overwrite)
     n = len(plan.jobs)

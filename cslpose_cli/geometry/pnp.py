@@ -45,21 +45,105 @@ def solve_pnp_ransac(points_obj: np.ndarray, uv: np.ndarray, K: np.ndarray, *, r
                                              flags=cv2.SOLVEPNP_EPNP)
     if not ok or inl is None or len(inl) < 6:
         raise GeometryError("RANSAC PnP found no pose with >= 6 inliers")
-    inl = idx[inl.ravel()]
     # Refine on the inliers, then re-select the inliers with the refined pose and refine again:
     # the minimal-sample RANSAC pose is rough, and inliers chosen against it trim the noise
     # asymmetrically (which biases the depth).
-    for _ in range(3):
-        rvec, tvec = cv2.solvePnPRefineLM(P[inl], q[inl], K, None, rvec, tvec)
-        proj, _ = cv2.projectPoints(P[idx], rvec, tvec, K, None)
-        new = idx[np.linalg.norm(proj.reshape(-1, 2) - q[idx], axis=1) < reproj_px]
-        if len(new) < 6 or np.array_equal(new, inl):
-            break
-        inl = new
+    rvec, tvec, inl = _refine_inliers(P[idx], q[idx], K, rvec, tvec, inl.ravel(), reproj_px)
+    inl = idx[inl]
     R, _ = cv2.Rodrigues(rvec)
     inliers = np.zeros(len(P), dtype=bool)
     inliers[inl] = True
     return PnPResult(R_m2c=R, t_m2c=tvec.ravel(), inliers=inliers)
+
+
+def _refine_inliers(P: np.ndarray, q: np.ndarray, K: np.ndarray, rvec, tvec, inl: np.ndarray, reproj_px: float,
+                    rounds: int = 3):
+    """LM on the inliers, inliers re-selected with the refined pose, up to ``rounds`` times -> (rvec, tvec, inl)."""
+    import cv2
+
+    for _ in range(rounds):
+        rvec, tvec = cv2.solvePnPRefineLM(P[inl], q[inl], K, None, rvec, tvec)
+        proj, _ = cv2.projectPoints(P, rvec, tvec, K, None)
+        new = np.flatnonzero(np.linalg.norm(proj.reshape(-1, 2) - q, axis=1) < reproj_px)
+        if len(new) < 6 or np.array_equal(new, inl):
+            break
+        inl = new
+    return rvec, tvec, inl
+
+
+def pnp_hypotheses(points_obj: np.ndarray, uv: np.ndarray, K: np.ndarray, k: int, *, reproj_px: float = 3.0,
+                   samples: int = 128, score_points: int = 400, min_angle_deg: float = 10.0,
+                   min_shift: float = 0.05, seed: int = 0) -> list[PnPResult]:
+    """The best ``k`` distinct poses supported by the correspondences, best first.
+
+    The first is :func:`solve_pnp_ransac`'s; the others come from ``samples`` minimal 4-point
+    samples (OpenCV's AP3P), ranked by their inliers on up to ``score_points`` correspondences, kept
+    when they differ from every pose kept before by at least ``min_angle_deg`` of rotation or
+    ``min_shift`` x |t| of translation, and refined like the first (LM on the inliers, inliers
+    re-selected once; at most 2 (k - 1) are refined). points_obj (N, 3) mm, uv (N, 2) px, K (3, 3).
+    Fewer than ``k`` may come back.
+    """
+    import cv2
+
+    best = solve_pnp_ransac(points_obj, uv, K, reproj_px=reproj_px, seed=seed)
+    out = [best]
+    if k <= 1:
+        return out
+    K = check_K(K)
+    P = np.ascontiguousarray(points_obj, dtype=np.float64).reshape(-1, 3)
+    q = np.ascontiguousarray(uv, dtype=np.float64).reshape(-1, 2)
+    rng = np.random.default_rng(seed)
+    sub = rng.choice(len(P), size=min(score_points, len(P)), replace=False)
+    Rs, ts = [], []
+    for _ in range(samples):
+        idx = rng.choice(len(P), size=4, replace=False)
+        ok, rvec, tvec = cv2.solvePnP(P[idx], q[idx], K, None, flags=cv2.SOLVEPNP_AP3P)
+        if ok:
+            Rs.append(cv2.Rodrigues(rvec)[0])
+            ts.append(tvec.ravel())
+    if not Rs:
+        return out
+    Rs, ts = np.array(Rs), np.array(ts)
+    X = np.einsum("hij,nj->hni", Rs, P[sub]) + ts[:, None]  # (H, n, 3)
+    z = X[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        proj = np.einsum("ij,hnj->hni", K, X)
+        err = np.linalg.norm(proj[..., :2] / proj[..., 2:] - q[sub], axis=-1)
+    support = ((z > 0) & (err < reproj_px)).sum(1)
+    kept_R, kept_t = [best.R_m2c], [best.t_m2c]
+
+    def distinct(R, t):
+        for R2, t2 in zip(kept_R, kept_t):
+            ang = np.degrees(np.arccos(np.clip((np.trace(R.T @ R2) - 1) / 2, -1, 1)))
+            if ang < min_angle_deg and np.linalg.norm(t - t2) < min_shift * np.linalg.norm(t2):
+                return False
+        return True
+
+    tried = 0
+    for h in np.argsort(-support, kind="stable"):
+        if len(out) >= k or support[h] < 6 or tried >= 2 * (k - 1):
+            break
+        if not distinct(Rs[h], ts[h]):
+            continue
+        tried += 1
+        X = P @ Rs[h].T + ts[h]
+        if np.any(X[:, 2] <= 0):
+            continue
+        proj = X @ K.T
+        inl = np.flatnonzero(np.linalg.norm(proj[:, :2] / proj[:, 2:] - q, axis=1) < reproj_px)
+        if len(inl) < 6:
+            continue
+        rvec, tvec, inl = _refine_inliers(P, q, K, cv2.Rodrigues(Rs[h])[0], ts[h].reshape(3, 1), inl, reproj_px,
+                                          rounds=1)
+        R = cv2.Rodrigues(rvec)[0]
+        if not distinct(R, tvec.ravel()):
+            continue
+        mask = np.zeros(len(P), dtype=bool)
+        mask[inl] = True
+        out.append(PnPResult(R_m2c=R, t_m2c=tvec.ravel(), inliers=mask))
+        kept_R.append(R)
+        kept_t.append(tvec.ravel())
+    return out
 
 
 @dataclass

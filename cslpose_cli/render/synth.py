@@ -8,7 +8,9 @@ obj_coords/ (NPZ, :mod:`cslpose_cli.maps`); per scene: scene_camera.json, scene_
 scene_gt_info.json; per split: ``render_config.json`` (the resolved configuration).
 
 Determinism: image (scene s, image i) draws from ``np.random.default_rng([seed, s, i])`` only, so
-any order, number of workers or ``--shard`` gives identical files. Resumable through per-image
+any order, number of workers or ``--shard`` gives identical files; the sensor noise of
+``depth_noise`` (:mod:`.depth_noise`) draws from its own ``[seed, s, i, 7]``, so a split with noise
+shows the same scenes as one without. Resumable through per-image
 records (:mod:`cslpose_cli.render.jobs`).
 """
 
@@ -28,10 +30,13 @@ from ..fileio import write_text_atomic
 from ..geometry.camera import check_K
 from ..maps import objcoords_path, write_objcoords
 from . import gtinfo, jobs
+from .depth_noise import DEPTH_NOISE_MODELS, add_depth_noise
 from .renderer import PIXEL_CONVENTIONS, Instance, Light, Renderer
 
 DEFAULT_SPLIT = "train_synth"
 CONFIG_NAME = "render_config.json"
+#: Settings added after splits were rendered without them, with the value those splits had.
+ADDED_KEYS = {"depth_noise": "none"}
 
 
 @dataclass
@@ -41,7 +46,9 @@ class SynthConfig:
     K: [fx, fy, cx, cy] px (default: T-LESS Primesense-like focal length, centred);
     objects_per_image / clutter_per_image: inclusive ranges; distance: camera-object centre
     distance range, mm; delta: visibility tolerance, mm; pixel_convention of the BOP masks and
-    scene_gt_info ("opencv" exact, "bop" as the toolkit); depth_scale: mm per depth PNG unit.
+    scene_gt_info ("opencv" exact, "bop" as the toolkit); depth_scale: mm per depth PNG unit;
+    depth_noise: the sensor noise of the written depth ("none" or "primesense", :mod:`.depth_noise`;
+    masks, scene_gt_info and object coordinates always come from the exact depth).
     """
 
     n_images: int = 1000
@@ -59,6 +66,7 @@ class SynthConfig:
     depth_scale: float = 0.1
     image_ext: str = "jpg"
     noise_sigma: tuple[float, float] = (0.0, 3.0)
+    depth_noise: str = "none"
 
     def resolved(self, models: dict[int, jobs.Model]) -> "SynthConfig":
         """Check values and fill defaults (K from the size, obj_ids from the models)."""
@@ -88,6 +96,9 @@ class SynthConfig:
             raise ConfigError(f"pixel_convention must be one of {PIXEL_CONVENTIONS}", entry="--pixel-convention")
         if 1.25 * c.distance[1] + 200 > 65535 * c.depth_scale:  # keep far clutter inside the uint16 depth range
             c.depth_scale = float(np.ceil((1.25 * c.distance[1] + 200) / 65535 * 10) / 10)
+        if c.depth_noise not in DEPTH_NOISE_MODELS:
+            raise ConfigError(f"depth_noise must be one of {', '.join(DEPTH_NOISE_MODELS)}, got {c.depth_noise!r}",
+                              entry="--depth-noise")
         if c.image_ext not in ("jpg", "png"):
             raise ConfigError("image_ext must be jpg or png")
         return c
@@ -275,6 +286,8 @@ def render_image(job: tuple[int, int, bool]) -> tuple[int, int]:
 
     sdir = bop.scene_dir(out, split, scene_id)
     bop.write_image(sdir / "rgb" / f"{im_id:06d}.{cfg.image_ext}", np.repeat(gray[..., None], 3, axis=2))
+    if cfg.depth_noise != "none":  # the sensor's view of the scene; masks and GT stay exact
+        depth = add_depth_noise(depth, K, cfg.depth_noise, np.random.default_rng([cfg.seed, scene_id, im_id, 7]))
     bop.write_depth(sdir / "depth" / f"{im_id:06d}.png", depth, cfg.depth_scale)
     for gt_id, (g, ex, pose) in enumerate(zip(gts, exact, poses)):
         bop.write_mask(bop.mask_path(out, split, scene_id, im_id, gt_id), g.mask)
@@ -329,7 +342,7 @@ def plan_synthesis(models_dir: str | Path, out: str | Path, cfg: SynthConfig, *,
     if cfg_path.exists():
         old = json.loads(cfg_path.read_text())
         new = cfg.to_json()
-        diff = sorted(k for k in new if k != "n_images" and old.get(k) != new[k])
+        diff = sorted(k for k in new if k != "n_images" and old.get(k, ADDED_KEYS.get(k)) != new[k])
         if diff:
             raise ConfigError(f"this split was rendered with other settings ({', '.join(diff)} differ): rerun with the "
                               "same options to resume, use another --split, or pass --overwrite", path=cfg_path)

@@ -1,0 +1,256 @@
+"""Pose refinement against the depth image and agreement of a pose with the observation.
+
+Model-based steps that follow PnP in ``infer`` (numpy + scipy's KD-tree, no files, no printing):
+
+- :func:`place_by_depth`: move a pose along its viewing ray so that the network's points meet the
+  observed depth (a monocular pose is often off in depth by 5-30 %);
+- :func:`icp`: robust point-to-plane ICP of the model's surface against the depth pixels of the
+  instance, coarse to fine;
+- :func:`render_points` / :func:`agreement`: the model's depth rendered as a z-buffer of surface
+  points on the network's output grid, and how well it agrees with the segmentation and the depth.
+
+Frames and units: model frame (``p_obj``) and OpenCV camera frame (``x_cam``), mm; pixels of the
+original image; a pose maps model to camera, x = R_m2c p + t_m2c.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import GeometryError
+
+
+@dataclass
+class SurfaceCloud:
+    """Points spread evenly over a model's surface: points (N, 3) mm and outward unit normals (N, 3),
+    model frame; diameter mm; ``tree``: scipy cKDTree over the points."""
+
+    points: np.ndarray
+    normals: np.ndarray
+    diameter: float
+    tree: object
+
+
+def surface_cloud(vertices: np.ndarray, faces: np.ndarray, diameter: float, n: int = 12000,
+                  seed: int = 0) -> SurfaceCloud:
+    """Area-weighted random points on a triangle mesh: vertices (V, 3) mm, faces (F, 3) int ->
+    :class:`SurfaceCloud` of ``n`` points with their faces' normals (deterministic for a seed)."""
+    from scipy.spatial import cKDTree
+
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    cross = np.cross(b - a, c - a)
+    area = np.linalg.norm(cross, axis=1)
+    if len(f) == 0 or area.sum() <= 0:
+        raise GeometryError("the model has no surface to sample (no faces of non-zero area)")
+    rng = np.random.default_rng(seed)
+    k = rng.choice(len(f), size=n, p=area / area.sum())
+    r1, r2 = rng.random(n), rng.random(n)
+    s = np.sqrt(r1)
+    w = np.stack([1 - s, s * (1 - r2), s * r2], axis=1)
+    pts = w[:, :1] * a[k] + w[:, 1:2] * b[k] + w[:, 2:] * c[k]
+    nrm = cross[k] / area[k, None]
+    return SurfaceCloud(points=pts, normals=nrm, diameter=float(diameter), tree=cKDTree(pts))
+
+
+def place_by_depth(points_obj: np.ndarray, depth: np.ndarray, R: np.ndarray, t: np.ndarray,
+                   min_points: int = 6) -> tuple[np.ndarray, float]:
+    """Slide a pose along the ray through its origin so that its points meet the observed depth.
+
+    points_obj (N, 3) mm model points (e.g. the network's, at their pixels); depth (N,) mm observed
+    z-depth at the same pixels (0 = none); R (3, 3), t (3,) the pose. Returns (t' (3,) = s t, moved
+    mm) with s = median(depth / z) over the pixels with depth, the robust scale that makes the
+    predicted z-depths meet the observed ones (the projection of the origin stays). Raises
+    GeometryError when fewer than ``min_points`` pixels have depth.
+    """
+    z = (np.asarray(points_obj, dtype=np.float64) @ R[2] + t[2])
+    d = np.asarray(depth, dtype=np.float64)
+    has = (d > 0) & (z > 0)
+    if has.sum() < min_points:
+        raise GeometryError(f"only {int(has.sum())} pixels with depth (need >= {min_points})")
+    s = float(np.median(d[has] / z[has]))
+    t_new = s * np.asarray(t, dtype=np.float64)
+    return t_new, float(np.linalg.norm(t_new - t))
+
+
+@dataclass
+class DepthFit:
+    """How a pose explains the observed points: inlier fraction (observed points within ``tol`` mm of
+    a camera-facing model point), rms_mm (RMS point-to-plane distance of the inliers), n (observed
+    points)."""
+
+    inlier_fraction: float
+    rms_mm: float
+    n: int
+
+
+@dataclass
+class IcpResult:
+    """R (3, 3), t (3,) mm the refined pose; fit before and after (:class:`DepthFit`); iterations."""
+
+    R: np.ndarray
+    t: np.ndarray
+    fit_before: DepthFit
+    fit: DepthFit
+    iterations: int
+
+
+def _match(cloud: SurfaceCloud, R: np.ndarray, t: np.ndarray, x_cam: np.ndarray, max_dist: float,
+           neighbours: int = 4):
+    """Nearest camera-facing model point of each observed point within max_dist mm (among its
+    ``neighbours`` nearest model points).
+
+    Returns (ok (M,) bool, idx (M,) int, r (M,) point-to-plane residual n . (p_m - p_o) mm, p_o (M, 3)
+    the observed points in the model frame)."""
+    p_o = (x_cam - t) @ R  # R^T (x - t) for each row
+    dist, idx = cloud.tree.query(p_o, k=neighbours, distance_upper_bound=max_dist)
+    idx = np.where(np.isfinite(dist), idx, 0)
+    # The nearest of the k whose surface faces the camera (thin walls have a back face close by).
+    ray_o = x_cam @ R  # the viewing ray in the model frame, R^T x
+    facing = np.isfinite(dist) & (np.einsum("mkj,mj->mk", cloud.normals[idx], ray_o) < 0)
+    first = np.argmax(facing, axis=1)
+    rows = np.arange(len(p_o))
+    ok, idx = facing[rows, first], idx[rows, first]
+    r = np.einsum("ij,ij->i", cloud.normals[idx], cloud.points[idx] - p_o)
+    return ok, idx, r, p_o
+
+
+def depth_fit(cloud: SurfaceCloud, R: np.ndarray, t: np.ndarray, x_cam: np.ndarray, tol: float) -> DepthFit:
+    """:class:`DepthFit` of a pose against observed camera-frame points x_cam (M, 3) mm."""
+    ok, _, r, _ = _match(cloud, R, t, x_cam, tol)
+    ok &= np.abs(r) < tol
+    n = len(x_cam)
+    rms = float(np.sqrt(np.mean(r[ok] ** 2))) if ok.any() else float("inf")
+    return DepthFit(float(ok.sum()) / max(n, 1), rms, n)
+
+
+def _so3_exp(w: np.ndarray) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_rotvec(w).as_matrix()
+
+
+def icp(cloud: SurfaceCloud, R0: np.ndarray, t0: np.ndarray, x_cam: np.ndarray, *,
+        stages: tuple[float, ...] = (0.1, 0.05, 0.025), iterations: int = 4, tol: float | None = None,
+        point_weight: float = 0.1, min_points: int = 20, max_points: int = 300) -> IcpResult:
+    """Robust point-to-plane ICP of a model against observed points, coarse to fine.
+
+    cloud: the model's :class:`SurfaceCloud`; R0 (3, 3), t0 (3,) mm the start pose; x_cam (M, 3) mm
+    the observed points of the instance (depth pixels back-projected) in the camera frame.
+    Each stage matches every observed point to its nearest camera-facing model point within
+    ``stage x diameter`` (farther ones, e.g. occluders and background, are outliers), and takes
+    Gauss-Newton steps on SE(3) of the Tukey-weighted point-to-plane residuals (plus
+    ``point_weight`` times the point-to-point residuals, which hold the tangential directions of flat
+    and round parts). ``tol`` (mm, default 0.02 x diameter) is the inlier distance of the fits.
+    At most ``max_points`` observed points are used (a fixed random subset). Raises GeometryError
+    when fewer than ``min_points`` observed points match the start pose.
+    """
+    x = np.asarray(x_cam, dtype=np.float64).reshape(-1, 3)
+    if len(x) > max_points:  # an even subset: the fit needs a few hundred points, not thousands
+        x = x[np.random.default_rng(0).choice(len(x), max_points, replace=False)]
+    R, t = np.asarray(R0, dtype=np.float64), np.asarray(t0, dtype=np.float64).reshape(3)
+    tol = 0.02 * cloud.diameter if tol is None else tol
+    before = depth_fit(cloud, R, t, x, tol)
+    its = 0
+    for stage in stages:
+        thr = stage * cloud.diameter
+        for _ in range(iterations):
+            ok, idx, r, p_o = _match(cloud, R, t, x, thr)
+            if ok.sum() < min_points:
+                if its == 0 and stage == stages[0]:
+                    raise GeometryError(f"only {int(ok.sum())} of {len(x)} depth points lie near the model "
+                                        f"(need >= {min_points})")
+                break
+            xo, ro, po, pm = x[ok], r[ok], p_o[ok], cloud.points[idx[ok]]
+            n_cam = cloud.normals[idx[ok]] @ R.T
+            wt = np.clip(1.0 - (ro / thr) ** 2, 0.0, None) ** 2  # Tukey's biweight
+            # r(xi) = r + [x x n, n] . xi for the left perturbation T <- Exp(xi) T (see module doc)
+            J = np.concatenate([np.cross(xo, n_cam), n_cam], axis=1)  # (M, 6)
+            H = (J * wt[:, None]).T @ J
+            g = J.T @ (wt * ro)
+            if point_weight > 0:
+                # e = p_m - p_o (model frame); de/dxi = R^T [-[x]x, I]
+                e = (pm - po) @ R.T  # in the camera frame: R (p_m - p_o)
+                Jp = np.zeros((len(xo), 3, 6))
+                Jp[:, 0, 1], Jp[:, 0, 2] = xo[:, 2], -xo[:, 1]
+                Jp[:, 1, 0], Jp[:, 1, 2] = -xo[:, 2], xo[:, 0]
+                Jp[:, 2, 0], Jp[:, 2, 1] = xo[:, 1], -xo[:, 0]
+                Jp[:, 0, 3] = Jp[:, 1, 4] = Jp[:, 2, 5] = 1.0
+                w2 = point_weight ** 2 * wt
+                Jf = Jp.reshape(-1, 6)
+                H += (Jf * np.repeat(w2, 3)[:, None]).T @ Jf
+                g += Jf.T @ (np.repeat(w2, 3) * e.reshape(-1))
+            H += 1e-6 * np.trace(H) / 6 * np.eye(6)
+            try:
+                step = -np.linalg.solve(H, g)
+            except np.linalg.LinAlgError:
+                break
+            dR = _so3_exp(step[:3])
+            R, t = dR @ R, dR @ t + step[3:]
+            its += 1
+            if np.linalg.norm(step[:3]) < 1e-5 and np.linalg.norm(step[3:]) < 1e-3:
+                break
+    return IcpResult(R=R, t=t, fit_before=before, fit=depth_fit(cloud, R, t, x, tol), iterations=its)
+
+
+# ------------------------------------------------------------------------------------------------
+# Agreement of a pose with the observation
+
+
+def render_points(cloud: SurfaceCloud, R: np.ndarray, t: np.ndarray, K: np.ndarray, grid: tuple[float, float, float],
+                  shape: tuple[int, int], close: int = 1) -> np.ndarray:
+    """Depth of the model at a pose on a regular grid of the original image, from its surface points.
+
+    grid (a, u0, v0): grid pixel (i, j) lies at image pixel (u0 + a j, v0 + a i) (``nn.data.crop_grid``);
+    shape (h, w) of the grid; returns (h, w) float64 z-depth mm (0 = no model). Each point lands on its nearest grid pixel, the
+    nearest point wins; ``close`` grid pixels of grey closing fill the gaps between points.
+    """
+    import cv2
+
+    a, u0, v0 = grid
+    X = cloud.points @ R.T + t
+    front = X[:, 2] > 1e-6
+    X = X[front]
+    u = (K[0, 0] * X[:, 0] + K[0, 1] * X[:, 1]) / X[:, 2] + K[0, 2]
+    v = K[1, 1] * X[:, 1] / X[:, 2] + K[1, 2]
+    j = np.rint((u - u0) / a).astype(np.int64)
+    i = np.rint((v - v0) / a).astype(np.int64)
+    h, w = shape
+    inside = (i >= 0) & (i < h) & (j >= 0) & (j < w)
+    cell, z = i[inside] * w + j[inside], X[inside, 2]
+    depth = np.full(h * w, np.inf)
+    np.minimum.at(depth, cell, z)
+    depth = depth.reshape(h, w)
+    if close > 0:
+        # Fill holes: a grey closing on the inverse depth (nearest surface wins), then keep the
+        # filled pixels only where the silhouette's closing says the model is.
+        k = cv2.getStructuringElement(cv2.MORPH_RECT, (2 * close + 1, 2 * close + 1))
+        inv = np.where(np.isfinite(depth), 1.0 / depth, 0.0).astype(np.float32)
+        inv = np.where(inv > 0, inv, cv2.dilate(inv, k))
+        sil = cv2.morphologyEx(np.isfinite(depth).astype(np.uint8), cv2.MORPH_CLOSE, k) > 0
+        depth = np.where(sil & (inv > 0), 1.0 / np.maximum(inv, 1e-12), 0.0)
+    else:
+        depth = np.where(np.isfinite(depth), depth, 0.0)
+    return depth
+
+
+def agreement(rendered: np.ndarray, seg: np.ndarray, depth: np.ndarray | None = None, tol: float = 10.0) -> float:
+    """How well a rendered pose agrees with the observation on one grid, in [0, 1].
+
+    rendered (n, n) mm model depth (0 = none, :func:`render_points`); seg (n, n) bool the network's
+    segmentation of the visible instance; depth (n, n) mm observed z-depth (0 = none) or None.
+    Without depth: the IoU of the rendered silhouette with the segmentation. With depth a pixel of
+    the intersection counts only where the observed depth lies within ``tol`` mm of the model (or is
+    missing): a depth-checked IoU.
+    """
+    sil = rendered > 0
+    union = int((sil | seg).sum())
+    if union == 0:
+        return 0.0
+    inter = sil & seg
+    if depth is not None:
+        inter &= (depth <= 0) | (np.abs(depth - rendered) < tol)
+    return float(inter.sum()) / union
