@@ -86,6 +86,15 @@ def test_from_maps_recovers_gt_poses_and_scores_one(data, tmp_path, cli):
     proc = cli("eval", out / "csl_ds-test.csv", "--dataset", data, "--split", "test", "--out", tmp_path, check=True)
     scores = json.loads(next(tmp_path.glob("*scores*.json")).read_text())
     assert scores["bop19_average_recall"] >= 0.99, proc.stdout
+    # With clean depth, the placement, ICP and the verified hypotheses (the defaults) keep AR 1.
+    cli("infer", "--dataset", data, "--split", "test", "--from-maps", data, "--use-depth", "--name", "rgbd",
+        "--out", out, check=True)
+    refined = json.loads((out / "rgbd_ds-test.poses.json").read_text())["estimates"]
+    assert all(e["refine"]["method"] == "icp" and "agreements" in e["refine"] for e in refined)
+    proc = cli("eval", out / "rgbd_ds-test.csv", "--dataset", data, "--split", "test", "--out", tmp_path / "d",
+               check=True)
+    scores = json.loads(next((tmp_path / "d").glob("*scores*.json")).read_text())
+    assert scores["bop19_average_recall"] >= 0.99, proc.stdout
 
 
 def _noisy_instance(data, rng, sigma_fn):

@@ -7,8 +7,9 @@ that looks like the sensor's, in four documented steps (docs/formats.md, "depth 
    theta: sigma_z = 1.2 mm + 1.9e-6 mm^-1 (z - 400 mm)^2 + 0.1 mm / sqrt(z / 1 m) theta^2 /
    (pi / 2 - theta)^2 (Nguyen, Izadi and Lovell, 3DIMPVT 2012, fitted to a Kinect: 1.3 mm at 0.6 m,
    1.9 mm at 1 m facing the camera, 0.4 mm more at 60 degrees);
-2. **Disparity quantisation**: the sensor measures disparity in 1/8 px steps with a focal length of
-   about 580 px and a 75 mm baseline, so depth comes in steps of z^2 / (8 f b) (1.4 mm at 0.7 m);
+2. **Disparity quantisation**: the sensor measures disparity d = f b / z in 1/8 px steps with a
+   focal length f of about 580 px and a 75 mm baseline b, so depth takes the values f b / d on that
+   lattice, steps of about z^2 / (8 f b) (1.4 mm at 0.7 m);
 3. **Missing pixels at depth edges**: within 2 px of a jump of more than 20 mm, pixels drop out with
    probability 0.6 (the projected pattern is lost there; T-LESS's depth shows the same seams);
 4. **Missing pixels on grazing surfaces**: incidence beyond 70 degrees drops out with a probability
@@ -95,8 +96,8 @@ def add_depth_noise(depth: np.ndarray, K: np.ndarray, model: str, rng: np.random
     theta = np.arccos(incidence_cos(depth, K))
     z = depth.astype(np.float64)
     noisy = z + axial_sigma(z, theta) * rng.standard_normal(z.shape)
-    step = quantisation_step(np.maximum(noisy, 1.0))
-    noisy = np.round(noisy / step) * step
+    disparity = np.round(FOCAL_PX * BASELINE_MM / np.maximum(noisy, 1.0) * SUBPIXEL) / SUBPIXEL
+    noisy = FOCAL_PX * BASELINE_MM / np.maximum(disparity, 1.0 / SUBPIXEL)
     angle = np.degrees(theta)
     p_drop = np.clip((angle - GRAZE_START_DEG) / (GRAZE_FULL_DEG - GRAZE_START_DEG), 0.0, 1.0)
     p_drop = np.maximum(p_drop, np.where(depth_edges(depth), EDGE_DROP, 0.0))
