@@ -33,8 +33,8 @@ from .errors import ConfigError, CslposeError, FormatError, GeometryError
 from .fileio import file_mode
 from .geometry import destar, refine_pose
 from .geometry.camera import backproject, check_K, pixel_grid
-from .geometry.pnp import pnp_hypotheses
-from .geometry.refine import SurfaceCloud, agreement, icp, place_by_depth, render_points
+from .geometry.pnp import PnPResult, pnp_hypotheses
+from .geometry.refine import SurfaceCloud, agreement, icp, place_by_depth, render_points, rigid_hypotheses
 from .geometry.symmetry import SymmetrySpec
 
 
@@ -65,6 +65,7 @@ class InferConfig:
     hypotheses: int = 1
     verify_tol: float = 0.05
     icp_top: int = 2
+    rigid_hypotheses: int = 3
 
 
 @dataclass
@@ -131,11 +132,9 @@ class Decoded:
     refine: dict
 
 
-def _place_and_fuse(points, q, K, info, d, di, R, t, cfg: InferConfig) -> tuple:
-    """Depth placement (``cfg.refine`` != "none") and the gated depth fusion of one pose hypothesis.
-
-    points (N, 3) mm, q (N, 2) px its RANSAC inliers; info (N, 2, 2) or None; d (N,) mm observed
-    depth at q (0 = none), di (N,) 1/mm^2; R, t the hypothesis. Returns (R, t, cov, record)."""
+def _place(points, d, R, t, cfg: InferConfig) -> tuple[np.ndarray, dict]:
+    """Depth placement of one hypothesis (``cfg.refine`` != "none"): points (N, 3) mm its inliers,
+    d (N,) mm the observed depth at their pixels (0 = none). Returns (t, record)."""
     rec: dict = {"method": cfg.refine}
     if cfg.refine != "none":
         try:
@@ -143,11 +142,20 @@ def _place_and_fuse(points, q, K, info, d, di, R, t, cfg: InferConfig) -> tuple:
             rec["placed_mm"] = round(moved, 2)
         except GeometryError as err:
             rec["placed_mm"], rec["place_skipped"] = 0.0, str(err)
-    # Gate depth outliers (occluders, holes) against the pose before fusing.
-    z = (points @ R.T + t)[:, 2]
-    gate = np.abs(z - d) > max(3 * cfg.depth_sigma_mm, 0.05 * float(np.median(z)))
-    ref = refine_pose(points, q, K, R, t, info=info, depth=np.where(gate, 0.0, d), depth_info=di)
-    return ref.R_m2c, ref.t_m2c, ref.cov, rec
+    return t, rec
+
+
+def _fuse(points, q, K, info, d, di, R, t, cfg: InferConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The weighted LM refinement of one hypothesis, with the depth residuals gated against it.
+
+    points (N, 3) mm, q (N, 2) px its inliers; info (N, 2, 2) or None; d (N,) mm observed depth at
+    q (0 = none) or None (RGB), di (N,) 1/mm^2. Returns (R, t, cov)."""
+    if d is not None:
+        # Gate depth outliers (occluders, holes) against the pose before fusing.
+        z = (points @ R.T + t)[:, 2]
+        d = np.where(np.abs(z - d) > max(3 * cfg.depth_sigma_mm, 0.05 * float(np.median(z))), 0.0, d)
+    ref = refine_pose(points, q, K, R, t, info=info, depth=d, depth_info=di if d is not None else None)
+    return ref.R_m2c, ref.t_m2c, ref.cov
 
 
 def _icp_step(R, t, cloud, x_obs, rec: dict) -> tuple[np.ndarray, np.ndarray, dict]:
@@ -217,17 +225,22 @@ def decode_instance(coords: np.ndarray, dash: np.ndarray | None, mask: np.ndarra
         d_grid = np.asarray(depth, dtype=np.float64)
         has = mask & (d_grid > 0)
         x_obs = backproject(d_grid[has], np.rint(np.asarray(uv)[has]), K)
-    results = []
+        if verify and cfg.rigid_hypotheses > 0:
+            # 3D-3D hypotheses: the network's points against the depth at their own pixels.
+            hd = d > 0
+            x_pts = backproject(d[hd], np.rint(q[hd]), K)
+            for R, t, m in rigid_hypotheses(points[hd], x_pts, cfg.rigid_hypotheses, 0.1 * cloud.diameter):
+                full = np.zeros(len(points), dtype=bool)
+                full[np.flatnonzero(hd)[m]] = True
+                if full.sum() >= cfg.min_points // 2:
+                    hyps.append(PnPResult(R, t, full))
+    # Every hypothesis is placed and verified; the best few are refined (LM, ICP: the costly steps)
+    # and verified again, and the best of those is kept.
+    cands = []  # [R, t, inliers, record, cov]
     for h in hyps:
-        inl = h.inliers
-        if d is None:
-            ref = refine_pose(points[inl], q[inl], K, h.R_m2c, h.t_m2c, info=None if Om is None else Om[inl])
-            results.append([ref.R_m2c, ref.t_m2c, ref.cov, int(inl.sum()), {}])
-        else:
-            R, t, cov, rec = _place_and_fuse(points[inl], q[inl], K, None if Om is None else Om[inl], d[inl], di[inl],
-                                             h.R_m2c, h.t_m2c, cfg)
-            results.append([R, t, cov, int(inl.sum()), rec])
-    timings = {"destar": t1 - t0, "pnp": t2 - t1}
+        t, rec = (h.t_m2c, {}) if d is None else _place(points[h.inliers], d[h.inliers], h.R_m2c, h.t_m2c, cfg)
+        cands.append([h.R_m2c, t, h.inliers, rec, None])
+    t3 = time.perf_counter()
     if verify:
         uv = np.asarray(uv, dtype=np.float64)
         a = float(uv[0, 1, 0] - uv[0, 0, 0]) if uv.shape[1] > 1 else 1.0
@@ -236,26 +249,29 @@ def decode_instance(coords: np.ndarray, dash: np.ndarray | None, mask: np.ndarra
 
         def agree(R, t):
             return agreement(render_points(cloud, R, t, K, grid, mask.shape), mask, d_grid, tol)
-    t3 = time.perf_counter()
-    agreements = [agree(r[0], r[1]) for r in results] if verify else [0.0]
+        agreements = [agree(c[0], c[1]) for c in cands]
+    else:
+        agreements = [0.0] * len(cands)
     t4 = time.perf_counter()
-    order = [int(i) for i in np.argsort(agreements, kind="stable")[::-1]]
-    if d is not None and cfg.refine == "icp":
-        # ICP for the best few (it is the costly step), then they are verified again.
-        for i in order[:cfg.icp_top]:
-            r = results[i]
-            r[0], r[1], r[4] = _icp_step(r[0], r[1], cloud, x_obs, r[4])
-            if verify:
-                agreements[i] = agree(r[0], r[1])
-        order = [int(i) for i in np.argsort(agreements, kind="stable")[::-1]]
+    refined = [int(i) for i in np.argsort(agreements, kind="stable")[::-1][:max(cfg.icp_top, 1)]]
+    for i in refined:
+        c = cands[i]
+        inl = c[2]
+        c[0], c[1], c[4] = _fuse(points[inl], q[inl], K, None if Om is None else Om[inl],
+                                 None if d is None else d[inl], None if di is None else di[inl], c[0], c[1], cfg)
+        if d is not None and cfg.refine == "icp":
+            c[0], c[1], c[3] = _icp_step(c[0], c[1], cloud, x_obs, c[3])
+        if verify:
+            agreements[i] = agree(c[0], c[1])
     t5 = time.perf_counter()
-    timings["refine"] = (t3 - t2) + (t5 - t4)
+    timings = {"destar": t1 - t0, "pnp": t2 - t1, "refine": (t3 - t2) + (t5 - t4)}
     if verify:
         timings["verify"] = t4 - t3
-    best = order[0]
-    R, t, cov, n_inl, rec = results[best]
+    best = max(refined, key=lambda i: agreements[i])
+    R, t, inl, rec, cov = cands[best]
+    n_inl = int(inl.sum())
     if verify:
-        rec = {**rec, "hypotheses": len(results), "chosen": best, "agreements": [round(v, 4) for v in agreements]}
+        rec = {**rec, "hypotheses": len(cands), "chosen": best, "agreements": [round(v, 4) for v in agreements]}
     return Decoded(R, t, cov, n_points, n_inl, agreements[best] if verify else None, timings, rec)
 
 

@@ -76,6 +76,49 @@ def place_by_depth(points_obj: np.ndarray, depth: np.ndarray, R: np.ndarray, t: 
     return t_new, float(np.linalg.norm(t_new - t))
 
 
+def kabsch(P: np.ndarray, X: np.ndarray, w: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The rigid (R, t) minimising sum w |R p + t - x|^2: P, X (..., N, 3) -> R (..., 3, 3), t (..., 3)."""
+    w = np.ones(P.shape[:-1]) if w is None else w
+    w = w / w.sum(-1, keepdims=True)
+    cp, cx = (w[..., None] * P).sum(-2), (w[..., None] * X).sum(-2)
+    C = np.einsum("...n,...ni,...nj->...ij", w, X - cx[..., None, :], P - cp[..., None, :])
+    U, _, Vt = np.linalg.svd(C)
+    D = np.ones(U.shape[:-1])
+    D[..., -1] = np.sign(np.linalg.det(U @ Vt))
+    R = (U * D[..., None, :]) @ Vt
+    return R, cx - np.einsum("...ij,...j->...i", R, cp)
+
+
+def rigid_hypotheses(points_obj: np.ndarray, x_cam: np.ndarray, k: int, thr: float, *, samples: int = 128,
+                     seed: int = 0) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Poses from 3D-3D correspondences: the network's points and the depth at the same pixels.
+
+    points_obj (N, 3) mm model frame, x_cam (N, 3) mm camera frame (pixels with depth only);
+    RANSAC over ``samples`` 3-point samples (Kabsch), inliers within ``thr`` mm, the ``k`` best by
+    inliers, each refitted on its inliers. Returns [(R (3, 3), t (3,), inliers (N,) bool)], best first
+    (hypotheses with fewer than 6 inliers are dropped).
+    """
+    P = np.asarray(points_obj, dtype=np.float64)
+    X = np.asarray(x_cam, dtype=np.float64)
+    if len(P) < 6 or k < 1:
+        return []
+    rng = np.random.default_rng(seed)
+    idx = np.stack([rng.choice(len(P), 3, replace=False) for _ in range(samples)])
+    R, t = kabsch(P[idx], X[idx])
+    err = np.linalg.norm(np.einsum("hij,nj->hni", R, P) + t[:, None] - X, axis=-1)  # (H, N)
+    inl = err < thr
+    out = []
+    for h in np.argsort(-inl.sum(1), kind="stable")[:k]:
+        m = inl[h]
+        if m.sum() < 6:
+            break
+        Rh, th = kabsch(P[m], X[m])
+        m = np.linalg.norm(P @ Rh.T + th - X, axis=1) < thr
+        if m.sum() >= 6:
+            out.append((Rh, th, m))
+    return out
+
+
 @dataclass
 class DepthFit:
     """How a pose explains the observed points: inlier fraction (observed points within ``tol`` mm of
