@@ -72,7 +72,7 @@ def _refine_inliers(P: np.ndarray, q: np.ndarray, K: np.ndarray, rvec, tvec, inl
 
 
 def pnp_hypotheses(points_obj: np.ndarray, uv: np.ndarray, K: np.ndarray, k: int, *, reproj_px: float = 3.0,
-                   samples: int = 128, score_points: int = 400, min_angle_deg: float = 10.0,
+                   samples: int = 64, score_points: int = 400, min_angle_deg: float = 10.0,
                    min_shift: float = 0.05, seed: int = 0) -> list[PnPResult]:
     """The best ``k`` distinct poses supported by the correspondences, best first.
 
@@ -95,8 +95,7 @@ def pnp_hypotheses(points_obj: np.ndarray, uv: np.ndarray, K: np.ndarray, k: int
     rng = np.random.default_rng(seed)
     sub = rng.choice(len(P), size=min(score_points, len(P)), replace=False)
     Rs, ts = [], []
-    for _ in range(samples):
-        idx = rng.choice(len(P), size=4, replace=False)
+    for idx in np.argsort(rng.random((samples, len(P))), axis=1)[:, :4]:  # 4 distinct points per sample
         ok, rvec, tvec = cv2.solvePnP(P[idx], q[idx], K, None, flags=cv2.SOLVEPNP_AP3P)
         if ok:
             Rs.append(cv2.Rodrigues(rvec)[0])
@@ -104,10 +103,10 @@ def pnp_hypotheses(points_obj: np.ndarray, uv: np.ndarray, K: np.ndarray, k: int
     if not Rs:
         return out
     Rs, ts = np.array(Rs), np.array(ts)
-    X = np.einsum("hij,nj->hni", Rs, P[sub]) + ts[:, None]  # (H, n, 3)
+    X = P[sub] @ Rs.transpose(0, 2, 1) + ts[:, None]  # (H, n, 3)
     z = X[..., 2]
     with np.errstate(divide="ignore", invalid="ignore"):
-        proj = np.einsum("ij,hnj->hni", K, X)
+        proj = X @ K.T
         err = np.linalg.norm(proj[..., :2] / proj[..., 2:] - q[sub], axis=-1)
     support = ((z > 0) & (err < reproj_px)).sum(1)
     kept_R, kept_t = [best.R_m2c], [best.t_m2c]

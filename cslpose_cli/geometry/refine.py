@@ -90,12 +90,12 @@ def kabsch(P: np.ndarray, X: np.ndarray, w: np.ndarray | None = None) -> tuple[n
 
 
 def rigid_hypotheses(points_obj: np.ndarray, x_cam: np.ndarray, k: int, thr: float, *, samples: int = 128,
-                     seed: int = 0) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+                     score_points: int = 400, seed: int = 0) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """Poses from 3D-3D correspondences: the network's points and the depth at the same pixels.
 
     points_obj (N, 3) mm model frame, x_cam (N, 3) mm camera frame (pixels with depth only);
-    RANSAC over ``samples`` 3-point samples (Kabsch), inliers within ``thr`` mm, the ``k`` best by
-    inliers, each refitted on its inliers. Returns [(R (3, 3), t (3,), inliers (N,) bool)], best first
+    RANSAC over ``samples`` 3-point samples (Kabsch), inliers within ``thr`` mm (counted on up to
+    ``score_points`` of the points), the ``k`` best, each refitted on all its inliers. Returns [(R (3, 3), t (3,), inliers (N,) bool)], best first
     (hypotheses with fewer than 6 inliers are dropped).
     """
     P = np.asarray(points_obj, dtype=np.float64)
@@ -103,13 +103,14 @@ def rigid_hypotheses(points_obj: np.ndarray, x_cam: np.ndarray, k: int, thr: flo
     if len(P) < 6 or k < 1:
         return []
     rng = np.random.default_rng(seed)
-    idx = np.stack([rng.choice(len(P), 3, replace=False) for _ in range(samples)])
+    idx = np.argsort(rng.random((samples, len(P))), axis=1)[:, :3]  # 3 distinct points per sample
     R, t = kabsch(P[idx], X[idx])
-    err = np.linalg.norm(np.einsum("hij,nj->hni", R, P) + t[:, None] - X, axis=-1)  # (H, N)
+    sub = rng.choice(len(P), size=min(score_points, len(P)), replace=False)
+    err = np.linalg.norm(P[sub] @ R.transpose(0, 2, 1) + t[:, None] - X[sub], axis=-1)  # (H, n)
     inl = err < thr
     out = []
     for h in np.argsort(-inl.sum(1), kind="stable")[:k]:
-        m = inl[h]
+        m = np.linalg.norm(P @ R[h].T + t[h] - X, axis=1) < thr
         if m.sum() < 6:
             break
         Rh, th = kabsch(P[m], X[m])
@@ -285,11 +286,16 @@ def agreement(rendered: np.ndarray, seg: np.ndarray, depth: np.ndarray | None = 
 
     rendered (n, n) mm model depth (0 = none, :func:`render_points`); seg (n, n) bool the network's
     segmentation of the visible instance; depth (n, n) mm observed z-depth (0 = none) or None.
-    Without depth: the IoU of the rendered silhouette with the segmentation. With depth a pixel of
-    the intersection counts only where the observed depth lies within ``tol`` mm of the model (or is
-    missing): a depth-checked IoU.
+    Without depth: the IoU of the rendered silhouette with the segmentation. With depth, model
+    pixels behind the observed surface by more than ``tol`` mm are occluded and leave the
+    silhouette, and a pixel of the intersection counts only where the observed depth lies within
+    ``tol`` mm of the model (or is missing): a depth-checked IoU of the visible silhouette.
     """
     sil = rendered > 0
+    if depth is not None:
+        # Pixels where the observed surface lies in front of the model are occluded: they count
+        # neither for nor against the pose.
+        sil &= ~((depth > 0) & (rendered - depth > tol))
     union = int((sil | seg).sum())
     if union == 0:
         return 0.0
