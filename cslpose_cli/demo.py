@@ -3,7 +3,8 @@
 ``cslpose demo`` makes the built-in objects, renders a small test split, makes detections from the
 ground truth (boxes with a 5 % jitter) and with the detector shipped in the package (``SHIPPED_DETECTOR``),
 estimates poses with the network shipped in the package (trained by ``cslpose train`` on the
-built-in objects; see ``SHIPPED_RUN``), from RGB and from RGB-D, from either detections, scores them
+built-in objects; see ``SHIPPED_RUN``), from RGB and from RGB-D (refined with the depth; once more
+without refinement, for comparison), from either detections, scores them
 with ``cslpose eval`` (and the detector with COCO AP), and leaves overlays to look at. ``--train``
 first renders a training split, encodes it and trains both networks anew with the shipped runs'
 configs (the pose networks and the detector's encoder from the shipped pretrained trunk).
@@ -78,7 +79,11 @@ def demo_commands(opt: DemoOptions) -> list[tuple[str, list[str]]]:
         ("detections (GT boxes, jittered)", ["gt-detections", data, "--split", "test", "--jitter", opt.jitter,
                                              "--out", dets]),
         ("poses from RGB", [*infer, "--out", opt.out / "rgb", "--vis"]),
-        ("poses from RGB-D (depth fusion)", [*infer, "--use-depth", "--name", "csl-rgbd", "--out", opt.out / "rgbd"]),
+        ("poses from RGB-D (depth placement, ICP, verified hypotheses)",
+         [*infer, "--use-depth", "--name", "csl-rgbd", "--out", opt.out / "rgbd"]),
+        ("poses from RGB-D without refinement (the paper's depth fusion only)",
+         [*infer, "--use-depth", "--refine", "none", "--hypotheses", "1", "--name", "csl-rgbd-fusion",
+          "--out", opt.out / "rgbd-fusion"]),
         ("poses from RGB, our detector", [*infer_det, "--name", "csl-det", "--out", opt.out / "rgb-det"]),
         ("poses from RGB-D, our detector", [*infer_det, "--use-depth", "--name", "csl-det-rgbd",
                                             "--out", opt.out / "rgbd-det"]),
@@ -107,8 +112,10 @@ def _detector_budget(opt: DemoOptions) -> list[str]:
 
 
 def result_files(opt: DemoOptions) -> list[Path]:
-    """The results CSVs the demo writes: RGB, RGB-D from GT boxes, then RGB, RGB-D from our detector."""
+    """The results CSVs the demo writes: RGB, RGB-D, RGB-D without refinement from GT boxes, then RGB,
+    RGB-D from our detector."""
     return [opt.out / "rgb" / "csl_data-test.csv", opt.out / "rgbd" / "csl-rgbd_data-test.csv",
+            opt.out / "rgbd-fusion" / "csl-rgbd-fusion_data-test.csv",
             opt.out / "rgb-det" / "csl-det_data-test.csv", opt.out / "rgbd-det" / "csl-det-rgbd_data-test.csv"]
 
 

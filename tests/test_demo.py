@@ -30,7 +30,8 @@ def test_demo_runs_end_to_end(cli, tmp_path):
     assert "AR with our detections / AR with GT boxes" in proc.stdout and "bbox AP" in proc.stdout
     coco = json.loads((out / "test_detector_coco.json").read_text())
     assert 0.0 <= coco["bbox"]["AP"] <= 1.0
-    for name in ("csl_data-test", "csl-rgbd_data-test", "csl-det_data-test", "csl-det-rgbd_data-test"):
+    for name in ("csl_data-test", "csl-rgbd_data-test", "csl-rgbd-fusion_data-test", "csl-det_data-test",
+                 "csl-det-rgbd_data-test"):
         scores = json.loads((out / f"{name}_scores_bop19.json").read_text())
         assert 0.0 <= scores["bop19_average_recall"] <= 1.0 and scores["num_estimates"] > 0
         assert (out / f"{name}_recall.png").exists()

@@ -64,14 +64,18 @@ def demo_cmd(
     for col in ("detections", "input", "AR", "AR_VSD", "AR_MSSD", "AR_MSPD", "time / image"):
         table.add_column(col, justify="left" if col in ("detections", "input") else "right")
     ar = {}
-    labels = [("GT boxes, 5 % jitter", "RGB"), ("", "RGB-D"), ("our detector", "RGB"), ("", "RGB-D")]
-    for k, ((dets, inp), csv) in enumerate(zip(labels, result_files(opt))):
+    # (detections, input, the key of the AR ratio below or None), in the order of result_files
+    labels = [("GT boxes, 5 % jitter", "RGB", (False, "RGB")), ("", "RGB-D", (False, "RGB-D")),
+              ("", "RGB-D, no refinement", None), ("our detector", "RGB", (True, "RGB")),
+              ("", "RGB-D", (True, "RGB-D"))]
+    for k, ((dets, inp, key), csv) in enumerate(zip(labels, result_files(opt))):
         s = json.loads(output_paths(csv, out)["json"].read_text())
         t = s["bop19_average_time_per_image"]
-        ar[(k >= 2, inp)] = s["bop19_average_recall"]
+        if key is not None:
+            ar[key] = s["bop19_average_recall"]
         table.add_row(dets, inp, *(f"{s[k]:.3f}" for k in ("bop19_average_recall", "bop19_average_recall_vsd",
                                                             "bop19_average_recall_mssd", "bop19_average_recall_mspd")),
-                      "unknown" if t < 0 else f"{t:.2f} s", end_section=k == 1)
+                      "unknown" if t < 0 else f"{t:.2f} s", end_section=k == 2)
     console.rule()
     console.print(table)
     coco = json.loads((out / f"{detector_file(opt).stem}_coco.json").read_text())["bbox"]
