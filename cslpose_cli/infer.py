@@ -7,10 +7,14 @@ Pipeline per detection (frames and units as in ``geometry``; pixels of the ORIGI
 2. the network, batched over the detections of an image; segmentation > ``seg_threshold``;
 3. csl: destar (star + dash -> object points consistent up to one symmetry); baselines: the
    predicted object coordinates as they are;
-4. OpenCV RANSAC PnP for the initial pose and the outliers, then Levenberg-Marquardt on SE(3)
-   minimising sum d^T Omega d (Omega from the network's pixel-uncertainty head), plus depth
-   residuals weighted by the depth-uncertainty head when a depth image is given (the paper's depth
-   fusion, no ICP); the 6 x 6 covariance is the inverse of the final Hessian.
+4. OpenCV RANSAC PnP for the initial pose and the outliers (with ``hypotheses`` > 1 the best
+   distinct poses, and with depth 3D-3D poses too), then Levenberg-Marquardt on SE(3) minimising
+   sum d^T Omega d (Omega from the network's pixel-uncertainty head), plus depth residuals weighted
+   by the depth-uncertainty head when a depth image is given (the paper's depth fusion); the 6 x 6
+   covariance is the inverse of the final Hessian;
+5. with depth, the pose is first placed along its ray by the depth, and refined by ICP after the
+   LM (``geometry.refine``); several hypotheses are rendered and verified against the
+   segmentation (and the depth), the best kept (docs/infer.md).
 
 Too few points or a failed solve skips the detection with a recorded reason; one bad detection
 never stops a split. ``decode_instance`` (steps 3-4) is shared with ``--from-maps``, which decodes
@@ -38,6 +42,12 @@ from .geometry.refine import SurfaceCloud, agreement, icp, place_by_depth, rende
 from .geometry.symmetry import SymmetrySpec
 
 
+#: Pose hypotheses verified per detection when ``--hypotheses`` is not given (docs/results/refine.md).
+DEFAULT_HYPOTHESES = 5
+#: ``--refine`` modes: placement + ICP, the depth placement alone, neither (docs/infer.md).
+REFINE_MODES = ("icp", "place", "none")
+
+
 @dataclass
 class InferConfig:
     """Options of the decoding (``cslpose infer`` flags).
@@ -47,10 +57,17 @@ class InferConfig:
     original-image pixels (raised to 2 output pixels for large crops); use_uncertainty: weight the
     refinement with the predicted Omega (else identity); depth_sigma_mm: depth noise assumed when the
     network gives no depth uncertainty (from-maps); score_mode: "det" (the detection score) or
-    "det*conf" (times the pose confidence = RANSAC inlier fraction); batch_size: crops per forward;
+    "det*conf" (times the pose confidence = RANSAC inlier fraction) or "auto" (times the verified
+    pose's agreement when hypotheses were verified, else "det"); batch_size: crops per forward;
     use_det_masks: where a detection carries a COCO RLE segmentation, keep only the pixels inside it
     (off by default: the demo detector's masks, coarse at 1/4 of its input, lost 0.03 AR RGB-D and
     exact visible masks gained 0.006; docs/results/detect.md).
+    With depth, refine: one of REFINE_MODES (docs/infer.md; "none" is the paper's depth fusion
+    alone). hypotheses: PnP poses per detection, verified against the image when > 1 (needs the
+    model's cloud); rigid_hypotheses: 3D-3D poses added to them when depth is given; icp_top: how
+    many of the best-verified are refined (LM, ICP) and verified again; verify_tol: the depth
+    tolerance of the verification, times the diameter. The defaults (refine "none", one hypothesis)
+    are the decoding before refinement existed; ``cslpose infer`` picks its own (``refinement_plan``).
     """
 
     seg_threshold: float = 0.75
@@ -211,7 +228,8 @@ def decode_instance(coords: np.ndarray, dash: np.ndarray | None, mask: np.ndarra
     if spread[-1] < 1.0:
         raise GeometryError(f"the {len(q)} valid pixels lie on a line (spread {spread[-1]:.2f} px): no pose")
     verify = cfg.hypotheses > 1 and cloud is not None  # (no model: the first hypothesis, unverified)
-    hyps = pnp_hypotheses(points, q, K, cfg.hypotheses if verify else 1, reproj_px=max(cfg.ransac_px, 2.0 * pixel_size))
+    hyps = pnp_hypotheses(points, q, K, cfg.hypotheses if verify else 1,
+                          reproj_px=max(cfg.ransac_px, 2.0 * pixel_size))
     hyps = [h for h in hyps if h.inliers.sum() >= cfg.min_points // 2]
     if not hyps:
         raise GeometryError(f"fewer than {cfg.min_points // 2} RANSAC inliers of {n_points} points")
@@ -285,11 +303,6 @@ def _estimate(scene_id: int, im_id: int, obj_id: int, det_index: int, det_score:
         score *= dec.agreement
     return Estimate(scene_id, im_id, obj_id, det_index, score, dec.R, dec.t, dec.cov, dec.n_points, dec.n_inliers,
                     timings=timings, refine=dec.refine)
-
-
-#: Pose hypotheses verified per detection when ``--hypotheses`` is not given (docs/results/refine.md).
-DEFAULT_HYPOTHESES = 5
-REFINE_MODES = ("icp", "place", "none")
 
 
 def refinement_plan(refine: str | None, hypotheses: int | None, has_depth: bool,
@@ -502,7 +515,8 @@ def infer_image(job: ImageJob, predictor: NetworkPredictor, cfg: InferConfig, *,
     """All detections of one image -> estimates and skips. The per-image time (written into every
     estimate) is the wall time of this call plus the detector's own time when the detections
     carry one. With ``skip_unreadable`` an image (or depth) that cannot be used skips all its
-    detections (``Skip.image``) instead of raising."""
+    detections (``Skip.image``) instead of raising. ``clouds``: the objects' surface clouds
+    (:func:`load_clouds`) for ICP and the verification; an object without one gets neither."""
     t_start = time.perf_counter()
     try:
         gray, depth = read_job_images(job)
@@ -735,5 +749,6 @@ class ResultsWriter:
 
     def mean_ms(self) -> dict[str, float]:
         """Mean time per detection of each stage that ran (crop, network, destar, pnp, refine, verify), ms."""
-        return {k: 1e3 * self.timing_sums[k][0] / self.timing_sums[k][1] for k in ("crop", "network", "destar", "pnp", "refine", "verify")
+        stages = ("crop", "network", "destar", "pnp", "refine", "verify")
+        return {k: 1e3 * self.timing_sums[k][0] / self.timing_sums[k][1] for k in stages
                 if self.timing_sums.get(k, [0, 0])[1]}

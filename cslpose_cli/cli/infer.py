@@ -55,7 +55,7 @@ def infer_cmd(
     hypotheses: Optional[int] = typer.Option(None, "--hypotheses", help="Pose hypotheses per detection (RANSAC's "
                                              "best distinct ones), each rendered and checked against the "
                                              "segmentation (and the depth); the best is kept. 1 = no check. "
-                                             "Default: 5 (4 without models: see --models)."),
+                                             "Default: 5 (1 when no models are found: see --models)."),
     seg_threshold: float = typer.Option(0.75, "--seg-threshold", min=0.0, max=1.0,
                                         help="Segmentation probability for a pixel to count."),
     score_mode: str = typer.Option("auto", "--score", help="auto: the detection score times the verified pose's "

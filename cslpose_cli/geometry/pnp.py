@@ -1,4 +1,5 @@
-"""Pose from 2D-3D correspondences: OpenCV RANSAC PnP, then the uncertainty-weighted refinement.
+"""Pose from 2D-3D correspondences: OpenCV RANSAC PnP (or its best distinct hypotheses), then the
+uncertainty-weighted refinement.
 
 points_obj (N, 3) mm model frame, uv (N, 2) px, K (3, 3) -> R_m2c (3, 3), t_m2c (3,) mm.
 The refinement (Levenberg-Marquardt on SE(3), d^T Omega d per pixel, optional depth residuals)
