@@ -306,14 +306,15 @@ def _estimate(scene_id: int, im_id: int, obj_id: int, det_index: int, det_score:
 
 
 def refinement_plan(refine: str | None, hypotheses: int | None, has_depth: bool,
-                    models_dir: Path | None) -> tuple[str, int, str | None]:
-    """The refinement ``infer`` runs: (refine mode, hypotheses, a warning or None).
+                    models_dir: Path | None) -> tuple[str, int, dict[int, SurfaceCloud] | None, str | None]:
+    """The refinement ``infer`` runs: (refine mode, hypotheses, the objects' clouds or None, a
+    warning or None).
 
     refine None: "icp" with depth, else "none"; hypotheses None: DEFAULT_HYPOTHESES. ICP and the
-    verification of several hypotheses need the objects' models (``models_dir`` with a
-    models_info.json): without them, options left at their defaults fall back to depth placement and
-    one hypothesis (the warning says so), options given explicitly are an error. ConfigError for a
-    mode that needs depth without it, or an unknown mode.
+    verification of several hypotheses need the objects' models (``models_dir``: models_info.json
+    and the PLYs): without them, or when they cannot be read, options left at their defaults fall
+    back to depth placement and one hypothesis (the warning says why), options given explicitly are
+    an error. ConfigError for a mode that needs depth without it, or an unknown mode.
     """
     if refine is not None and refine not in REFINE_MODES:
         raise ConfigError(f"--refine must be one of {', '.join(REFINE_MODES)}, got {refine!r}")
@@ -323,15 +324,18 @@ def refinement_plan(refine: str | None, hypotheses: int | None, has_depth: bool,
         raise ConfigError(f"--hypotheses must be >= 1, got {hypotheses}")
     mode = refine or ("icp" if has_depth else "none")
     k = DEFAULT_HYPOTHESES if hypotheses is None else hypotheses
-    have_models = models_dir is not None and (Path(models_dir) / "models_info.json").is_file()
-    if have_models or (mode != "icp" and k == 1):
-        return mode, k, None
-    where = f"{models_dir} has no models_info.json" if models_dir is not None else "no models folder given"
+    if mode != "icp" and k == 1:
+        return mode, k, None, None
+    try:
+        if models_dir is None:
+            raise FormatError("no models folder given (--models DIR)")
+        return mode, k, load_clouds(models_dir), None
+    except FormatError as err:
+        why = str(err)
     if refine == "icp" or (hypotheses or 1) > 1:
-        raise ConfigError(f"ICP and pose verification need the objects' models ({where}): give --models DIR, "
-                          "or --refine place/none and --hypotheses 1")
-    return ("place" if mode == "icp" else mode), 1, (f"{where}: no ICP and no verified hypotheses (give --models "
-                                                      "DIR for them)")
+        raise ConfigError(f"ICP and pose verification need the objects' models: {why} (or pass --refine "
+                          "place/none and --hypotheses 1)")
+    return ("place" if mode == "icp" else mode), 1, None, f"{why}: no ICP and no verified hypotheses"
 
 
 def load_clouds(models_dir: str | Path, obj_ids=None) -> dict[int, SurfaceCloud]:

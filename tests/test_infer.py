@@ -260,12 +260,27 @@ def test_single_image_mode_and_fatal_errors(data, run_dir, tmp_path, cli):
     dets = [d for d in bop.read_detections(data / "dets.json") if d.im_id == 0]
     bop.write_detections(tmp_path / "d0.json", dets)
     k_arg = f"{K[0, 0]},{K[1, 1]},{K[0, 2]},{K[1, 2]}"
-    cli("infer", img, "--detections", tmp_path / "d0.json", "--K", k_arg, "--model", run_dir, "--out", tmp_path / "o",
-        check=True)
+    depth = bop.image_path(data, "test", 0, 0, "depth")
+    proc = cli("infer", img, "--detections", tmp_path / "d0.json", "--K", k_arg, "--model", run_dir, "--out",
+               tmp_path / "o", "--depth", depth, "--depth-scale", 0.1, "--seg-threshold", 0.0, check=True)
     assert (tmp_path / "o" / f"csl_{img.stem}-image.csv").exists()
+    # Without models the defaults fall back to the depth placement and one hypothesis, and say so.
+    assert "no models folder given" in proc.stderr
+    poses = json.loads((tmp_path / "o" / f"csl_{img.stem}-image.poses.json").read_text())["estimates"]
+    assert poses and all(e["refine"]["method"] == "place" for e in poses)
+    # With --models: ICP and verified hypotheses.
+    cli("infer", img, "--detections", tmp_path / "d0.json", "--K", k_arg, "--model", run_dir, "--out",
+        tmp_path / "m", "--depth", depth, "--depth-scale", 0.1, "--seg-threshold", 0.0, "--models", data / "models",
+        check=True)
+    poses = json.loads((tmp_path / "m" / f"csl_{img.stem}-image.poses.json").read_text())["estimates"]
+    assert poses and all(e["refine"]["method"] == "icp" and "agreements" in e["refine"] for e in poses)
     # Fatal errors: one line, exit 1, no traceback.
     for args, text in [(["--K", "1,2,3"], "four numbers"),
-                       (["--K", k_arg, "--model", tmp_path], "run.json")]:
+                       (["--K", k_arg, "--model", tmp_path], "run.json"),
+                       (["--K", k_arg, "--model", run_dir, "--refine", "icp"], "needs depth"),
+                       (["--K", k_arg, "--model", run_dir, "--hypotheses", "3"], "need the objects' models"),
+                       (["--K", k_arg, "--model", run_dir, "--models", tmp_path, "--hypotheses", "3"],
+                        "models_info.json")]:
         proc = cli("infer", img, "--detections", tmp_path / "d0.json", *args)
         assert proc.returncode == 1 and text in proc.stderr and "Traceback" not in proc.stderr
     (tmp_path / "broken.png").write_bytes(b"not a png")

@@ -94,12 +94,11 @@ def infer_cmd(
     if score_mode not in ("auto", "det", "det*conf"):
         raise FormatError(f"--score must be auto, det or det*conf, got {score_mode!r}")
     models_dir = models if models is not None else dataset / "models" if dataset is not None else None
-    mode, k, why = core.refinement_plan(refine, hypotheses, use_depth or depth is not None, models_dir)
+    mode, k, clouds, why = core.refinement_plan(refine, hypotheses, use_depth or depth is not None, models_dir)
     if why:
         warn(why)
     cfg = core.InferConfig(seg_threshold=seg_threshold, score_mode=score_mode, use_uncertainty=not no_uncertainty,
                            use_det_masks=det_masks, refine=mode, hypotheses=k)
-    clouds = core.load_clouds(models_dir) if mode == "icp" or k > 1 else None
     shard_kn = parse_shard(shard) if shard else None
     progress = None
 
