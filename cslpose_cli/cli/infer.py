@@ -70,7 +70,8 @@ def infer_cmd(
     strict: bool = typer.Option(False, "--strict", help="Split mode: fail (exit 1, nothing written) when an image "
                                 "or depth cannot be used, instead of skipping it."),
 ) -> None:
-    """Estimate 6-DoF poses from detections: crop, network, destar, RANSAC + weighted PnP (+ depth).
+    """Estimate 6-DoF poses from detections: crop, network, destar, RANSAC + weighted PnP, verified
+    hypotheses; with depth also placement along the ray and ICP (docs/infer.md).
 
     [bold]One image:[/] cslpose infer img.png --detections dets.json --K fx,fy,cx,cy --model RUN
 
