@@ -344,8 +344,7 @@ def load_clouds(models_dir: str | Path, obj_ids=None) -> dict[int, SurfaceCloud]
     from .geometry.refine import surface_cloud
     from .render.jobs import load_models
 
-    return {o: surface_cloud(m.mesh.vertices, m.mesh.faces, m.info.diameter)
-            for o, m in load_models(models_dir, obj_ids).items()}
+    return {o: surface_cloud(m.mesh, m.info.diameter) for o, m in load_models(models_dir, obj_ids).items()}
 
 
 def sample_depth(depth: np.ndarray, uv: np.ndarray) -> np.ndarray:

@@ -30,7 +30,7 @@ def part():
 
     obj = builtin_object(6)
     mesh = obj.mesh()
-    cloud = surface_cloud(mesh.vertices, mesh.faces, builtin_model_info(obj, mesh).diameter)
+    cloud = surface_cloud(mesh, builtin_model_info(obj, mesh).diameter)
     r = Renderer(W, H)
     r.add_model(6, mesh)
     depth = r.render_depth(6, K, R_GT, T_GT)

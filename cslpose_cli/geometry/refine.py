@@ -1,6 +1,7 @@
 """Pose refinement against the depth image and agreement of a pose with the observation.
 
-Model-based steps that follow PnP in ``infer`` (numpy + scipy's KD-tree, no files, no printing):
+Model-based steps that follow PnP in ``infer`` (numpy, scipy's KD-tree, trimesh's surface sampler;
+no files, no printing):
 
 - :func:`place_by_depth`: move a pose along its viewing ray so that the network's points meet the
   observed depth (a monocular pose is often off in depth by 5-30 %);
@@ -33,27 +34,18 @@ class SurfaceCloud:
     tree: object
 
 
-def surface_cloud(vertices: np.ndarray, faces: np.ndarray, diameter: float, n: int = 12000,
-                  seed: int = 0) -> SurfaceCloud:
-    """Area-weighted random points on a triangle mesh: vertices (V, 3) mm, faces (F, 3) int ->
-    :class:`SurfaceCloud` of ``n`` points with their faces' normals (deterministic for a seed)."""
+def surface_cloud(mesh, diameter: float, n: int = 12000, seed: int = 0) -> SurfaceCloud:
+    """:class:`SurfaceCloud` of ``n`` points spread over a trimesh mesh (mm) by area (trimesh's
+    sampler, deterministic for a seed), with the normals of their faces."""
+    import trimesh
     from scipy.spatial import cKDTree
 
-    v = np.asarray(vertices, dtype=np.float64)
-    f = np.asarray(faces, dtype=np.int64)
-    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
-    cross = np.cross(b - a, c - a)
-    area = np.linalg.norm(cross, axis=1)
-    if len(f) == 0 or area.sum() <= 0:
+    if len(mesh.faces) == 0 or mesh.area <= 0:
         raise GeometryError("the model has no surface to sample (no faces of non-zero area)")
-    rng = np.random.default_rng(seed)
-    k = rng.choice(len(f), size=n, p=area / area.sum())
-    r1, r2 = rng.random(n), rng.random(n)
-    s = np.sqrt(r1)
-    w = np.stack([1 - s, s * (1 - r2), s * r2], axis=1)
-    pts = w[:, :1] * a[k] + w[:, 1:2] * b[k] + w[:, 2:] * c[k]
-    nrm = cross[k] / area[k, None]
-    return SurfaceCloud(points=pts, normals=nrm, diameter=float(diameter), tree=cKDTree(pts))
+    pts, face = trimesh.sample.sample_surface(mesh, n, seed=seed)
+    pts = np.asarray(pts, dtype=np.float64)
+    return SurfaceCloud(points=pts, normals=np.asarray(mesh.face_normals[face], dtype=np.float64),
+                        diameter=float(diameter), tree=cKDTree(pts))
 
 
 def place_by_depth(points_obj: np.ndarray, depth: np.ndarray, R: np.ndarray, t: np.ndarray,
