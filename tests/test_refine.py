@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from cslpose_cli.errors import ConfigError, GeometryError
 from cslpose_cli.geometry.camera import backproject
 from cslpose_cli.geometry.refine import agreement, icp, place_by_depth, render_points, surface_cloud
 from cslpose_cli.infer import InferConfig, decode_instance
@@ -75,7 +76,7 @@ def test_icp_recovers_a_known_offset(part, noise):
 def test_icp_refuses_depth_that_misses_the_model(part):
     cloud, depth = part
     far = _observed(depth) + np.array([0.0, 0.0, 400.0])  # the background behind the part
-    with pytest.raises(Exception, match="lie near the model"):
+    with pytest.raises(GeometryError, match="lie near the model"):
         icp(cloud, R_GT, T_GT, far)
 
 
@@ -186,5 +187,5 @@ def test_depth_noise_statistics():
     assert (noisy[:, 190:210][centre] == 0).mean() > 0.5
     # "none" is the identity, an unknown model a one-line error.
     np.testing.assert_array_equal(add_depth_noise(step_img, Kn, "none", rng), step_img)
-    with pytest.raises(Exception, match="unknown depth noise model"):
+    with pytest.raises(ConfigError, match="unknown depth noise model"):
         add_depth_noise(step_img, Kn, "kinect9", rng)
