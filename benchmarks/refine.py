@@ -62,17 +62,11 @@ def ms_per_detection(poses_json: Path) -> float:
     return round(sum(sum(e["timings_ms"].values()) for e in ests) / max(len(ests), 1), 1)
 
 
-def write_atomic(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.replace(tmp, path)
-
-
-def report(rows: list[dict], machine: str, command: str) -> str:
+def report(rows: list[dict], machine: str, command: str, images: int) -> str:
+    instances = sum(sum(b) for b in rows[0]["by_visib"].values())
     lines = ["# Refinement with depth and verified hypotheses (`cslpose infer --refine --hypotheses`)", "",
-             f"Command: `{command}` ({machine}). The shipped demo networks on the built-in parts' 60-image "
-             "test split (seed 3000, 400 x 300, 212 instances), GT visible boxes with a 5 % jitter; "
+             f"Command: `{command}` ({machine}). The shipped demo networks on the built-in parts' {images}-image "
+             f"test split (seed 3000, 400 x 300, {instances} instances), GT visible boxes with a 5 % jitter; "
              "`primesense` is the same split rendered with `render-gt --depth-noise primesense`. "
              "ms / detection: the per-detection stages of `infer` (crop, network, destar, PnP, refine, "
              "verify), mean over the estimates.", "",
@@ -89,6 +83,7 @@ def report(rows: list[dict], machine: str, command: str) -> str:
 
 def main() -> None:
     from cslpose_cli.demo import DISTANCE, IMAGE_SIZE, SHIPPED_RUN
+    from cslpose_cli.fileio import write_text_atomic
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--model", type=Path, default=SHIPPED_RUN)
@@ -123,16 +118,16 @@ def main() -> None:
         rows.append(row)
         print(json.dumps(row), flush=True)
     machine = f"{platform.machine()}, {os.cpu_count()} cores, {platform.processor() or 'cpu'}"
-    text = report(rows, machine, "python benchmarks/refine.py")
+    text = report(rows, machine, "python benchmarks/refine.py", args.images)
     print(text)
     if args.no_write:
         return
-    write_atomic(RESULTS / "refine.json", json.dumps(rows, indent=1) + "\n")
+    write_text_atomic(RESULTS / "refine.json", json.dumps(rows, indent=1) + "\n")
     md = RESULTS / "refine.md"
     kept = ""
     if md.exists() and "## Analysis" in md.read_text():
         kept = "\n## Analysis" + md.read_text().split("## Analysis", 1)[1]
-    write_atomic(md, text + kept)
+    write_text_atomic(md, text + kept)
 
 
 if __name__ == "__main__":

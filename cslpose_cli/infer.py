@@ -149,6 +149,18 @@ class Decoded:
     refine: dict
 
 
+@dataclass
+class _Hypothesis:
+    """One pose hypothesis of :func:`decode_instance`: R (3, 3), t (3,) mm, its inliers among the
+    valid pixels, its ``Estimate.refine`` record, and cov (6, 6) once refined."""
+
+    R: np.ndarray
+    t: np.ndarray
+    inliers: np.ndarray
+    record: dict
+    cov: np.ndarray | None = None
+
+
 def _place(points, d, R, t, cfg: InferConfig) -> tuple[np.ndarray, dict]:
     """Depth placement of one hypothesis (``cfg.refine`` != "none"): points (N, 3) mm its inliers,
     d (N,) mm the observed depth at their pixels (0 = none). Returns (t, record)."""
@@ -254,10 +266,10 @@ def decode_instance(coords: np.ndarray, dash: np.ndarray | None, mask: np.ndarra
                     hyps.append(PnPResult(R, t, full))
     # Every hypothesis is placed and verified; the best few are refined (LM, ICP: the costly steps)
     # and verified again, and the best of those is kept.
-    cands = []  # [R, t, inliers, record, cov]
+    cands = []
     for h in hyps:
         t, rec = (h.t_m2c, {}) if d is None else _place(points[h.inliers], d[h.inliers], h.R_m2c, h.t_m2c, cfg)
-        cands.append([h.R_m2c, t, h.inliers, rec, None])
+        cands.append(_Hypothesis(h.R_m2c, t, h.inliers, rec))
     t3 = time.perf_counter()
     if verify:
         uv = np.asarray(uv, dtype=np.float64)
@@ -267,30 +279,30 @@ def decode_instance(coords: np.ndarray, dash: np.ndarray | None, mask: np.ndarra
 
         def agree(R, t):
             return agreement(render_points(cloud, R, t, K, grid, mask.shape), mask, d_grid, tol)
-        agreements = [agree(c[0], c[1]) for c in cands]
+        agreements = [agree(c.R, c.t) for c in cands]
     else:
         agreements = [0.0] * len(cands)
     t4 = time.perf_counter()
     refined = [int(i) for i in np.argsort(agreements, kind="stable")[::-1][:max(cfg.icp_top, 1)]]
     for i in refined:
-        c = cands[i]
-        inl = c[2]
-        c[0], c[1], c[4] = _fuse(points[inl], q[inl], K, None if Om is None else Om[inl],
-                                 None if d is None else d[inl], None if di is None else di[inl], c[0], c[1], cfg)
+        c, inl = cands[i], cands[i].inliers
+        c.R, c.t, c.cov = _fuse(points[inl], q[inl], K, None if Om is None else Om[inl],
+                                None if d is None else d[inl], None if di is None else di[inl], c.R, c.t, cfg)
         if d is not None and cfg.refine == "icp":
-            c[0], c[1], c[3] = _icp_step(c[0], c[1], cloud, x_obs, c[3])
+            c.R, c.t, c.record = _icp_step(c.R, c.t, cloud, x_obs, c.record)
         if verify:
-            agreements[i] = agree(c[0], c[1])
+            agreements[i] = agree(c.R, c.t)
     t5 = time.perf_counter()
     timings = {"destar": t1 - t0, "pnp": t2 - t1, "refine": (t3 - t2) + (t5 - t4)}
     if verify:
         timings["verify"] = t4 - t3
     best = max(refined, key=lambda i: agreements[i])
-    R, t, inl, rec, cov = cands[best]
-    n_inl = int(inl.sum())
+    c = cands[best]
+    rec = c.record
     if verify:
         rec = {**rec, "hypotheses": len(cands), "chosen": best, "agreements": [round(v, 4) for v in agreements]}
-    return Decoded(R, t, cov, n_points, n_inl, agreements[best] if verify else None, timings, rec)
+    return Decoded(c.R, c.t, c.cov, n_points, int(c.inliers.sum()), agreements[best] if verify else None, timings,
+                   rec)
 
 
 def _estimate(scene_id: int, im_id: int, obj_id: int, det_index: int, det_score: float, dec: Decoded,

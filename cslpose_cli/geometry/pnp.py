@@ -171,6 +171,18 @@ def _so3_exp(w: np.ndarray) -> np.ndarray:
     return np.eye(3) + np.sin(theta) / theta * Wx + (1 - np.cos(theta)) / theta**2 * (Wx @ Wx)
 
 
+def point_jacobian(X: np.ndarray) -> np.ndarray:
+    """dX/dxi = [-[X]x, I] (N, 3, 6) of camera-frame points X (N, 3) under the left perturbation
+    X <- Exp(omega) X + v, xi = (omega, v)."""
+    x, y, z = X[:, 0], X[:, 1], X[:, 2]
+    J = np.zeros((len(X), 3, 6))
+    J[:, 0, 1], J[:, 0, 2] = z, -y
+    J[:, 1, 0], J[:, 1, 2] = -z, x
+    J[:, 2, 0], J[:, 2, 1] = y, -x
+    J[:, 0, 3] = J[:, 1, 4] = J[:, 2, 5] = 1.0
+    return J
+
+
 def _residuals(P, uv, K, R, t, info, depth, depth_info, want_jac: bool):
     """Weighted residual blocks and their Jacobians w.r.t. xi = (omega, v).
 
@@ -193,12 +205,7 @@ def _residuals(P, uv, K, R, t, info, depth, depth_info, want_jac: bool):
         cost += float(np.sum(wz * rz * rz))
     if not want_jac:
         return cost, None, None
-    # dX/dxi = [-[X]x, I] (N, 3, 6)
-    J_X = np.zeros((len(P), 3, 6))
-    J_X[:, 0, 1], J_X[:, 0, 2] = z, -y
-    J_X[:, 1, 0], J_X[:, 1, 2] = -z, x
-    J_X[:, 2, 0], J_X[:, 2, 1] = y, -x
-    J_X[:, 0, 3] = J_X[:, 1, 4] = J_X[:, 2, 5] = 1.0
+    J_X = point_jacobian(X)
     iz = 1.0 / z
     J_pi = np.zeros((len(P), 2, 3))
     J_pi[:, 0, 0] = fx * iz

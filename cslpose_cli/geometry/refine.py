@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import GeometryError
+from .pnp import _so3_exp, point_jacobian
 
 
 @dataclass
@@ -68,12 +69,10 @@ def place_by_depth(points_obj: np.ndarray, depth: np.ndarray, R: np.ndarray, t: 
     return t_new, float(np.linalg.norm(t_new - t))
 
 
-def kabsch(P: np.ndarray, X: np.ndarray, w: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """The rigid (R, t) minimising sum w |R p + t - x|^2: P, X (..., N, 3) -> R (..., 3, 3), t (..., 3)."""
-    w = np.ones(P.shape[:-1]) if w is None else w
-    w = w / w.sum(-1, keepdims=True)
-    cp, cx = (w[..., None] * P).sum(-2), (w[..., None] * X).sum(-2)
-    C = np.einsum("...n,...ni,...nj->...ij", w, X - cx[..., None, :], P - cp[..., None, :])
+def kabsch(P: np.ndarray, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The rigid (R, t) minimising sum |R p + t - x|^2: P, X (..., N, 3) -> R (..., 3, 3), t (..., 3)."""
+    cp, cx = P.mean(-2), X.mean(-2)
+    C = np.swapaxes(X - cx[..., None, :], -1, -2) @ (P - cp[..., None, :])
     U, _, Vt = np.linalg.svd(C)
     D = np.ones(U.shape[:-1])
     D[..., -1] = np.sign(np.linalg.det(U @ Vt))
@@ -87,8 +86,8 @@ def rigid_hypotheses(points_obj: np.ndarray, x_cam: np.ndarray, k: int, thr: flo
 
     points_obj (N, 3) mm model frame, x_cam (N, 3) mm camera frame (pixels with depth only);
     RANSAC over ``samples`` 3-point samples (Kabsch), inliers within ``thr`` mm (counted on up to
-    ``score_points`` of the points), the ``k`` best, each refitted on all its inliers. Returns [(R (3, 3), t (3,), inliers (N,) bool)], best first
-    (hypotheses with fewer than 6 inliers are dropped).
+    ``score_points`` of the points), the ``k`` best, each refitted on all its inliers. Returns
+    [(R (3, 3), t (3,), inliers (N,) bool)], best first (fewer than 6 inliers: dropped).
     """
     P = np.asarray(points_obj, dtype=np.float64)
     X = np.asarray(x_cam, dtype=np.float64)
@@ -163,12 +162,6 @@ def depth_fit(cloud: SurfaceCloud, R: np.ndarray, t: np.ndarray, x_cam: np.ndarr
     return DepthFit(float(ok.sum()) / max(n, 1), rms, n)
 
 
-def _so3_exp(w: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
-    return Rotation.from_rotvec(w).as_matrix()
-
-
 def icp(cloud: SurfaceCloud, R0: np.ndarray, t0: np.ndarray, x_cam: np.ndarray, *,
         stages: tuple[float, ...] = (0.1, 0.05, 0.025), iterations: int = 4, tol: float | None = None,
         point_weight: float = 0.1, min_points: int = 20, max_points: int = 300) -> IcpResult:
@@ -208,15 +201,10 @@ def icp(cloud: SurfaceCloud, R0: np.ndarray, t0: np.ndarray, x_cam: np.ndarray, 
             H = (J * wt[:, None]).T @ J
             g = J.T @ (wt * ro)
             if point_weight > 0:
-                # e = p_m - p_o (model frame); de/dxi = R^T [-[x]x, I]
-                e = (pm - po) @ R.T  # in the camera frame: R (p_m - p_o)
-                Jp = np.zeros((len(xo), 3, 6))
-                Jp[:, 0, 1], Jp[:, 0, 2] = xo[:, 2], -xo[:, 1]
-                Jp[:, 1, 0], Jp[:, 1, 2] = -xo[:, 2], xo[:, 0]
-                Jp[:, 2, 0], Jp[:, 2, 1] = xo[:, 1], -xo[:, 0]
-                Jp[:, 0, 3] = Jp[:, 1, 4] = Jp[:, 2, 5] = 1.0
+                # e = R (p_m - p_o) in the camera frame; de/dxi = [-[x]x, I]
+                e = (pm - po) @ R.T
                 w2 = point_weight ** 2 * wt
-                Jf = Jp.reshape(-1, 6)
+                Jf = point_jacobian(xo).reshape(-1, 6)
                 H += (Jf * np.repeat(w2, 3)[:, None]).T @ Jf
                 g += Jf.T @ (np.repeat(w2, 3) * e.reshape(-1))
             H += 1e-6 * np.trace(H) / 6 * np.eye(6)
@@ -240,9 +228,10 @@ def render_points(cloud: SurfaceCloud, R: np.ndarray, t: np.ndarray, K: np.ndarr
                   shape: tuple[int, int], close: int = 1) -> np.ndarray:
     """Depth of the model at a pose on a regular grid of the original image, from its surface points.
 
-    grid (a, u0, v0): grid pixel (i, j) lies at image pixel (u0 + a j, v0 + a i) (``nn.data.crop_grid``);
-    shape (h, w) of the grid; returns (h, w) float64 z-depth mm (0 = no model). Each point lands on its nearest grid pixel, the
-    nearest point wins; ``close`` grid pixels of grey closing fill the gaps between points.
+    grid (a, u0, v0): grid pixel (i, j) lies at image pixel (u0 + a j, v0 + a i)
+    (``nn.data.crop_grid``); shape (h, w) of the grid; returns (h, w) float64 z-depth mm (0 = no
+    model). Each point lands on its nearest grid pixel, the nearest point wins; ``close`` grid
+    pixels of grey closing fill the gaps between points.
     """
     import cv2
 

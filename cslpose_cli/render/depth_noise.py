@@ -24,6 +24,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import ConfigError
+from ..geometry.camera import backproject, pixel_grid
 
 #: The noise models ``render-gt --depth-noise`` knows.
 DEPTH_NOISE_MODELS = ("none", "primesense")
@@ -52,9 +53,8 @@ def incidence_cos(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
     """|cos| of the angle between each pixel's surface normal (from the depth's gradients) and its
     viewing ray: (H, W) in [0, 1]; 1 where there is no depth."""
     H, W = depth.shape
-    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
     z = depth.astype(np.float64)
-    X = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], axis=-1)
+    X = backproject(z, pixel_grid((0, 0, W, H)), K)
     du = np.zeros_like(X)
     dv = np.zeros_like(X)
     du[:, 1:-1] = X[:, 2:] - X[:, :-2]
