@@ -22,7 +22,7 @@ from typing import Any, Iterable, Sequence
 import numpy as np
 
 from .errors import FormatError
-from .fileio import atomic_path, write_text_atomic
+from .fileio import atomic_path, write_error, write_text_atomic
 
 PathLike = str | Path
 
@@ -33,11 +33,13 @@ PathLike = str | Path
 def _load_json(path: PathLike) -> Any:
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        text = path.read_text(encoding="utf-8-sig")
     except FileNotFoundError:
         raise FormatError("file not found", path=path) from None
     except OSError as err:
         raise FormatError(f"cannot read ({err.strerror})", path=path) from None
+    except UnicodeDecodeError as err:
+        raise FormatError(f"not UTF-8 text (byte {err.start})", path=path) from None
     try:
         return json.loads(text)
     except json.JSONDecodeError as err:
@@ -467,11 +469,16 @@ def read_results(path: PathLike, *, check_rotations: bool = True) -> list[PoseEs
     """
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        text = path.read_text(encoding="utf-8-sig")  # -sig: a BOM, as spreadsheet programs write, is dropped
     except FileNotFoundError:
         raise FormatError("file not found", path=path) from None
     except OSError as err:
         raise FormatError(f"cannot read ({err.strerror})", path=path) from None
+    except UnicodeDecodeError as err:
+        raise FormatError(f"not UTF-8 text (byte {err.start})", path=path) from None
+    if not text.strip():
+        raise FormatError(f"the file is empty, without even the header line {RESULTS_HEADER} (a results file "
+                          "with no estimates has it); did the step that wrote it fail?", path=path)
     lines = text.splitlines()
     out: list[PoseEstimate] = []
     times: dict[tuple[int, int], float] = {}
@@ -615,7 +622,7 @@ def write_image(path: PathLike, img: np.ndarray, *, jpeg_quality: int = 95) -> N
     with atomic_path(path) as tmp:
         params = [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality] if tmp.suffix.lower() in (".jpg", ".jpeg") else []
         if not cv2.imwrite(str(tmp), img, params):
-            raise FormatError("cannot write image", path=path)
+            raise write_error(path)
 
 
 def read_depth(path: PathLike, depth_scale: float) -> np.ndarray:
@@ -643,7 +650,7 @@ def write_depth(path: PathLike, depth_mm: np.ndarray, depth_scale: float) -> Non
                           f"{depth_scale}; use a larger depth_scale", path=path)
     with atomic_path(path) as tmp:
         if not cv2.imwrite(str(tmp), q.astype(np.uint16)):
-            raise FormatError("cannot write depth image", path=path)
+            raise write_error(path)
 
 
 def read_mask(path: PathLike) -> np.ndarray:
@@ -665,7 +672,7 @@ def write_mask(path: PathLike, mask: np.ndarray) -> None:
 
     with atomic_path(path) as tmp:
         if not cv2.imwrite(str(tmp), np.asarray(mask, dtype=np.uint8) * 255):
-            raise FormatError("cannot write mask", path=path)
+            raise write_error(path)
 
 
 def encode_rle(mask: np.ndarray) -> dict:

@@ -321,18 +321,47 @@ def apply_overrides(data: dict, overrides: list[str], *, path: str | None = None
     return out
 
 
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """yaml's safe loader, refusing a key given twice in one mapping (yaml keeps the last silently)."""
+
+    def construct_mapping(self, node, deep=False):
+        seen: dict = {}
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=True)
+            line = key_node.start_mark.line + 1
+            if key in seen:
+                raise ConfigError(f"key {key!r} is given twice, at lines {seen[key]} and {line}",
+                                  path=getattr(self, "source_path", None))
+            seen[key] = line
+        return super().construct_mapping(node, deep=deep)
+
+
 def load_yaml(path: str | Path) -> dict:
-    """Read a YAML mapping with ``yaml.safe_load``; FormatError-like ConfigError on failure."""
+    """Read a YAML config: a non-empty mapping, without duplicate keys; ConfigError otherwise
+    (naming the file, and the line where yaml knows it)."""
     path = Path(path)
     if not path.is_file():
         raise ConfigError("config file not found", path=path)
     try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+        text = path.read_text(encoding="utf-8-sig")
+    except (OSError, UnicodeDecodeError) as err:
+        raise ConfigError(f"cannot read ({getattr(err, 'strerror', None) or err})", path=path) from None
+    loader = _UniqueKeyLoader(text)
+    loader.source_path = str(path)
+    try:
+        data = loader.get_single_data()
     except yaml.YAMLError as err:
         mark = getattr(err, "problem_mark", None)
         where = f" at line {mark.line + 1}" if mark is not None else ""
         raise ConfigError(f"not valid YAML{where}: {getattr(err, 'problem', err)}", path=path) from None
-    return {} if data is None else data
+    finally:
+        loader.dispose()
+    if data is None:
+        raise ConfigError("the config is empty; start from one of configs/*.yaml (e.g. configs/cpu.yaml)", path=path)
+    if not isinstance(data, dict):
+        raise ConfigError(f"a config is a mapping of sections (data:, train:, ...), this file holds a "
+                          f"{type(data).__name__}", path=path)
+    return data
 
 
 def load_train_config(path: str | Path | None, overrides: list[str] = (), *, resolve_paths: bool = True) -> TrainRunConfig:

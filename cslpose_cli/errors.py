@@ -37,3 +37,12 @@ class GeometryError(CslposeError):
 
 class ConfigError(CslposeError):
     """A configuration key or value is invalid."""
+
+
+class WriteError(CslposeError):
+    """An output could not be written (disk full, permissions, I/O error); outputs written before
+    stay intact, so rerunning the same command resumes."""
+
+
+class BusyError(CslposeError):
+    """Another process holds the lock of the output this one would write."""

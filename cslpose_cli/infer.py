@@ -23,6 +23,7 @@ given star/dash maps (e.g. those ``encode`` wrote from ground truth) without a n
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import time
@@ -34,7 +35,7 @@ import numpy as np
 
 from . import bop, maps
 from .errors import ConfigError, CslposeError, FormatError, GeometryError
-from .fileio import file_mode
+from .fileio import file_mode, write_error
 from .geometry import destar, refine_pose
 from .geometry.camera import backproject, check_K, pixel_grid
 from .geometry.pnp import PnPResult, pnp_hypotheses
@@ -390,10 +391,42 @@ def sample_mask(mask: np.ndarray, uv: np.ndarray) -> np.ndarray:
     return sample_depth(mask.astype(np.float32), uv) > 0.5
 
 
+#: Detections of one image above which ``infer`` warns (BOP's default detections carry at most a
+#: few hundred per image; far more is usually a detector without NMS, or a file joined twice).
+CROWDED_IMAGE = 1000
+
+
+def top_detections(detections: list[bop.Detection], n: int | None) -> list[tuple[int, bop.Detection]]:
+    """(index in ``detections``, detection) of the ``n`` best-scoring detections of each (scene,
+    image, object), in file order, as BOP's top-n keeps the n best estimates per image and object;
+    all of them when ``n`` is None."""
+    if n is None:
+        return list(enumerate(detections))
+    groups: dict[tuple[int, int, int], list[int]] = {}
+    for i, d in enumerate(detections):
+        groups.setdefault((d.scene_id, d.im_id, d.obj_id), []).append(i)
+    keep = set()
+    for idx in groups.values():
+        keep.update(sorted(idx, key=lambda i: -detections[i].score)[:n])  # stable: ties keep file order
+    return [(i, d) for i, d in enumerate(detections) if i in keep]
+
+
+def crowded_images(detections: list[bop.Detection], limit: int = CROWDED_IMAGE) -> dict[tuple[int, int], int]:
+    """(scene_id, im_id) -> number of detections, for the images with more than ``limit``."""
+    counts: dict[tuple[int, int], int] = {}
+    for d in detections:
+        counts[(d.scene_id, d.im_id)] = counts.get((d.scene_id, d.im_id), 0) + 1
+    return {k: v for k, v in counts.items() if v > limit}
+
+
 def check_detection(det: bop.Detection, width: int, height: int) -> str | None:
     """A reason to skip a detection whose box is unusable, else None."""
     x, y, w, h = det.bbox
-    if not (np.isfinite([x, y, w, h]).all() and w > 0 and h > 0):
+    if not np.isfinite([x, y, w, h]).all():
+        return f"box {list(det.bbox)} is not finite"
+    if w < 0 or h < 0:
+        return f"box {list(det.bbox)} has a negative {'width' if w < 0 else 'height'}"
+    if w == 0 or h == 0:
         return f"box {list(det.bbox)} has zero area"
     if x >= width or y >= height or x + w <= 0 or y + h <= 0:
         return f"box {list(det.bbox)} lies outside the {width} x {height} image"
@@ -605,6 +638,9 @@ class SplitCameras:
     def get(self, scene_id: int, im_id: int, who: str) -> bop.SceneCamera:
         path = bop.scene_dir(self.dataset, self.split, scene_id) / "scene_camera.json"
         if scene_id not in self._cache:
+            if not path.parent.is_dir():
+                raise FormatError(f"no scene {scene_id} in this split ({who} name it, image {im_id})",
+                                  path=path.parent.parent)
             self._cache[scene_id] = bop.read_scene_camera(path)
         cam = self._cache[scene_id].get(im_id)
         if cam is None:
@@ -613,12 +649,14 @@ class SplitCameras:
 
 
 def split_jobs(dataset: Path, split: str, detections: list[bop.Detection], *, use_depth: bool,
-               targets: list[bop.Target] | None = None, shard: tuple[int, int] | None = None) -> list[ImageJob]:
-    """One job per image of the split that has detections (optionally only target objects), sorted
-    by (scene, image); with ``shard`` = (K, N) every N-th image starting at the K-th."""
+               targets: list[bop.Target] | None = None, shard: tuple[int, int] | None = None,
+               max_per_object: int | None = None) -> list[ImageJob]:
+    """One job per image of the split that has detections (optionally only target objects, and
+    only the ``max_per_object`` best of each object: :func:`top_detections`), sorted by (scene,
+    image); with ``shard`` = (K, N) every N-th image starting at the K-th."""
     by_image: dict[tuple[int, int], list[tuple[int, bop.Detection]]] = {}
     wanted = None if targets is None else {(t.scene_id, t.im_id, t.obj_id) for t in targets}
-    for k, det in enumerate(detections):
+    for k, det in top_detections(detections, max_per_object):
         if wanted is not None and (det.scene_id, det.im_id, det.obj_id) not in wanted:
             continue
         by_image.setdefault((det.scene_id, det.im_id), []).append((k, det))
@@ -723,19 +761,31 @@ class ResultsWriter:
         import tempfile
 
         self.csv_path, self.poses_path = Path(csv_path), Path(poses_path)
-        self.csv_path.parent.mkdir(parents=True, exist_ok=True)
         self._files = []
-        for final in (self.csv_path, self.poses_path):
-            fd, tmp = tempfile.mkstemp(prefix=f".{final.stem}.", suffix=".tmp", dir=final.parent)
-            self._files.append((open(fd, "w", encoding="utf-8"), Path(tmp), final))
-        self._csv, self._poses = self._files[0][0], self._files[1][0]
-        self._csv.write(bop.RESULTS_HEADER + "\n")
-        self._poses.write('{"schema": "cslpose.poses/1", "estimates": [\n')
+        try:
+            self.csv_path.parent.mkdir(parents=True, exist_ok=True)
+            for final in (self.csv_path, self.poses_path):
+                fd, tmp = tempfile.mkstemp(prefix=f".{final.stem}.", suffix=".tmp", dir=final.parent)
+                self._files.append((open(fd, "w", encoding="utf-8"), Path(tmp), final))
+            self._csv, self._poses = self._files[0][0], self._files[1][0]
+            self._csv.write(bop.RESULTS_HEADER + "\n")
+            self._poses.write('{"schema": "cslpose.poses/1", "estimates": [\n')
+        except OSError as err:
+            self.abort()
+            raise write_error(self.csv_path, err) from None
         self.count, self.skips, self.kept = 0, [], [] if keep else None
         self.timing_sums: dict[str, list[float]] = {}  # stage -> [sum s, count]
 
     def add(self, ests: list[Estimate], skips: list[Skip]) -> None:
-        """One image's estimates (any order: written sorted by obj_id, then score high to low) and skips."""
+        """One image's estimates (any order: written sorted by obj_id, then score high to low) and
+        skips. A failed write (e.g. a full disk) removes the temporary files and raises WriteError."""
+        try:
+            self._add(ests, skips)
+        except OSError as err:
+            self.abort()
+            raise write_error(self.csv_path, err) from None
+
+    def _add(self, ests: list[Estimate], skips: list[Skip]) -> None:
         ests = sorted(ests, key=lambda e: (e.scene_id, e.im_id, e.obj_id, -e.score))
         self._csv.write(bop.format_results([bop.PoseEstimate(e.scene_id, e.im_id, e.obj_id, e.score, e.R, e.t, e.time)
                                             for e in ests], header=False))
@@ -751,15 +801,22 @@ class ResultsWriter:
             self.kept += ests
 
     def commit(self) -> None:
-        self._poses.write("\n], \"skipped\": [\n" + ",\n".join(json.dumps(s.as_dict()) for s in self.skips) + "\n]}\n")
-        for f, tmp, final in self._files:
-            f.close()
-            os.chmod(tmp, file_mode())
-            os.replace(tmp, final)
+        try:
+            self._poses.write("\n], \"skipped\": [\n" + ",\n".join(json.dumps(s.as_dict()) for s in self.skips)
+                              + "\n]}\n")
+            for f, _, _ in self._files:
+                f.close()
+            for _, tmp, final in self._files:
+                os.chmod(tmp, file_mode())
+                os.replace(tmp, final)
+        except OSError as err:
+            self.abort()
+            raise write_error(self.csv_path, err) from None
 
     def abort(self) -> None:
         for f, tmp, _ in self._files:
-            f.close()
+            with contextlib.suppress(OSError):  # closing flushes, which fails again on a full disk
+                f.close()
             tmp.unlink(missing_ok=True)
 
     def mean_ms(self) -> dict[str, float]:

@@ -3,8 +3,10 @@
 ``OUT/STEM.progress.jsonl``: a header line ``{"schema": "cslpose.infer-progress/1", "key": KEY}``
 (KEY: a fingerprint of everything the results depend on: detections, model files, options), then
 one line per finished image ``{"scene_id", "im_id", "estimates": [...], "skipped": [...]}`` in the
-poses.json forms, appended and flushed as each image finishes. A run that finds the file with its
-own KEY takes those images as done; a torn last line (a kill in the middle of a write) is ignored,
+poses.json forms, appended and flushed as each image finishes. An image with more than
+:data:`PART_SIZE` detections also gets a line per finished part of its detections (``"part": true``,
+``"seconds"``, ``"det_indices"``), so an interrupt loses at most one part. A run that finds the file
+with its own KEY takes those images (and parts) as done; a torn last line (a kill in the middle of a write) is ignored,
 and a file with another KEY is started afresh. The infer command deletes the file once its outputs
 are written. Estimates round-trip exactly (floats as JSON's shortest repr), so a resumed run writes
 the results of an uninterrupted one, apart from the time column.
@@ -12,16 +14,22 @@ the results of an uninterrupted one, apart from the time column.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
+import time
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
-from .infer import Estimate, Skip
+from .fileio import append_record, write_text_atomic
+from .infer import Estimate, ImageJob, Skip
 
 SCHEMA = "cslpose.infer-progress/1"
+#: Detections of one image above which it is inferred and recorded in parts of this many.
+PART_SIZE = 256
 
 
 def fingerprint(*parts) -> str:
@@ -58,6 +66,7 @@ class ProgressLog:
     def __init__(self, path: Path, key: str):
         self.path, self.key = Path(path), key
         self.done: dict[tuple[int, int], int] = {}  # (scene_id, im_id) -> byte offset of its line
+        self._parts: dict[tuple[int, int], list[int]] = {}  # an unfinished image -> offsets of its part lines
         self.restarted = False
         header = None
         if self.path.is_file():
@@ -69,30 +78,73 @@ class ProgressLog:
                     for line in iter(f.readline, b""):
                         row = _load(line) if line.endswith(b"\n") else None
                         if row is None:
-                            break  # torn by a kill: that image is redone
-                        self.done[(int(row["scene_id"]), int(row["im_id"]))] = end
+                            break  # torn by a kill: that image (or part) is redone
+                        image = (int(row["scene_id"]), int(row["im_id"]))
+                        if row.get("part"):
+                            self._parts.setdefault(image, []).append(end)
+                        else:
+                            self.done[image] = end
+                            self._parts.pop(image, None)
                         end = f.tell()
                     os.truncate(self.path, end)  # drop a torn tail before appending
                     return
                 self.restarted = first != b""
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.path.write_text(json.dumps({"schema": SCHEMA, "key": key}) + "\n", encoding="utf-8")
+        write_text_atomic(self.path, json.dumps({"schema": SCHEMA, "key": key}) + "\n")
 
     def record(self, scene_id: int, im_id: int, ests: list[Estimate], skips: list[Skip]) -> None:
-        """Append one finished image (flushed to the disk before returning)."""
-        with open(self.path, "ab") as f:
-            offset = f.tell()
-            f.write(_line(scene_id, im_id, ests, skips).encode("utf-8"))
-            f.flush()
-            os.fsync(f.fileno())
-        self.done[(scene_id, im_id)] = offset
+        """Append one finished image (flushed to the disk before returning; on a failed write, e.g.
+        a full disk, the line is not there at all and a WriteError is raised)."""
+        self.done[(scene_id, im_id)] = append_record(self.path, _line(scene_id, im_id, ests, skips).encode("utf-8"))
+
+    @property
+    def unfinished(self) -> int:
+        """Images of which some parts, not all, were recorded."""
+        return len(self._parts)
 
     def get(self, scene_id: int, im_id: int) -> tuple[list[Estimate], list[Skip]]:
         """The recorded (estimates, skips) of a finished image."""
+        return _results(self._read(self.done[(scene_id, im_id)]))
+
+    def run_image(self, job: ImageJob, infer: Callable[[ImageJob], tuple[list[Estimate], list[Skip]]], *,
+                  part: int = PART_SIZE, on_part: Callable[[int, int], None] | None = None) -> None:
+        """Infer one image with ``infer`` and record it. An image with more than ``part`` detections
+        is inferred ``part`` detections at a time, each part recorded as it finishes, so that a rerun
+        after an interrupt redoes only the unrecorded parts; its final line joins them, with the sum
+        of the parts' wall times (plus the detector's time) as the image's time.
+        ``on_part(detections done, detections in all)`` after each part."""
+        key = (job.scene_id, job.im_id)
+        if len(job.detections) <= part and key not in self._parts:
+            self.record(job.scene_id, job.im_id, *infer(job))
+            return
+        ests, skips, seconds, done = [], [], 0.0, set()
+        for offset in self._parts.pop(key, []):
+            row = self._read(offset)
+            e, s = _results(row)
+            ests, skips, seconds = ests + e, skips + s, seconds + float(row["seconds"])
+            done.update(row["det_indices"])
+        todo = [(k, d) for k, d in job.detections if k not in done]
+        for i in range(0, len(todo), part):
+            chunk = todo[i:i + part]
+            t0 = time.perf_counter()
+            e, s = infer(dataclasses.replace(job, detections=chunk))
+            dt = time.perf_counter() - t0
+            row = {"scene_id": job.scene_id, "im_id": job.im_id, "part": True, "seconds": dt,
+                   "det_indices": [k for k, _ in chunk], "estimates": [x.as_dict() for x in e],
+                   "skipped": [x.as_dict() for x in s]}
+            append_record(self.path, (json.dumps(row) + "\n").encode("utf-8"))
+            ests, skips, seconds = ests + e, skips + s, seconds + dt
+            done.update(k for k, _ in chunk)
+            if on_part is not None:
+                on_part(len(done), len(job.detections))
+        det_times = [d.time for _, d in job.detections if d.time >= 0]
+        for e in ests:
+            e.time = seconds + (max(det_times) if det_times else 0.0)
+        self.record(job.scene_id, job.im_id, ests, skips)
+
+    def _read(self, offset: int) -> dict:
         with open(self.path, "rb") as f:
-            f.seek(self.done[(scene_id, im_id)])
-            row = json.loads(f.readline())
-        return [estimate_from_dict(e) for e in row["estimates"]], [skip_from_dict(s) for s in row["skipped"]]
+            f.seek(offset)
+            return json.loads(f.readline())
 
     def remove(self) -> None:
         self.path.unlink(missing_ok=True)
@@ -101,6 +153,10 @@ class ProgressLog:
 def _line(scene_id: int, im_id: int, ests: list[Estimate], skips: list[Skip]) -> str:
     return json.dumps({"scene_id": scene_id, "im_id": im_id, "estimates": [e.as_dict() for e in ests],
                        "skipped": [s.as_dict() for s in skips]}) + "\n"
+
+
+def _results(row: dict) -> tuple[list[Estimate], list[Skip]]:
+    return [estimate_from_dict(e) for e in row["estimates"]], [skip_from_dict(s) for s in row["skipped"]]
 
 
 def _load(line: str | bytes) -> dict | None:

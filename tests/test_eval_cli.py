@@ -296,3 +296,31 @@ def test_scenes_are_scored_one_at_a_time(tmp_path, cli):
     assert proc.returncode == 0, proc.stderr
     rows = (tmp_path / "two_x-test_errors.csv").read_text().splitlines()[1:]
     assert [r.split(",")[0] for r in rows] == ["1"] * 10 + ["3"] * 7  # obj 3: 2 x 2 pairs per image 1
+
+
+def test_an_empty_results_file_is_an_error_a_header_only_one_scores_zero(data, tmp_path, cli):
+    """A crashed upstream step leaves a 0-byte file: that must not become a silent AR 0."""
+    root, _, _ = data
+    empty = tmp_path / "empty_x-test.csv"
+    empty.write_bytes(b"")
+    proc = cli("eval", empty, "--dataset", root, "--split", "test")
+    assert proc.returncode == 1 and "Traceback" not in proc.stderr
+    assert f"{empty}: the file is empty" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "empty_x-test_scores_bop19.json").exists()
+    header = tmp_path / "none_x-test.csv"
+    header.write_text(bop.RESULTS_HEADER + "\n")
+    proc = cli("eval", header, "--dataset", root, "--split", "test")
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads((tmp_path / "none_x-test_scores_bop19.json").read_text())["bop19_average_recall"] == 0.0
+
+
+def test_a_results_file_saved_with_a_bom_scores_as_without(data, tmp_path):
+    root, _, gts = data
+    plain = tmp_path / "m_x-test.csv"
+    bop.write_results(plain, _exact(gts))
+    bom = tmp_path / "bom_x-test.csv"
+    bom.write_bytes(b"\xef\xbb\xbf" + plain.read_bytes())  # as spreadsheet programs save UTF-8
+    ds = load_dataset(root, "test")
+    a, b = (evaluate(p, ds, EvalConfig(workers=1)).scores for p in (plain, bom))
+    assert b["bop19_average_recall"] == a["bop19_average_recall"] == 1.0
+    assert b["num_estimates"] == a["num_estimates"] == len(_exact(gts))

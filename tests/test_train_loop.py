@@ -217,3 +217,22 @@ def test_cli_trains_and_reports_bad_configs_in_one_line(dataset, tmp_path, cli):
     assert str(bad) in proc.stderr and not (tmp_path / "x").exists()
     proc = cli("train", CONFIGS / "cpu.yaml", "--dataset", tmp_path / "nowhere", "--out", tmp_path / "y")
     assert proc.returncode == 1 and "split folder not found" in proc.stderr
+
+
+def test_resume_with_a_longer_schedule_trains_the_extra_steps(dataset, tmp_path):
+    over = ["train.pretrain=2", "train.finetune=1", "data.objects=[2]", "val.every=0"]
+    cfg = _cfg("cpu.yaml", dataset, tmp_path / "a", *over)
+    assert train(cfg)[0].step == 3
+    longer = _cfg("cpu.yaml", dataset, tmp_path / "a", *over, "train.finetune=3")
+    (net,) = train(longer, resume=True)
+    assert net.finished and net.step == net.total_steps == 5
+    assert [m["step"] for m in _metrics(tmp_path / "a" / "obj_000002" / "metrics.jsonl")] == [1, 2, 3, 4, 5]
+    assert read_checkpoint(tmp_path / "a" / "obj_000002" / "checkpoint.pt")["total_steps"] == 5
+    assert train(longer, resume=True)[0].step == 5  # finished again: nothing more to do
+
+
+def test_resume_of_a_finished_run_by_minutes_with_another_schedule_says_why_not(dataset, tmp_path):
+    over = ["train.minutes=0.05", "train.pretrain=1", "train.finetune=1", "data.objects=[2]", "val.every=0"]
+    assert train(_cfg("cpu.yaml", dataset, tmp_path / "a", *over))[0].finished
+    with pytest.raises(ConfigError, match="by minutes.*train.finetune adds nothing"):
+        train(_cfg("cpu.yaml", dataset, tmp_path / "a", *over, "train.finetune=5"), resume=True)

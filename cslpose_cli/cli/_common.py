@@ -1,9 +1,14 @@
-"""What every command shares: one rich console, one error handler, one progress helper."""
+"""What every command shares: one rich console, one error handler, output locks, one progress helper."""
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
+import errno
 import functools
+import os
 import sys
+from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator, TypeVar
 
 import typer
@@ -19,21 +24,60 @@ F = TypeVar("F", bound=Callable[..., Any])
 T = TypeVar("T")
 
 
+#: The running command's held locks: (the stack that releases them, their paths).
+_locks: contextvars.ContextVar[tuple[contextlib.ExitStack, set]] = contextvars.ContextVar("cslpose_locks")
+
+
 def handle_errors(func: F) -> F:
-    """Turn the project's errors into one red line on stderr and exit code 1 (no traceback)."""
+    """Turn the project's errors, and any OSError (a full disk, a folder without permission), into
+    one red line on stderr and exit code 1 (no traceback); release the command's output locks
+    (:func:`hold_lock`) however it ends."""
 
     @functools.wraps(func)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         try:
-            return func(*args, **kwargs)
+            with contextlib.ExitStack() as locks:
+                token = _locks.set((locks, set()))
+                try:
+                    return func(*args, **kwargs)
+                finally:
+                    _locks.reset(token)
         except CslposeError as err:
             err_console.print(f"[bold red]error:[/] {err}", highlight=False, soft_wrap=True)
+            raise typer.Exit(1) from None
+        except OSError as err:
+            err_console.print(f"[bold red]error:[/] {_os_error_line(err)}", highlight=False, soft_wrap=True)
             raise typer.Exit(1) from None
         except KeyboardInterrupt:
             err_console.print("[bold red]interrupted[/] (rerun the same command to resume)")
             raise typer.Exit(130) from None
 
     return wrapper  # type: ignore[return-value]
+
+
+def _os_error_line(err: OSError) -> str:
+    where = err.filename if err.filename is not None else "an output"
+    if err.errno in (errno.ENOSPC, errno.EDQUOT):
+        return f"no space left on device while writing {where}; free space and rerun the same command to resume"
+    return f"{where}: {err.strerror or err}"
+
+
+def hold_lock(lock_path: Path, what: str) -> None:
+    """Take the lock of an output (``fileio.output_lock``) until the command ends; a second process
+    on the same output stops at once with a one-line error. Only the main process of a torchrun
+    job (RANK 0) locks: the other ranks write nothing."""
+    from ..fileio import output_lock
+
+    stack, held = _locks.get()
+    key = os.path.abspath(lock_path)
+    if int(os.environ.get("RANK", "0")) == 0 and key not in held:
+        stack.enter_context(output_lock(lock_path, what))
+        held.add(key)
+
+
+def shard_tag(shard: tuple[int, int] | None) -> str:
+    """What tells one shard's lock file from another's (the shards of a split run side by side)."""
+    return "" if shard is None or shard == (1, 1) else f".shard{shard[0]}of{shard[1]}"
 
 
 def warn(message: str) -> None:
@@ -49,9 +93,14 @@ def warn_skips(lines: list[str], more: str = "more", limit: int = 10) -> None:
         warn(f"... and {len(lines) - limit} {more}")
 
 
-def track(items: Iterable[T], description: str, total: int | None = None) -> Iterator[T]:
-    """Iterate with a rich progress bar on stderr (hidden when stderr is not a terminal)."""
+def progress_bars() -> Progress:
+    """A rich Progress on stderr with the suite's columns (hidden when stderr is not a terminal)."""
     columns = [TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                TimeElapsedColumn(), TimeRemainingColumn()]
-    with Progress(*columns, console=err_console, transient=False, disable=not sys.stderr.isatty()) as progress:
+    return Progress(*columns, console=err_console, transient=False, disable=not sys.stderr.isatty())
+
+
+def track(items: Iterable[T], description: str, total: int | None = None) -> Iterator[T]:
+    """Iterate with a rich progress bar on stderr (hidden when stderr is not a terminal)."""
+    with progress_bars() as progress:
         yield from progress.track(items, total=total, description=description)

@@ -9,7 +9,7 @@ from typing import Optional
 import typer
 
 from . import app
-from ._common import console, handle_errors, track, warn, warn_skips
+from ._common import console, handle_errors, hold_lock, shard_tag, track, warn, warn_skips
 
 
 @app.command("encode")
@@ -40,7 +40,9 @@ def encode_cmd(
     from ..render.jobs import default_workers, parse_shard
 
     t0 = time.perf_counter()
-    plan = plan_encode(dataset, split, models_dir=models, overwrite=overwrite, shard=parse_shard(shard))
+    shard_kn = parse_shard(shard)
+    plan = plan_encode(dataset, split, models_dir=models, overwrite=overwrite, shard=shard_kn)
+    hold_lock(dataset / f".{split}.encode{shard_tag(shard_kn)}.lock", f"the maps of split {split}")
     n_workers = workers if workers > 0 else default_workers()
     # Encoding is light: more workers than images per second of work only adds start-up time.
     n_workers = 1 if plan.instances < 200 else n_workers

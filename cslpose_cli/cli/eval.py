@@ -13,7 +13,7 @@ from rich.table import Table
 
 from ..errors import FormatError
 from . import app
-from ._common import console, err_console, handle_errors, warn
+from ._common import console, err_console, handle_errors, hold_lock, warn
 
 
 def _eval_detections(path: Path, dataset: Path, split: str, out: Optional[Path]) -> None:
@@ -122,6 +122,7 @@ def eval_cmd(
                 bar.update(tasks[stage], completed=done)
 
             paths = output_paths(path, out)
+            hold_lock(paths["json"].parent / f".{paths['json'].stem}.lock", f"the scores of {path.name}")
             with ExitStack() as stack:
                 on_scene = stack.enter_context(errors_writer(paths["errors"], ds)) if errors_csv else None
                 result = evaluate(path, ds, config, progress=progress, on_scene=on_scene)

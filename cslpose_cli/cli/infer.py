@@ -11,7 +11,7 @@ import typer
 from .. import bop
 from ..errors import FormatError
 from . import app
-from ._common import console, handle_errors, track, warn, warn_skips
+from ._common import console, handle_errors, hold_lock, progress_bars, track, warn, warn_skips
 
 
 @app.command("infer")
@@ -25,6 +25,10 @@ def infer_cmd(
                                             "instead of --detections (writes OUT/NAME_...detections.json)."),
     det_threshold: float = typer.Option(0.3, "--det-threshold", min=0.0, max=1.0,
                                         help="With --detector: keep detections scoring at least this."),
+    max_detections: Optional[int] = typer.Option(None, "--max-detections", min=1, help="Keep only the N "
+                                                 "best-scoring detections per image and object (as BOP's top-n); "
+                                                 "default all. An image with more than 1000 detections gets a "
+                                                 "warning."),
     model: Optional[Path] = typer.Option(None, "--model", help="A `cslpose train` run folder."),
     onnx: Optional[Path] = typer.Option(None, "--onnx", help="An `cslpose export` ONNX model instead of --model "
                                         "(needs onnxruntime: pip install 'cslpose[onnx]')."),
@@ -111,6 +115,7 @@ def infer_cmd(
         stem = core.results_name(dataset, split, name)[:-4]
         if shard_kn is not None:
             stem += f"_shard{shard_kn[0]}of{shard_kn[1]}"
+        hold_lock(out / f".{stem}.lock", "these results")
     else:
         if (detections is None) == (detector is None):
             raise FormatError("give --detections DETS.json (BOP default-detection JSON) or --detector DET_RUN")
@@ -122,42 +127,61 @@ def infer_cmd(
                                  out, name)
         if dataset is not None:
             tg = bop.read_targets(targets) if targets is not None else None
-            jobs = core.split_jobs(dataset, split, dets, use_depth=use_depth, targets=tg, shard=shard_kn)
+            jobs = core.split_jobs(dataset, split, dets, use_depth=use_depth, targets=tg, shard=shard_kn,
+                                   max_per_object=max_detections)
             stem = core.results_name(dataset, split, name)[:-4]
         elif image is not None:
             if (camera is None) == (K_text is None):
                 raise FormatError("give exactly one of --camera K.json or --K fx,fy,cx,cy for a single image")
             K = bop.read_camera(camera).K if camera is not None else bop.parse_intrinsics(K_text)
             jobs = [core.ImageJob(0, 0, image, core.check_camera(K, str(camera or "--K")), depth, depth_scale,
-                                  list(enumerate(dets)))]
+                                  core.top_detections(dets, max_detections))]
             stem = f"{name}_{image.stem.replace('_', '-')}-image"
         else:
             raise FormatError("give an IMAGE or --dataset DATASET (see cslpose infer --help)")
         del dets  # the jobs hold what is needed
+        crowded = [j for j in jobs if len(j.detections) > core.CROWDED_IMAGE]
+        if crowded:
+            top = max(crowded, key=lambda j: len(j.detections))
+            warn(f"{len(crowded)} image(s) with more than {core.CROWDED_IMAGE} detections (scene {top.scene_id} image "
+                 f"{top.im_id}: {len(top.detections)}); BOP's default detections carry at most a few hundred per "
+                 "image: --max-detections N keeps the N best per image and object")
+        if shard_kn is not None:
+            stem += f"_shard{shard_kn[0]}of{shard_kn[1]}"
+        hold_lock(out / f".{stem}.lock", "these results")
         if detections is not None:  # after the cheap checks
             predictor = core.NetworkPredictor(model, onnx=onnx, device=device, threads=threads)
         maps_writer = _maps_writer(out / "maps" / split, predictor) if save_maps else None
-        if shard_kn is not None:
-            stem += f"_shard{shard_kn[0]}of{shard_kn[1]}"
         if dataset is not None:  # a split: finished images go to a progress file, a rerun continues
             from ..resume import ProgressLog, fingerprint
 
             key = fingerprint(detections, detector, det_threshold, model, onnx, str(dataset.resolve()), split, targets,
-                              use_depth, shard_kn, cfg, save_maps)
+                              use_depth, shard_kn, cfg, save_maps, max_detections)
             progress = ProgressLog(out / f"{stem}.progress.jsonl", key)
             if progress.restarted:
                 warn(f"{progress.path}: from a run with other inputs; starting afresh")
-            elif progress.done:
-                console.print(f"resuming: {len(progress.done)} of {len(jobs)} images done before", highlight=False)
+            elif progress.done or progress.unfinished:
+                console.print(f"resuming: {len(progress.done)} of {len(jobs)} images done before" +
+                              (f", {progress.unfinished} in part" if progress.unfinished else ""), highlight=False)
             todo = [j for j in jobs if (j.scene_id, j.im_id) not in progress.done]
 
-            def run(job):
-                res = core.infer_image(job, predictor, cfg, save_maps=maps_writer(job) if maps_writer else None,
-                                       skip_unreadable=True, clouds=clouds)
-                progress.record(job.scene_id, job.im_id, *res)
+            def infer_one(job):
+                return core.infer_image(job, predictor, cfg, save_maps=maps_writer(job) if maps_writer else None,
+                                        skip_unreadable=True, clouds=clouds)
 
-            for _ in track(map(run, todo), "inferring", total=len(todo)):
-                pass
+            with progress_bars() as bars:  # a second bar follows an image inferred in parts
+                images, parts = bars.add_task("inferring", total=len(todo)), []
+
+                def on_part(done: int, total: int) -> None:
+                    if not parts:
+                        parts.append(bars.add_task("  detections of this image", total=total))
+                    bars.update(parts[0], completed=done)
+
+                for job in todo:
+                    progress.run_image(job, infer_one, on_part=on_part)
+                    if parts:
+                        bars.remove_task(parts.pop())
+                    bars.advance(images)
             results = (progress.get(j.scene_id, j.im_id) for j in jobs)  # read back one image at a time
         else:
             results = (core.infer_image(job, predictor, cfg, save_maps=maps_writer(job) if maps_writer else None,

@@ -10,7 +10,7 @@ import typer
 
 from ..errors import ConfigError, FormatError
 from . import app
-from ._common import console, handle_errors, track, warn, warn_skips
+from ._common import console, handle_errors, hold_lock, shard_tag, track, warn, warn_skips
 from .models import parse_id_list
 
 
@@ -103,6 +103,7 @@ def render_gt_cmd(
         plan = plan_dataset(dataset, split, models_dir=models, delta=delta, pixel_convention=pixel_convention,
                             obj_coords=obj_coords, targets=targets, overwrite=overwrite, shard=shard_kn,
                             camera=camera, strict=strict)
+        hold_lock(dataset / f".{split}.render-gt{shard_tag(shard_kn)}.lock", f"split {split}")
         n = len(plan.jobs)
         for _ in track(run_dataset(plan, n_workers), f"completing {dataset / split}", total=n):
             pass
@@ -138,6 +139,7 @@ def render_gt_cmd(
                       clutter_per_image=_range(clutter, "--clutter", int), distance=_range(distance, "--distance"),
                       delta=delta, pixel_convention=pixel_convention, depth_noise=depth_noise)
     name = split or DEFAULT_SPLIT
+    hold_lock(out / f".{name}.render-gt{shard_tag(shard_kn)}.lock", f"split {name}")
     plan = plan_synthesis(models_dir, out, cfg, split=name, shard=shard_kn, overview=overview, overwrite=overwrite)
     n = len(plan.jobs)
     for _ in track(run_synthesis(plan, n_workers), f"rendering {out / name}", total=n):

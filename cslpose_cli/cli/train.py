@@ -13,7 +13,7 @@ from rich.table import Table
 
 from ..config import load_train_config
 from . import app
-from ._common import console, err_console, handle_errors, warn
+from ._common import console, err_console, handle_errors, hold_lock, warn
 
 
 @app.command("train")
@@ -71,6 +71,7 @@ def train_cmd(
     if is_detect_config(load_yaml(config)):
         return _train_detector(config, sets, resume)
     cfg = load_train_config(config, sets)
+    hold_lock(Path(cfg.out) / ".train.lock", "this run")
     from ..nn.train import train  # torch is imported only once the config is valid
     from ..validate import Validator, beaten_constant
 
@@ -113,8 +114,8 @@ def train_cmd(
     for r in results:
         if r.finished and beaten_constant(r.val) is False:
             warn(f"{r.name}: the held-out coordinate error is not below the best constant output's "
-                 f"({_val_text(r.val)}): the network has not learned yet; train longer (--resume cannot extend "
-                 "a finished run: start a new one with more steps or minutes)")
+                 f"({_val_text(r.val)}): the network has not learned yet; train longer (a run by steps: --resume "
+                 "--set train.finetune=MORE; a run by minutes: a new run folder with more minutes)")
 
 
 def _train_detector(config: Path, sets: list[str], resume: bool) -> None:
@@ -122,6 +123,7 @@ def _train_detector(config: Path, sets: list[str], resume: bool) -> None:
     from ..detect.config import load_detect_config
 
     cfg = load_detect_config(config, sets)
+    hold_lock(Path(cfg.out) / ".train.lock", "this run")
     from ..detect.train import train_detector
 
     columns = [TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),

@@ -25,6 +25,7 @@ from ..errors import FormatError
 from ..fileio import atomic_path
 from ..nn.curves import read_metrics
 from ..nn.data import make_loader
+from ..nn.run import load_torch_file
 from ..nn.loop import Job, Outcome, Progress, check_run_folder, lr_at, read_budgets, resolve_precision, \
     setup_distributed
 from .config import DetectRunConfig, detect_config_from_dict
@@ -83,13 +84,8 @@ def giou_loss(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 def read_detector_checkpoint(path: str | Path, map_location="cpu") -> dict:
     """Read and check a detector checkpoint; FormatError on a bad file."""
+    ckpt = load_torch_file(path, map_location)
     path = Path(path)
-    if not path.is_file():
-        raise FormatError("checkpoint not found", path=path)
-    try:
-        ckpt = torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as err:  # truncated or corrupt file
-        raise FormatError(f"cannot read checkpoint ({type(err).__name__}: {err})", path=path) from None
     if not isinstance(ckpt, dict) or ckpt.get("schema") != CHECKPOINT_SCHEMA:
         got = ckpt.get("schema") if isinstance(ckpt, dict) else type(ckpt).__name__
         raise FormatError(f"schema is {got!r}, expected {CHECKPOINT_SCHEMA!r}", path=path)

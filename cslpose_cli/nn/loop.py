@@ -31,7 +31,7 @@ import torch
 
 from ..config import to_dict
 from ..errors import ConfigError
-from ..fileio import write_text_atomic
+from ..fileio import append_record, write_text_atomic
 from .curves import read_metrics
 from .run import save_checkpoint
 
@@ -274,8 +274,7 @@ class Job:
 
     def _append_metrics(self, line: dict) -> None:
         self.metrics_file.parent.mkdir(parents=True, exist_ok=True)
-        with open(self.metrics_file, "a", encoding="utf-8") as f:
-            f.write(json.dumps(line) + "\n")
+        append_record(self.metrics_file, (json.dumps(line) + "\n").encode("utf-8"))
 
     def _run_validation(self, step: int) -> None:
         if not self.has_validation or not self.dist.main:
@@ -292,6 +291,26 @@ class Job:
         res["elapsed_s"] = round(elapsed + self.elapsed_before, 1)  # training wall time so far (resumed runs: summed)
         self.last_val = res
         self._append_metrics({"step": step, "val": res})
+
+    def _extends(self, ckpt: dict) -> bool:
+        """Whether resuming the finished checkpoint ``ckpt`` trains more: a run by steps whose
+        schedule grew (e.g. ``--set train.finetune=15`` after 10) goes on from its last step on the
+        new schedule. A changed schedule that cannot add steps is a ConfigError saying why."""
+        t, saved = self.cfg.train, ckpt.get("config", {}).get("train", {})
+        changed = [k for k in ("pretrain", "finetune", "minutes") if k in saved and saved[k] != getattr(t, k)]
+        if t.minutes > 0:
+            if changed:
+                raise ConfigError(f"this run is by minutes (train.minutes {t.minutes:g}) and finished: its step count "
+                                  f"was fixed when it started, so changing {', '.join('train.' + k for k in changed)} "
+                                  "adds nothing; start a new run folder to train longer", path=self.ckpt_file)
+            return False
+        total = self.plan()[1]
+        if total <= int(ckpt["total_steps"]):
+            return False
+        if not ckpt["optimizer"]:
+            raise ConfigError("this checkpoint has no optimizer state (a shipped network); it cannot be extended",
+                              path=self.ckpt_file)
+        return True
 
     def _measure_speed(self) -> tuple[float, float]:
         """Seconds per step of phase 1 and of phase 2, timed on a thrown-away copy of the network
@@ -347,7 +366,7 @@ class Job:
             vals = [r["val"] for r in read_metrics(self.metrics_file) if "val" in r and r["step"] <= step] \
                 if self.metrics_file.is_file() else []
             self.last_val = vals[-1] if vals else None
-            if ckpt.get("finished"):
+            if ckpt.get("finished") and not self._extends(ckpt):
                 return Outcome(step, int(ckpt["total_steps"]), True, self.last_val)
         if dist.main:
             truncate_metrics(self.metrics_file, step)

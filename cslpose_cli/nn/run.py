@@ -79,15 +79,27 @@ def read_run_info(run_dir: Path, schema: str, kind: str) -> dict:
     return info
 
 
-def read_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict:
-    """Read and check a checkpoint (schema string and keys). FormatError on a bad file."""
+def load_torch_file(path: str | Path, map_location: str | torch.device = "cpu") -> dict:
+    """``torch.load`` of a checkpoint (tensors and plain data only); FormatError saying what is wrong
+    with a missing, empty, cut-off or corrupt file."""
     path = Path(path)
     if not path.is_file():
         raise FormatError("checkpoint not found", path=path)
+    if path.stat().st_size == 0:
+        raise FormatError("the checkpoint is empty (0 bytes): a copy or a save that did not finish; copy it "
+                          "again, or train again", path=path)
     try:
-        ckpt = torch.load(path, map_location=map_location, weights_only=True)
+        return torch.load(path, map_location=map_location, weights_only=True)
     except Exception as err:  # truncated/corrupt zip, pickle errors
-        raise FormatError(f"cannot read checkpoint ({type(err).__name__}: {err})", path=path) from None
+        detail = f"{type(err).__name__}: {err}" if str(err) else type(err).__name__
+        raise FormatError(f"cannot read the checkpoint, the file is cut off or corrupt ({detail}); copy it "
+                          "again, or train again", path=path) from None
+
+
+def read_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict:
+    """Read and check a checkpoint (schema string and keys). FormatError on a bad file."""
+    ckpt = load_torch_file(path, map_location)
+    path = Path(path)
     if not isinstance(ckpt, dict) or ckpt.get("schema") != CHECKPOINT_SCHEMA:
         got = ckpt.get("schema") if isinstance(ckpt, dict) else type(ckpt).__name__
         raise FormatError(f"schema is {got!r}, expected {CHECKPOINT_SCHEMA!r}", path=path)
