@@ -60,13 +60,12 @@ def _one_line_error(proc, *parts: str) -> None:
 
 def test_a_second_infer_on_the_same_output_stops_at_once_and_the_first_is_unharmed(rendered8, tmp_path):
     dets = tmp_path / "dets.json"
-    bop.write_detections(dets, [d for k in range(6) for d in gt_detections(rendered8, "train_synth", jitter=0.02,
+    bop.write_detections(dets, [d for k in range(4) for d in gt_detections(rendered8, "train_synth", jitter=0.02,
                                                                                seed=k)])
     out = tmp_path / "out"
     first = subprocess.Popen(_infer(rendered8, dets, out), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                              env=ENV)
     _wait_for(out, "*.progress.jsonl", first)
-    t0 = time.monotonic()
     second = subprocess.run(_infer(rendered8, dets, out), capture_output=True, text=True, env=ENV)
     _one_line_error(second, f"another cslpose process (PID {first.pid})", str(out), "rerun the same command")
     assert first.poll() is None, "the first run ended before the second was refused: give it more work"
@@ -79,7 +78,6 @@ def test_a_second_infer_on_the_same_output_stops_at_once_and_the_first_is_unharm
     rerun = subprocess.run(_infer(rendered8, dets, out), capture_output=True, text=True, env=ENV)
     assert rerun.returncode == 0, rerun.stderr
     assert _rows(csv) == reference and len(reference) > 8
-    assert time.monotonic() - t0 > 0  # (the refusal came before the first run's end, checked above)
 
 
 def test_render_gt_locks_its_split_per_shard(tmp_path):

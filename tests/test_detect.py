@@ -324,7 +324,7 @@ def test_bad_run_and_category_are_one_line_errors(data, det_run, cli, tmp_path):
     ck = broken / "detector" / "checkpoint.pt"
     ck.write_bytes(ck.read_bytes()[: 1000])
     proc = cli("detect", img, "--model", broken, "--out", tmp_path / "x.json")
-    assert proc.returncode == 1 and "cannot read checkpoint" in proc.stderr and "Traceback" not in proc.stderr
+    assert proc.returncode == 1 and "cannot read the checkpoint" in proc.stderr and "Traceback" not in proc.stderr
     from cslpose_cli.demo import SHIPPED_RUN
 
     proc = cli("detect", img, "--model", SHIPPED_RUN)
