@@ -7,7 +7,6 @@ from __future__ import annotations
 import contextlib
 import errno
 import os
-import socket
 import tempfile
 from pathlib import Path
 from typing import Iterator
@@ -115,7 +114,7 @@ def output_lock(lock_path: str | os.PathLike, what: str) -> Iterator[None]:
     import fcntl
 
     lock_path = Path(lock_path)
-    me = f"{os.getpid()}@{socket.gethostname()}"
+    me = f"{os.getpid()}@{os.uname().nodename}"
     try:
         lock_path.parent.mkdir(parents=True, exist_ok=True)
         while True:
@@ -163,7 +162,7 @@ def _holder(fd: int) -> str:
 def _alive(holder: str) -> bool:
     """Whether the PID@HOST of a lock file names a live process (True for another host: unknowable)."""
     pid, _, host = holder.partition("@")
-    if host and host != socket.gethostname():
+    if host and host != os.uname().nodename:
         return True
     try:
         os.kill(int(pid), 0)
@@ -178,6 +177,6 @@ def _alive(holder: str) -> bool:
 
 def _busy(lock_path: Path, what: str, holder: str) -> BusyError:
     pid, _, host = holder.partition("@")
-    who = f"PID {pid}" + (f" on {host}" if host and host != socket.gethostname() else "") if pid else "a process"
+    who = f"PID {pid}" + (f" on {host}" if host and host != os.uname().nodename else "") if pid else "a process"
     return BusyError(f"another cslpose process ({who}) is writing {what} here; wait for it to end (or stop it), then "
                      f"rerun the same command to resume (lock: {lock_path.name})", path=lock_path.parent)

@@ -128,7 +128,8 @@ def _train_detector(config: Path, sets: list[str], resume: bool) -> None:
 
     columns = [TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
                TimeElapsedColumn(), TimeRemainingColumn()]
-    with Progress(*columns, console=err_console, disable=not sys.stderr.isatty()) as bar:
+    main = int(os.environ.get("RANK", "0")) == 0
+    with Progress(*columns, console=err_console, disable=not (main and sys.stderr.isatty())) as bar:
         task: list[int] = []
 
         def progress(ev: dict) -> None:
@@ -140,6 +141,8 @@ def _train_detector(config: Path, sets: list[str], resume: bool) -> None:
             bar.update(task[0], completed=ev["step"], total=ev["total"], info=info)
 
         res = train_detector(cfg, resume=resume, progress=progress)
+    if not main:
+        return  # under torchrun the main process reports
     val = f", held-out AP {res.val['AP']:.3f}, AP50 {res.val['AP50']:.3f}" if res.val and "AP" in res.val else ""
     console.print(f"detector: step {res.step}/{res.total_steps} ({'done' if res.finished else 'stopped'}){val} "
                   f"-> {cfg.out}", highlight=False)

@@ -13,6 +13,7 @@ Run folder (``cfg.out``), laid out as a pose run::
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -226,6 +227,8 @@ def train_detector(cfg: DetectRunConfig, *, resume: bool = False, progress: Prog
     try:
         if cfg.train.threads > 0:
             torch.set_num_threads(cfg.train.threads)
+        elif dist.world > 1 and dist.device.type == "cpu":  # as the pose networks: the cores shared by the ranks
+            torch.set_num_threads(max(1, (os.cpu_count() or 1) // dist.world))
         out = Path(cfg.out)
         holdout = cfg.val.holdout if cfg.val.every > 0 and not cfg.val.split else 0.0
         train_items = index_images(cfg.data, holdout=holdout, part="train" if holdout else "all")
@@ -242,6 +245,8 @@ def train_detector(cfg: DetectRunConfig, *, resume: bool = False, progress: Prog
                               path=Path(cfg.data.dataset) / cfg.data.split)
         saved = out / "config.yaml"
         check_run_folder(out, cfg, resume, RESUMABLE_CHANGES)
+        if dist.world > 1:
+            torch.distributed.barrier()  # every rank has checked the folder before rank 0 writes to it
         job = DetectorJob(cfg, dist, train_items, val_items, categories, resolve_precision(cfg.train.precision,
                                                                                             dist.device), progress)
         budgets = read_budgets(out) if resume else {}
@@ -259,6 +264,8 @@ def train_detector(cfg: DetectRunConfig, *, resume: bool = False, progress: Prog
             if not saved.is_file():
                 save_config(cfg, saved)
             write_info()
+        if dist.world > 1:
+            torch.distributed.barrier()
 
         def record(budget: dict) -> None:
             info["networks"][0]["budget"] = budget
