@@ -4,7 +4,8 @@ On the built-in T-LESS-like objects 1 (continuous), 2 (2-fold) and 4 (4-fold), t
 three object-coordinate baselines (plain, pmos, imos) with the same data, network, recipe
 (`configs/cpu.yaml`, with `train.method` set per method) and wall-time budget (`--minutes`,
 the step count fixed from the measured speed), estimates poses for the same detections (GT visible
-boxes with a 5 % jitter) from RGB and from RGB-D (depth fusion), scores them with `cslpose eval`,
+boxes with a 5 % jitter) from RGB and from RGB-D (depth fusion), each as first measured and with
+infer's refinement (verified hypotheses; with depth also ICP), scores them with `cslpose eval`,
 and writes `docs/results/sixdof.md` and `docs/results/sixdof.json`.
 
 Runnable in parts and resumable: every step is a `cslpose` command whose output is kept; a rerun
@@ -37,7 +38,12 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 METHODS = ("csl", "plain", "pmos", "imos")
-INPUTS = ("rgb", "rgbd")
+#: input -> (label, `cslpose infer` options). rgb and rgbd are the comparison as first measured (no
+#: refinement, one pose hypothesis, the detection score); the refined ones are infer's defaults.
+INPUTS = {"rgb": ("RGB", ["--refine", "none", "--hypotheses", "1", "--score", "det"]),
+          "rgbd": ("RGB-D", ["--use-depth", "--refine", "none", "--hypotheses", "1", "--score", "det"]),
+          "rgb-verified": ("RGB, verified hypotheses", []),
+          "rgbd-icp": ("RGB-D, ICP + verified hypotheses", ["--use-depth"])}
 #: Everything after this line of an existing report is kept when the report is rewritten.
 ANALYSIS_MARK = "<!-- analysis: written by hand, kept when the report is rewritten -->"
 
@@ -159,6 +165,8 @@ def main() -> None:
         args.parallel = 1 if torch.cuda.is_available() else 2
     methods = [m for m in args.methods.split(",") if m]
     inputs = [i for i in args.inputs.split(",") if i]
+    if set(inputs) - set(INPUTS):
+        ap.error(f"--inputs: unknown {sorted(set(inputs) - set(INPUTS))} (known: {', '.join(INPUTS)})")
     budgets = [float(b) for b in args.budgets.split(",") if b]
     extra = [float(b) for b in args.csl_budgets.split(",") if b] if "csl" in methods else []
     work, data = args.work.resolve(), args.work.resolve() / "data"
@@ -174,7 +182,7 @@ def main() -> None:
         for m, b in runs:
             for inp in inputs:
                 infer_and_score(run_dir(work, m, b), data, work / "results" / f"{m}-{b:g}min-{inp}",
-                                f"{m}{b:g}min{'-rgbd' if inp == 'rgbd' else ''}", inp, log)
+                                f"{m}{b:g}min{'' if inp == 'rgb' else '-' + inp.replace('-', '')}", inp, log)
     write_report(args, work, log, runs)
 
 
@@ -184,7 +192,7 @@ def infer_and_score(run: Path, data: Path, res: Path, name: str, inp: str, log: 
     csv = res / f"{name}_data-test.csv"
     if not csv.exists():
         cslpose("infer", "--dataset", data, "--split", "test", "--detections", data / "dets.json", "--model", run,
-                "--out", res, "--name", name, *(["--use-depth"] if inp == "rgbd" else []), log=log)
+                "--out", res, "--name", name, *INPUTS[inp][1], log=log)
     if not (res / f"{csv.stem}_scores_bop19.json").exists():
         cslpose("eval", csv, "--dataset", data, "--split", "test", "--out", res, log=log)
 
@@ -268,8 +276,8 @@ def write_report(args, work: Path, log: Path, runs) -> None:
     head = ["method", "input", "minutes", "steps", "AR", "AR_VSD", "AR_MSSD", "AR_MSPD", "AR discrete",
             "AR continuous", "held-out coord / const", "held-out seg IoU"]
     table = [_row(head), _row(["---"] * len(head))]
-    for r in sorted(rows, key=lambda r: (r["minutes"], METHODS.index(r["method"]), r["input"])):
-        table.append(_row([r["method"], "RGB-D" if r["input"] == "rgbd" else "RGB", f"{r['minutes']:g}", r["steps"],
+    for r in sorted(rows, key=lambda r: (r["minutes"], METHODS.index(r["method"]), list(INPUTS).index(r["input"]))):
+        table.append(_row([r["method"], INPUTS[r["input"]][0], f"{r['minutes']:g}", r["steps"],
                            *(f"{r[k]:.3f}" for k in ("AR", "AR_VSD", "AR_MSSD", "AR_MSPD", "AR_discrete",
                                                       "AR_continuous")),
                            r["val_star_or_xyz_ratio"], r["val_seg_iou"]]))

@@ -166,11 +166,9 @@ def _alive(holder: str) -> bool:
         return True
     try:
         os.kill(int(pid), 0)
-    except ValueError:
+    except (ValueError, ProcessLookupError):
         return False
-    except ProcessLookupError:
-        return False
-    except PermissionError:
+    except PermissionError:  # alive, another user's
         return True
     return True
 

@@ -411,14 +411,6 @@ def top_detections(detections: list[bop.Detection], n: int | None) -> list[tuple
     return [(i, d) for i, d in enumerate(detections) if i in keep]
 
 
-def crowded_images(detections: list[bop.Detection], limit: int = CROWDED_IMAGE) -> dict[tuple[int, int], int]:
-    """(scene_id, im_id) -> number of detections, for the images with more than ``limit``."""
-    counts: dict[tuple[int, int], int] = {}
-    for d in detections:
-        counts[(d.scene_id, d.im_id)] = counts.get((d.scene_id, d.im_id), 0) + 1
-    return {k: v for k, v in counts.items() if v > limit}
-
-
 def check_detection(det: bop.Detection, width: int, height: int) -> str | None:
     """A reason to skip a detection whose box is unusable, else None."""
     x, y, w, h = det.bbox

@@ -6,8 +6,8 @@ one line per finished image ``{"scene_id", "im_id", "estimates": [...], "skipped
 poses.json forms, appended and flushed as each image finishes. An image with more than
 :data:`PART_SIZE` detections also gets a line per finished part of its detections (``"part": true``,
 ``"seconds"``, ``"det_indices"``), so an interrupt loses at most one part. A run that finds the file
-with its own KEY takes those images (and parts) as done; a torn last line (a kill in the middle of a write) is ignored,
-and a file with another KEY is started afresh. The infer command deletes the file once its outputs
+with its own KEY takes those images (and parts) as done; a torn last line (a kill in the middle of
+a write) is ignored, and a file with another KEY is started afresh. The infer command deletes the file once its outputs
 are written. Estimates round-trip exactly (floats as JSON's shortest repr), so a resumed run writes
 the results of an uninterrupted one, apart from the time column.
 """
@@ -120,7 +120,9 @@ class ProgressLog:
         for offset in self._parts.pop(key, []):
             row = self._read(offset)
             e, s = _results(row)
-            ests, skips, seconds = ests + e, skips + s, seconds + float(row["seconds"])
+            ests.extend(e)
+            skips.extend(s)
+            seconds += float(row["seconds"])
             done.update(row["det_indices"])
         todo = [(k, d) for k, d in job.detections if k not in done]
         for i in range(0, len(todo), part):
@@ -132,7 +134,9 @@ class ProgressLog:
                    "det_indices": [k for k, _ in chunk], "estimates": [x.as_dict() for x in e],
                    "skipped": [x.as_dict() for x in s]}
             append_record(self.path, (json.dumps(row) + "\n").encode("utf-8"))
-            ests, skips, seconds = ests + e, skips + s, seconds + dt
+            ests.extend(e)
+            skips.extend(s)
+            seconds += dt
             done.update(k for k, _ in chunk)
             if on_part is not None:
                 on_part(len(done), len(job.detections))
