@@ -30,16 +30,22 @@ PathLike = str | Path
 # Small validation helpers
 
 
-def _load_json(path: PathLike) -> Any:
-    path = Path(path)
+def _read_text(path: Path) -> str:
+    """A UTF-8 text file, with or without a BOM (spreadsheet programs write one); FormatError when
+    it is missing or unreadable."""
     try:
-        text = path.read_text(encoding="utf-8-sig")
+        return path.read_text(encoding="utf-8-sig")
     except FileNotFoundError:
         raise FormatError("file not found", path=path) from None
     except OSError as err:
         raise FormatError(f"cannot read ({err.strerror})", path=path) from None
     except UnicodeDecodeError as err:
         raise FormatError(f"not UTF-8 text (byte {err.start})", path=path) from None
+
+
+def _load_json(path: PathLike) -> Any:
+    path = Path(path)
+    text = _read_text(path)
     try:
         return json.loads(text)
     except json.JSONDecodeError as err:
@@ -468,14 +474,7 @@ def read_results(path: PathLike, *, check_rotations: bool = True) -> list[PoseEs
     carry the same time. Errors name the line number (1-based, the header is line 1).
     """
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8-sig")  # -sig: a BOM, as spreadsheet programs write, is dropped
-    except FileNotFoundError:
-        raise FormatError("file not found", path=path) from None
-    except OSError as err:
-        raise FormatError(f"cannot read ({err.strerror})", path=path) from None
-    except UnicodeDecodeError as err:
-        raise FormatError(f"not UTF-8 text (byte {err.start})", path=path) from None
+    text = _read_text(path)
     if not text.strip():
         raise FormatError(f"the file is empty, without even the header line {RESULTS_HEADER} (a results file "
                           "with no estimates has it); did the step that wrote it fail?", path=path)

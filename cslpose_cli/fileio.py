@@ -43,12 +43,17 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
 def write_error(path: str | os.PathLike, err: OSError | None = None) -> WriteError:
     """The one-line error for a failed write of ``path``: ``err`` the OSError, or None when a writer
     only reported failure (OpenCV's imwrite), in which case a nearly full disk is taken as the cause."""
-    full = err.errno in (errno.ENOSPC, errno.EDQUOT) if err is not None else _nearly_full(Path(path).parent)
+    full = disk_full(err) if err is not None else _nearly_full(Path(path).parent)
     if full:
         return WriteError(f"no space left on device while writing {path}; free space and rerun the same command "
                           "to resume")
     why = f"{err.strerror or err}" if err is not None else "the writer failed"
     return WriteError(f"cannot write {path} ({why}); fix that and rerun the same command to resume")
+
+
+def disk_full(err: OSError) -> bool:
+    """Whether an OSError says the disk (or the user's quota) is full."""
+    return err.errno in (errno.ENOSPC, errno.EDQUOT)
 
 
 def _nearly_full(folder: Path, margin: int = 1 << 20) -> bool:

@@ -548,6 +548,12 @@ def read_job_images(job: ImageJob) -> tuple[np.ndarray, np.ndarray | None]:
     return gray, depth
 
 
+def detector_time(detections: list[tuple[int, bop.Detection]]) -> float:
+    """The detector's own time of an image (s; the detections carry it, 0 when unknown): BOP
+    counts it in the image's time."""
+    return max((det.time for _, det in detections if det.time >= 0), default=0.0)
+
+
 def infer_image(job: ImageJob, predictor: NetworkPredictor, cfg: InferConfig, *,
                 save_maps: Callable[[int, bop.Detection, dict, np.ndarray], None] | None = None,
                 skip_unreadable: bool = False,
@@ -604,8 +610,7 @@ def infer_image(job: ImageJob, predictor: NetworkPredictor, cfg: InferConfig, *,
             tm = {"crop": (t1 - t0) / len(batch), "network": (t2 - t1) / len(batch), **dec.timings}
             estimates.append(_estimate(job.scene_id, job.im_id, det.obj_id, k, det.score, dec, cfg, tm))
     elapsed = time.perf_counter() - t_start
-    det_times = [det.time for _, det in job.detections if det.time >= 0]
-    total = elapsed + (max(det_times) if det_times else 0.0)
+    total = elapsed + detector_time(job.detections)
     for e in estimates:
         e.time = total
     return estimates, skips
@@ -754,7 +759,7 @@ class ResultsWriter:
 
         self.csv_path, self.poses_path = Path(csv_path), Path(poses_path)
         self._files = []
-        try:
+        with self._writing():
             self.csv_path.parent.mkdir(parents=True, exist_ok=True)
             for final in (self.csv_path, self.poses_path):
                 fd, tmp = tempfile.mkstemp(prefix=f".{final.stem}.", suffix=".tmp", dir=final.parent)
@@ -762,38 +767,38 @@ class ResultsWriter:
             self._csv, self._poses = self._files[0][0], self._files[1][0]
             self._csv.write(bop.RESULTS_HEADER + "\n")
             self._poses.write('{"schema": "cslpose.poses/1", "estimates": [\n')
-        except OSError as err:
-            self.abort()
-            raise write_error(self.csv_path, err) from None
         self.count, self.skips, self.kept = 0, [], [] if keep else None
         self.timing_sums: dict[str, list[float]] = {}  # stage -> [sum s, count]
 
     def add(self, ests: list[Estimate], skips: list[Skip]) -> None:
         """One image's estimates (any order: written sorted by obj_id, then score high to low) and
         skips. A failed write (e.g. a full disk) removes the temporary files and raises WriteError."""
+        with self._writing():
+            ests = sorted(ests, key=lambda e: (e.scene_id, e.im_id, e.obj_id, -e.score))
+            rows = [bop.PoseEstimate(e.scene_id, e.im_id, e.obj_id, e.score, e.R, e.t, e.time) for e in ests]
+            self._csv.write(bop.format_results(rows, header=False))
+            for e in ests:
+                self._poses.write(("" if self.count == 0 else ",\n") + json.dumps(e.as_dict()))
+                self.count += 1
+                for k, v in e.timings.items():
+                    acc = self.timing_sums.setdefault(k, [0.0, 0])
+                    acc[0] += v
+                    acc[1] += 1
+            self.skips += skips
+            if self.kept is not None:
+                self.kept += ests
+
+    @contextlib.contextmanager
+    def _writing(self):
+        """An OSError in the block removes the temporary files and becomes a WriteError."""
         try:
-            self._add(ests, skips)
+            yield
         except OSError as err:
             self.abort()
             raise write_error(self.csv_path, err) from None
 
-    def _add(self, ests: list[Estimate], skips: list[Skip]) -> None:
-        ests = sorted(ests, key=lambda e: (e.scene_id, e.im_id, e.obj_id, -e.score))
-        self._csv.write(bop.format_results([bop.PoseEstimate(e.scene_id, e.im_id, e.obj_id, e.score, e.R, e.t, e.time)
-                                            for e in ests], header=False))
-        for e in ests:
-            self._poses.write(("" if self.count == 0 else ",\n") + json.dumps(e.as_dict()))
-            self.count += 1
-            for k, v in e.timings.items():
-                acc = self.timing_sums.setdefault(k, [0.0, 0])
-                acc[0] += v
-                acc[1] += 1
-        self.skips += skips
-        if self.kept is not None:
-            self.kept += ests
-
     def commit(self) -> None:
-        try:
+        with self._writing():
             self._poses.write("\n], \"skipped\": [\n" + ",\n".join(json.dumps(s.as_dict()) for s in self.skips)
                               + "\n]}\n")
             for f, _, _ in self._files:
@@ -801,9 +806,6 @@ class ResultsWriter:
             for _, tmp, final in self._files:
                 os.chmod(tmp, file_mode())
                 os.replace(tmp, final)
-        except OSError as err:
-            self.abort()
-            raise write_error(self.csv_path, err) from None
 
     def abort(self) -> None:
         for f, tmp, _ in self._files:

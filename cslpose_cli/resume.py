@@ -25,7 +25,7 @@ from typing import Callable
 import numpy as np
 
 from .fileio import append_record, write_text_atomic
-from .infer import Estimate, ImageJob, Skip
+from .infer import Estimate, ImageJob, Skip, detector_time
 
 SCHEMA = "cslpose.infer-progress/1"
 #: Detections of one image above which it is inferred and recorded in parts of this many.
@@ -140,9 +140,8 @@ class ProgressLog:
             done.update(k for k, _ in chunk)
             if on_part is not None:
                 on_part(len(done), len(job.detections))
-        det_times = [d.time for _, d in job.detections if d.time >= 0]
         for e in ests:
-            e.time = seconds + (max(det_times) if det_times else 0.0)
+            e.time = seconds + detector_time(job.detections)
         self.record(job.scene_id, job.im_id, ests, skips)
 
     def _read(self, offset: int) -> dict:

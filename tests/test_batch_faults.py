@@ -192,6 +192,12 @@ def _small_filesystem(tmp_path: Path, script: str) -> subprocess.CompletedProces
                           cwd=tmp_path, timeout=900)
 
 
+def _outcome(folder: Path, name: str) -> subprocess.CompletedProcess:
+    """A command's exit code and output, as the script of :func:`_small_filesystem` saved them."""
+    return subprocess.CompletedProcess([], int((folder / f"{name}.rc").read_text()),
+                                       (folder / f"{name}.out").read_text(), (folder / f"{name}.err").read_text())
+
+
 def test_infer_on_a_full_disk_stops_in_one_line_and_resumes(rendered8, tmp_path):
     dets = tmp_path / "dets.json"
     bop.write_detections(dets, [d for k in range(3) for d in gt_detections(rendered8, "train_synth", jitter=0.02,
@@ -209,8 +215,7 @@ def test_infer_on_a_full_disk_stops_in_one_line_and_resumes(rendered8, tmp_path)
         cp -r "$MNT/out" after
     """)
     assert proc.returncode == 0, proc.stderr
-    first = subprocess.CompletedProcess([], int((tmp_path / "first.rc").read_text()),
-                                        (tmp_path / "first.out").read_text(), (tmp_path / "first.err").read_text())
+    first = _outcome(tmp_path, "first")
     _one_line_error(first, "no space left on device while writing", "free space and rerun the same command")
     lines = (tmp_path / "progress.jsonl").read_bytes().splitlines(keepends=True)
     assert all(line.endswith(b"\n") and json.loads(line) for line in lines)  # none torn
@@ -236,8 +241,7 @@ def test_encode_on_a_full_disk_stops_in_one_line_and_resumes(rendered8, tmp_path
         cp -r "$MNT/ds" after
     """)
     assert proc.returncode == 0, proc.stderr
-    first = subprocess.CompletedProcess([], int((tmp_path / "first.rc").read_text()),
-                                        (tmp_path / "first.out").read_text(), (tmp_path / "first.err").read_text())
+    first = _outcome(tmp_path, "first")
     _one_line_error(first, "no space left on device while writing", ".npz")
     assert (tmp_path / "leftovers.txt").read_text() == ""  # no temporary file left behind
     assert 0 < int((tmp_path / "first.count").read_text()) < len(want)

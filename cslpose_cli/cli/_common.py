@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import contextlib
 import contextvars
-import errno
 import functools
 import os
 import sys
@@ -56,10 +55,15 @@ def handle_errors(func: F) -> F:
 
 
 def _os_error_line(err: OSError) -> str:
+    from ..fileio import disk_full, write_error
+
     where = err.filename if err.filename is not None else "an output"
-    if err.errno in (errno.ENOSPC, errno.EDQUOT):
-        return f"no space left on device while writing {where}; free space and rerun the same command to resume"
-    return f"{where}: {err.strerror or err}"
+    return str(write_error(where, err)) if disk_full(err) else f"{where}: {err.strerror or err}"
+
+
+def main_process() -> bool:
+    """False in the ranks other than 0 of a torchrun job (they write and report nothing)."""
+    return int(os.environ.get("RANK", "0")) == 0
 
 
 def hold_lock(lock_path: Path, what: str) -> None:
@@ -70,7 +74,7 @@ def hold_lock(lock_path: Path, what: str) -> None:
 
     stack, held = _locks.get()
     key = os.path.abspath(lock_path)
-    if int(os.environ.get("RANK", "0")) == 0 and key not in held:
+    if main_process() and key not in held:
         stack.enter_context(output_lock(lock_path, what))
         held.add(key)
 

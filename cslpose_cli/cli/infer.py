@@ -113,9 +113,6 @@ def infer_cmd(
         results = track(core.infer_from_maps(from_maps, dataset, split, cfg, use_depth=use_depth, shard=shard_kn,
                                              clouds=clouds), "decoding maps")
         stem = core.results_name(dataset, split, name)[:-4]
-        if shard_kn is not None:
-            stem += f"_shard{shard_kn[0]}of{shard_kn[1]}"
-        hold_lock(out / f".{stem}.lock", "these results")
     else:
         if (detections is None) == (detector is None):
             raise FormatError("give --detections DETS.json (BOP default-detection JSON) or --detector DET_RUN")
@@ -146,9 +143,10 @@ def infer_cmd(
             warn(f"{len(crowded)} image(s) with more than {core.CROWDED_IMAGE} detections (scene {top.scene_id} image "
                  f"{top.im_id}: {len(top.detections)}); BOP's default detections carry at most a few hundred per "
                  "image: --max-detections N keeps the N best per image and object")
-        if shard_kn is not None:
-            stem += f"_shard{shard_kn[0]}of{shard_kn[1]}"
-        hold_lock(out / f".{stem}.lock", "these results")
+    if shard_kn is not None:
+        stem += f"_shard{shard_kn[0]}of{shard_kn[1]}"
+    hold_lock(out / f".{stem}.lock", "these results")  # before the network loads: a second process stops at once
+    if from_maps is None:
         if detections is not None:  # after the cheap checks
             predictor = core.NetworkPredictor(model, onnx=onnx, device=device, threads=threads)
         maps_writer = _maps_writer(out / "maps" / split, predictor) if save_maps else None

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import sys
 from pathlib import Path
 from typing import List, Optional
@@ -13,7 +12,7 @@ from rich.table import Table
 
 from ..config import load_train_config
 from . import app
-from ._common import console, err_console, handle_errors, hold_lock, warn
+from ._common import console, err_console, handle_errors, hold_lock, main_process, warn
 
 
 @app.command("train")
@@ -76,7 +75,7 @@ def train_cmd(
     from ..validate import Validator, beaten_constant
 
     validator = Validator(cfg) if cfg.val.every > 0 else None
-    main = int(os.environ.get("RANK", "0")) == 0
+    main = main_process()
     columns = [TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
                TimeElapsedColumn(), TimeRemainingColumn()]
     tasks: dict[str, int] = {}
@@ -128,7 +127,7 @@ def _train_detector(config: Path, sets: list[str], resume: bool) -> None:
 
     columns = [TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
                TimeElapsedColumn(), TimeRemainingColumn()]
-    main = int(os.environ.get("RANK", "0")) == 0
+    main = main_process()
     with Progress(*columns, console=err_console, disable=not (main and sys.stderr.isatty())) as bar:
         task: list[int] = []
 

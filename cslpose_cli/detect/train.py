@@ -23,7 +23,7 @@ from torch.nn import functional as F
 from .. import bop
 from ..config import load_yaml, save_config
 from ..errors import FormatError
-from ..fileio import atomic_path
+from ..fileio import atomic_path, write_text_atomic
 from ..nn.curves import read_metrics
 from ..nn.data import make_loader
 from ..nn.run import load_torch_file
@@ -256,8 +256,7 @@ def train_detector(cfg: DetectRunConfig, *, resume: bool = False, progress: Prog
 
         def write_info() -> None:
             if dist.main:
-                with atomic_path(out / "run.json") as tmp:
-                    tmp.write_text(json.dumps(info, indent=2), encoding="utf-8")
+                write_text_atomic(out / "run.json", json.dumps(info, indent=2))
 
         if dist.main:
             out.mkdir(parents=True, exist_ok=True)

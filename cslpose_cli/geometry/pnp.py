@@ -163,7 +163,7 @@ class RefinedPose:
     iterations: int
 
 
-def _so3_exp(w: np.ndarray) -> np.ndarray:
+def so3_exp(w: np.ndarray) -> np.ndarray:
     theta = float(np.linalg.norm(w))
     Wx = np.array([[0.0, -w[2], w[1]], [w[2], 0.0, -w[0]], [-w[1], w[0], 0.0]])
     if theta < 1e-12:
@@ -258,7 +258,7 @@ def refine_pose(points_obj: np.ndarray, uv: np.ndarray, K: np.ndarray, R0: np.nd
             step = -np.linalg.solve(A, g)
         except np.linalg.LinAlgError:
             raise GeometryError("the pose refinement is singular (degenerate correspondences)") from None
-        dR = _so3_exp(step[:3])
+        dR = so3_exp(step[:3])
         R_new, t_new = dR @ R, dR @ t + step[3:]
         if np.any((P @ R_new.T + t_new)[:, 2] <= 0):
             lam *= 10

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..errors import GeometryError
-from .pnp import _so3_exp, point_jacobian
+from .pnp import point_jacobian, so3_exp
 
 
 @dataclass
@@ -212,7 +212,7 @@ def icp(cloud: SurfaceCloud, R0: np.ndarray, t0: np.ndarray, x_cam: np.ndarray, 
                 step = -np.linalg.solve(H, g)
             except np.linalg.LinAlgError:
                 break
-            dR = _so3_exp(step[:3])
+            dR = so3_exp(step[:3])
             R, t = dR @ R, dR @ t + step[3:]
             its += 1
             if np.linalg.norm(step[:3]) < 1e-5 and np.linalg.norm(step[3:]) < 1e-3:
