@@ -50,6 +50,7 @@ train:
   threads: 0                 # torch threads (0 = torch's default: all cores)
   log_every: 10              # steps between metrics lines
   checkpoint_every: 250      # steps between checkpoints
+  deterministic: true        # deterministic cuDNN kernels (reproducible on a GPU; a little slower)
 val:
   every: 1000                # steps between held-out COCO AP validations (0 = none)
   split: ""                  # validation split; empty = the last images of each training scene

@@ -113,12 +113,15 @@ class LossConfig:
     info_eps: float = _f(1e-4, lo=0.0, lo_open=True, help="added to the information (Omega + eps I)")
 
 
+# ------------------------------------------------------------------------------------------------
+# Keys every training task shares (the pose networks here, the detector in detect/config.py): the
+# training engine (cslpose_cli.training) reads these.
+
+
 @dataclass
-class TrainConfig:
-    method: Literal["csl", "plain", "pmos", "imos"] = _f("csl", help="csl or an object-coordinate baseline")
-    share_objects: bool = _f(False, help="one network for all objects (default: one per object, as the paper)")
-    init: str = _f("scratch", help="start weights: scratch (random), trunk (the pretrained trunk that ships with "
-                   "cslpose) or a PATH (a trunk folder, a run folder or checkpoint.pt); the output layers start fresh")
+class ScheduleConfig:
+    """The optimisation schedule and where it runs (the ``train`` keys of every task)."""
+
     batch_size: int = _f(16, lo=1, help="images per step and process")
     lr: float = _f(1e-4, lo=0.0, lo_open=True)
     lr_schedule: Literal["constant", "cosine"] = _f(
@@ -127,30 +130,62 @@ class TrainConfig:
     warmup_steps: int = _f(0, lo=0, help="steps of linear lr warm-up from lr / warmup_steps to lr")
     decay_start: float = _f(0.0, lo=0.0, hi=1.0, help="fraction of the steps after which the cosine decay starts")
     minutes: float = _f(0.0, lo=0.0, help="train for this many minutes (the step count is fixed from the speed "
-                        "of the first steps); 0 = pretrain + finetune as given")
+                        "of the first steps and kept on --resume); 0 = the steps the config gives")
     precision: Literal["auto", "fp32", "bf16"] = _f(
-        "fp32", help="bf16 autocast (the coordinate and seg outputs stay fp32); auto = bf16 where the CPU or GPU has it")
+        "fp32", help="bf16 autocast of the forward (the pose networks' coordinate and seg outputs stay fp32); "
+        "auto = bf16 where the CPU or GPU has it natively")
+    seed: int = _f(0, lo=0)
+    device: str = _f("auto", help="auto (CUDA when present), cpu, cuda, cuda:N")
+    threads: int = _f(0, lo=0, help="torch CPU threads per process (0 = torch's default; under torchrun the "
+                      "cores are shared by the processes)")
+    log_every: int = _f(10, lo=1, help="steps between metrics.jsonl lines")
+    checkpoint_every: int = _f(500, lo=1, help="steps between checkpoints (also one at the end)")
+    deterministic: bool = _f(True, help="deterministic kernels (cuDNN) for reproducible runs")
+
+    def check(self, path: str | None = None) -> None:
+        """The rules of the shared keys across fields; raises ConfigError."""
+        dev = self.device
+        if not (dev in ("auto", "cpu", "cuda") or (dev.startswith("cuda:") and dev[5:].isdigit())):
+            raise ConfigError(f"train.device must be auto, cpu, cuda or cuda:N, got {dev!r}", path=path)
+
+
+@dataclass
+class ValSchedule:
+    """When and on what a held-out validation runs (the ``val`` keys of every task): at step 0,
+    every ``every`` steps and at the end."""
+
+    every: int = _f(0, lo=0, help="steps between validations; 0 = no validation")
+    split: str = _f("", help="split to validate on (prepared like data.split); empty = held-out images of data.split")
+    holdout: float = _f(0.1, lo=0.0, hi=0.9, help="with split empty: this fraction of each scene's images (the "
+                        "last ones) is held out of training")
+
+
+def default(cls: type, name: str, value: Any) -> Any:
+    """The field ``name`` of the config class ``cls`` with another default (same range and help), for
+    a subclass: ``lr: float = default(ScheduleConfig, "lr", 5e-3)``."""
+    return field(default=value, metadata=cls.__dataclass_fields__[name].metadata)
+
+
+@dataclass
+class TrainConfig(ScheduleConfig):
+    """The pose networks' ``train`` section: the shared schedule and what the networks learn."""
+
+    method: Literal["csl", "plain", "pmos", "imos"] = _f("csl", help="csl or an object-coordinate baseline")
+    share_objects: bool = _f(False, help="one network for all objects (default: one per object, as the paper)")
+    init: str = _f("scratch", help="start weights: scratch (random), trunk (the pretrained trunk that ships with "
+                   "cslpose) or a PATH (a trunk folder, a run folder or checkpoint.pt); the output layers start fresh")
     amsgrad: bool = _f(True)
     unit: Literal["steps", "epochs"] = _f("epochs", help="unit of pretrain and finetune")
     pretrain: float = _f(2.0, lo=0.0, help="phase 1: segmentation + coordinates")
     finetune: float = _f(10.0, lo=0.0, help="phase 2: + uncertainty NLLs")
     continuous_samples: int = _f(36, lo=2, help="angles sampling a continuous symmetry for pmos/imos")
-    seed: int = _f(0, lo=0)
-    device: str = _f("auto", help="auto (CUDA when present), cpu, cuda, cuda:N")
-    threads: int = _f(0, lo=0, help="torch CPU threads per process (0 = leave torch's default)")
-    log_every: int = _f(10, lo=1, help="steps between metrics.jsonl lines")
-    checkpoint_every: int = _f(500, lo=1, help="steps between checkpoints (also one at the end)")
-    deterministic: bool = _f(True, help="deterministic kernels (cuDNN) for reproducible runs")
 
 
 @dataclass
-class ValConfig:
-    """Held-out validation during training: scored at step 0, every ``every`` steps and at the end."""
+class ValConfig(ValSchedule):
+    """The pose networks' held-out validation (coordinate error against the best constant output,
+    segmentation IoU, optionally AR from GT boxes)."""
 
-    every: int = _f(0, lo=0, help="steps between validations; 0 = no validation")
-    split: str = _f("", help="split to validate on (encoded like data.split); empty = held-out images of data.split")
-    holdout: float = _f(0.1, lo=0.0, hi=0.9, help="with split empty: this fraction of each scene's images (the "
-                        "last ones) is held out of training")
     instances: int = _f(300, lo=1, help="at most this many validation instances (a fixed, seeded subset)")
     jitter: float = _f(0.05, lo=0.0, help="GT visible boxes jittered as `gt-detections --jitter`")
     pose: bool = _f(True, help="also estimate poses and score AR_MSSD and AR_MSPD (needs DATASET/models_eval or models)")
@@ -179,9 +214,7 @@ class TrainRunConfig:
             raise ConfigError("train.pretrain + train.finetune must be > 0", path=path)
         if self.train.unit == "steps" and (self.train.pretrain % 1 or self.train.finetune % 1):
             raise ConfigError("train.pretrain and train.finetune must be whole numbers of steps", path=path)
-        dev = self.train.device
-        if not (dev in ("auto", "cpu", "cuda") or (dev.startswith("cuda:") and dev[5:].isdigit())):
-            raise ConfigError(f"train.device must be auto, cpu, cuda or cuda:N, got {dev!r}", path=path)
+        self.train.check(path)
         if not self.data.dataset:
             raise ConfigError("data.dataset is required (the BOP dataset root)", path=path)
         if self.data.cache and self.data.crop_variants == 0:

@@ -26,7 +26,8 @@ import yaml
 
 from cslpose_cli.detect.train import RUN_SCHEMA as DETECTOR_SCHEMA
 from cslpose_cli.detect.train import read_detector_checkpoint
-from cslpose_cli.nn.run import read_checkpoint, save_checkpoint
+from cslpose_cli.nn.run import read_checkpoint
+from cslpose_cli.training.checkpoint import save_checkpoint
 
 DATA = Path(__file__).resolve().parents[1] / "cslpose_cli" / "data"
 

@@ -111,7 +111,7 @@ def test_training_writes_a_run_folder(det_run):
 def test_resume_gives_the_uninterrupted_weights(data, det_run, tmp_path):
     from cslpose_cli.detect.config import load_detect_config
     from cslpose_cli.detect.train import train_detector
-    from cslpose_cli.nn.loop import StopTraining
+    from cslpose_cli.training.engine import StopTraining
 
     cfg = load_detect_config(_config(tmp_path, data), [f"out={tmp_path / 'killed'}"])
 
@@ -127,6 +127,37 @@ def test_resume_gives_the_uninterrupted_weights(data, det_run, tmp_path):
     a = torch.load(det_run / "detector" / "checkpoint.pt", weights_only=True)["model"]
     b = torch.load(tmp_path / "killed" / "detector" / "checkpoint.pt", weights_only=True)["model"]
     assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+DDP_SCRIPT = """
+import sys
+from cslpose_cli.detect.config import load_detect_config
+from cslpose_cli.detect.train import train_detector
+cfg = load_detect_config(sys.argv[1], sys.argv[2:])
+res = train_detector(cfg)
+assert res.finished and res.step == 3, res
+"""
+
+
+def test_two_cpu_processes_train_the_detector_under_torchrun(data, tmp_path):
+    """torchrun with 2 CPU ranks (gloo): every rank checks the run folder before rank 0 writes it (a
+    slower rank must not find it taken), both train the same steps, rank 0 writes the files."""
+    import os
+    import subprocess
+    import sys
+
+    script = tmp_path / "ddp_detect.py"
+    script.write_text(DDP_SCRIPT)
+    out = tmp_path / "run"
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+                           str(script), _config(tmp_path, data, steps=3, threads=1), f"out={out}",
+                           "val.every=0"], capture_output=True, text=True, timeout=300, env=env)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    ckpt = torch.load(out / "detector" / "checkpoint.pt", weights_only=True)
+    assert ckpt["world_size"] == 2 and ckpt["step"] == 3 and ckpt["finished"]
+    rows = [json.loads(line) for line in (out / "detector" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [1, 2, 3] and all(r["world_size"] == 2 for r in rows)
 
 
 def test_category_loss_is_the_cross_entropy_of_object_cells():

@@ -15,8 +15,9 @@ from cslpose_cli.nn import data as D
 from cslpose_cli.nn.losses import SymmetryTable, compute_losses
 from cslpose_cli.nn.model import build_model
 from cslpose_cli.nn.run import load_run, read_checkpoint
-from cslpose_cli.nn.loop import StopTraining
-from cslpose_cli.nn.train import lr_at, train
+from cslpose_cli.training.engine import StopTraining
+from cslpose_cli.nn.train import train
+from cslpose_cli.training.engine import lr_at
 
 torch.set_num_threads(1)  # 2 OpenMP threads on the shared 2-core machine were many times slower
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"
@@ -149,7 +150,7 @@ def test_a_run_saved_before_a_key_existed_resumes_with_its_default(tmp_path):
     they count as their defaults (scratch, false), which is how that run trained; today's cpu.yaml
     starts from the trunk, so resuming such a run with it is the usual config-differs error."""
     from cslpose_cli.config import to_dict
-    from cslpose_cli.nn.loop import check_resume_config
+    from cslpose_cli.training.run_folder import check_resume_config
 
     cfg = load_train_config(CONFIGS / "cpu.yaml", ["train.init=scratch"])
     saved = to_dict(cfg)

@@ -16,6 +16,7 @@ from cslpose_cli.geometry.symmetry import SymmetrySpec
 from cslpose_cli.nn import data as D
 from cslpose_cli.nn import losses as L
 from cslpose_cli.nn.model import build_model, count_parameters
+from cslpose_cli.training.loader import StepBatchSampler
 
 torch.set_num_threads(1)  # 2 OpenMP threads on the shared 2-core machine were many times slower
 TINY = ModelConfig(widths=[8, 8, 16, 16], dense_layers=[1, 1, 1, 1], growth=[4, 4, 4, 4], decoder_widths=[16, 8, 8],
@@ -308,9 +309,9 @@ def test_sample_stream_is_independent_of_sharding_and_fresh_each_epoch(tmp_path)
     later = next(p for p in range(L_, 2 * L_) if ds.instance_at(p) == ds.instance_at(0))
     assert not torch.equal(ds[later]["image"], first["image"])
     # Rank r of W gets disjoint slices of the same global batches.
-    s0 = list(D.StepBatchSampler(2, 1, 3, rank=0, world=2))
-    s1 = list(D.StepBatchSampler(2, 1, 3, rank=1, world=2))
-    single = list(D.StepBatchSampler(4, 1, 3))
+    s0 = list(StepBatchSampler(2, 1, 3, rank=0, world=2))
+    s1 = list(StepBatchSampler(2, 1, 3, rank=1, world=2))
+    single = list(StepBatchSampler(4, 1, 3))
     assert [a + b for a, b in zip(s0, s1)] == single
 
 

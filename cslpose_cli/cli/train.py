@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import sys
+from contextlib import contextmanager
 from pathlib import Path
-from typing import List, Optional
+from typing import Callable, Iterator, List, Optional
 
 import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
@@ -76,30 +77,7 @@ def train_cmd(
 
     validator = Validator(cfg) if cfg.val.every > 0 else None
     main = main_process()
-    columns = [TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
-               TimeElapsedColumn(), TimeRemainingColumn()]
-    tasks: dict[str, int] = {}
-    vals: dict[str, str] = {}
-    with Progress(*columns, console=err_console, disable=not (main and sys.stderr.isatty())) as bar:
-
-        def progress(ev: dict) -> None:
-            name = ev["network"]
-            label = f"{name} ({ev['index'] + 1}/{ev['count']})"
-            if "cache" in ev:
-                done, total = ev["cache"]
-                key = f"{name}/cache"
-                if key not in tasks:
-                    tasks[key] = bar.add_task(f"{label} caching crops", total=total, info="")
-                bar.update(tasks[key], completed=done)
-                return
-            if name not in tasks:
-                tasks[name] = bar.add_task(label, total=ev["total"], completed=ev["step"] - 1, info="")
-            if ev.get("val"):
-                vals[name] = _val_text(ev["val"])
-            info = f"loss {ev['loss']:.4f}  {ev['images_per_s']:.0f} img/s" + (f"  val {vals[name]}" if name in vals else "")
-            bar.update(tasks[name], completed=ev["step"], total=ev["total"], info=info,
-                       description=f"{label} phase {ev['phase']}")
-
+    with _training_bar(main, _val_text) as progress:
         results = train(cfg, resume=resume, progress=progress, validate=validator)
     if not main:
         return
@@ -125,26 +103,44 @@ def _train_detector(config: Path, sets: list[str], resume: bool) -> None:
     hold_lock(Path(cfg.out) / ".train.lock", "this run")
     from ..detect.train import train_detector
 
-    columns = [TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
-               TimeElapsedColumn(), TimeRemainingColumn()]
     main = main_process()
-    with Progress(*columns, console=err_console, disable=not (main and sys.stderr.isatty())) as bar:
-        task: list[int] = []
-
-        def progress(ev: dict) -> None:
-            if not task:
-                task.append(bar.add_task("detector", total=ev["total"], completed=ev["step"] - 1, info=""))
-            val = ev.get("val")
-            info = f"loss {ev['loss']:.3f}  {ev['images_per_s']:.0f} img/s" + (
-                f"  val AP {val['AP']:.3f} AP50 {val['AP50']:.3f}" if val and "AP" in val else "")
-            bar.update(task[0], completed=ev["step"], total=ev["total"], info=info)
-
+    with _training_bar(main, lambda val: f"AP {val['AP']:.3f} AP50 {val['AP50']:.3f}" if "AP" in val else "") as progress:
         res = train_detector(cfg, resume=resume, progress=progress)
     if not main:
         return  # under torchrun the main process reports
     val = f", held-out AP {res.val['AP']:.3f}, AP50 {res.val['AP50']:.3f}" if res.val and "AP" in res.val else ""
     console.print(f"detector: step {res.step}/{res.total_steps} ({'done' if res.finished else 'stopped'}){val} "
                   f"-> {cfg.out}", highlight=False)
+
+
+@contextmanager
+def _training_bar(main: bool, val_text: Callable[[dict], str]) -> Iterator[Callable[[dict], None]]:
+    """A progress bar per network of a training (and one while a crop cache is cut), shown by the
+    main process on a terminal; yields the engine's progress callback. ``val_text``: the last
+    validation's figures in a few words."""
+    columns = [TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[info]}"),
+               TimeElapsedColumn(), TimeRemainingColumn()]
+    tasks: dict[str, int] = {}
+    with Progress(*columns, console=err_console, disable=not (main and sys.stderr.isatty())) as bar:
+
+        def progress(ev: dict) -> None:
+            name = ev["network"]
+            label = name if ev["count"] == 1 else f"{name} ({ev['index'] + 1}/{ev['count']})"
+            if "cache" in ev:
+                done, total = ev["cache"]
+                key = f"{name}/cache"
+                if key not in tasks:
+                    tasks[key] = bar.add_task(f"{label} caching crops", total=total, info="")
+                bar.update(tasks[key], completed=done)
+                return
+            if name not in tasks:
+                tasks[name] = bar.add_task(label, total=ev["total"], completed=ev["step"] - 1, info="")
+            val = val_text(ev["val"]) if ev.get("val") else ""
+            info = f"loss {ev['loss']:.4f}  {ev['images_per_s']:.0f} img/s" + (f"  val {val}" if val else "")
+            bar.update(tasks[name], completed=ev["step"], total=ev["total"], info=info,
+                       description=f"{label} phase {ev['phase']}")
+
+        yield progress
 
 
 def _val_text(val: dict) -> str:

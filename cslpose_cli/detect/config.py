@@ -2,7 +2,8 @@
 
 A YAML file with ``task: detect`` at its top is a detector config; ``cslpose train`` reads it with
 :func:`load_detect_config` (unknown keys, wrong types and out-of-range values are one-line errors).
-The ``train`` and ``val`` sections carry the keys the shared loop (:mod:`cslpose_cli.nn.loop`) reads.
+The ``train`` and ``val`` sections are the shared schedule keys (``config.ScheduleConfig``,
+``config.ValSchedule``, read by :mod:`cslpose_cli.training`) with the detector's defaults, plus its own.
 """
 
 from __future__ import annotations
@@ -11,7 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal, Optional
 
-from ..config import _f, apply_overrides, from_dict, load_yaml
+from ..config import ScheduleConfig, ValSchedule, _f, apply_overrides, default, from_dict, load_yaml
 from ..errors import ConfigError
 
 
@@ -72,33 +73,27 @@ class DetectLossConfig:
 
 
 @dataclass
-class DetectTrainConfig:
-    batch_size: int = _f(8, lo=1, help="images per step and process")
+class DetectTrainConfig(ScheduleConfig):
+    """The detector's ``train`` section: the shared schedule (its own defaults) and its own keys."""
+
+    batch_size: int = default(ScheduleConfig, "batch_size", 8)
+    lr: float = default(ScheduleConfig, "lr", 5e-3)
+    lr_schedule: Literal["constant", "cosine"] = default(ScheduleConfig, "lr_schedule", "cosine")
+    lr_final: float = default(ScheduleConfig, "lr_final", 2e-5)
+    warmup_steps: int = default(ScheduleConfig, "warmup_steps", 200)
+    decay_start: float = default(ScheduleConfig, "decay_start", 0.3)
+    precision: Literal["auto", "fp32", "bf16"] = default(ScheduleConfig, "precision", "auto")
+    checkpoint_every: int = default(ScheduleConfig, "checkpoint_every", 250)
     steps: int = _f(3000, lo=1, help="optimizer steps (with minutes = 0)")
-    minutes: float = _f(0.0, lo=0.0, help="train for this many minutes (the step count is fixed from the speed of "
-                        "the first steps and kept on --resume); 0 = steps")
-    lr: float = _f(5e-3, lo=0.0, lo_open=True)
-    lr_schedule: Literal["constant", "cosine"] = _f("cosine", help="constant, or cosine decay to lr_final")
-    lr_final: float = _f(2e-5, lo=0.0)
-    warmup_steps: int = _f(200, lo=0, help="steps of linear lr warm-up")
-    decay_start: float = _f(0.3, lo=0.0, hi=1.0, help="fraction of the steps after which the cosine decay starts")
     weight_decay: float = _f(1e-4, lo=0.0, help="AdamW weight decay")
-    precision: Literal["auto", "fp32", "bf16"] = _f("auto", help="bf16 autocast where the CPU or GPU has it natively")
-    seed: int = _f(0, lo=0)
-    device: str = _f("auto", help="auto (CUDA when present), cpu, cuda, cuda:N")
-    threads: int = _f(0, lo=0, help="torch CPU threads (0 = torch's default)")
-    log_every: int = _f(10, lo=1, help="steps between metrics.jsonl lines")
-    checkpoint_every: int = _f(250, lo=1, help="steps between checkpoints (also one at the end)")
 
 
 @dataclass
-class DetectValConfig:
+class DetectValConfig(ValSchedule):
     """Held-out validation: COCO bbox AP / AP50 at step 0, every ``every`` steps and at the end."""
 
-    every: int = _f(500, lo=0, help="steps between validations; 0 = none")
-    split: str = _f("", help="split to validate on; empty = held-out images of data.split")
-    holdout: float = _f(0.05, lo=0.0, hi=0.9, help="with split empty: this fraction of each scene's images "
-                        "(the last ones) is held out of training")
+    every: int = default(ValSchedule, "every", 500)
+    holdout: float = default(ValSchedule, "holdout", 0.05)
     images: int = _f(100, lo=1, help="at most this many validation images")
 
 
@@ -122,9 +117,7 @@ class DetectRunConfig:
             lo, hi = getattr(self.augment, key)
             if lo > hi:
                 raise ConfigError(f"augment.{key} must be [lo, hi] with lo <= hi", path=path)
-        dev = self.train.device
-        if not (dev in ("auto", "cpu", "cuda") or (dev.startswith("cuda:") and dev[5:].isdigit())):
-            raise ConfigError(f"train.device must be auto, cpu, cuda or cuda:N, got {dev!r}", path=path)
+        self.train.check(path)
         return self
 
 

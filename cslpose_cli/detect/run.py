@@ -21,7 +21,7 @@ import torch
 
 from .. import bop
 from ..errors import FormatError
-from ..nn.run import read_run_info
+from ..training.run_folder import read_run_info
 from .data import STRIDE, image_folder, input_height, prepare_input
 from .model import DenseDetector, decode
 from .train import NAME, RUN_SCHEMA, read_detector_checkpoint, saved_detect_config

@@ -1,4 +1,4 @@
-"""Training the detector on a BOP split (the loop is the pose networks' one: :mod:`cslpose_cli.nn.loop`).
+"""Training the detector on a BOP split (the loop is the training engine's: :mod:`cslpose_cli.training`).
 
 Run folder (``cfg.out``), laid out as a pose run::
 
@@ -12,8 +12,6 @@ Run folder (``cfg.out``), laid out as a pose run::
 
 from __future__ import annotations
 
-import json
-import os
 from pathlib import Path
 
 import numpy as np
@@ -21,14 +19,14 @@ import torch
 from torch.nn import functional as F
 
 from .. import bop
-from ..config import load_yaml, save_config
+from ..config import load_yaml
 from ..errors import FormatError
-from ..fileio import atomic_path, write_text_atomic
-from ..nn.curves import read_metrics
-from ..nn.data import make_loader
-from ..nn.run import load_torch_file
-from ..nn.loop import Job, Outcome, Progress, check_run_folder, lr_at, read_budgets, resolve_precision, \
-    setup_distributed
+from ..training.checkpoint import read_checkpoint
+from ..training.dist import Dist, distributed, resolve_precision
+from ..training.engine import Engine, Outcome, Progress, Task
+from ..training.loader import make_loader
+from ..training.metrics import Panel, plot_curves
+from ..training.run_folder import RESUMABLE_CHANGES, RunFolder
 from .config import DetectRunConfig, detect_config_from_dict
 from .data import STRIDE, DetectDataset, index_images, split_categories
 from .model import DenseDetector, decode, trunk_encoder
@@ -36,8 +34,8 @@ from .model import DenseDetector, decode, trunk_encoder
 RUN_SCHEMA = "cslpose.detector-run/1"
 CHECKPOINT_SCHEMA = "cslpose.detector-checkpoint/1"
 NAME = "detector"
-RESUMABLE_CHANGES = {"out", "data.workers", "data.prefetch", "train.device", "train.threads", "train.log_every",
-                     "train.checkpoint_every"}
+#: The detector checkpoint's own keys (beside the training engine's).
+CHECKPOINT_KEYS = ("categories", "image_size")
 
 
 def detection_losses(out: dict, batch: dict, cfg: DetectRunConfig) -> dict:
@@ -85,39 +83,28 @@ def giou_loss(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 
 def read_detector_checkpoint(path: str | Path, map_location="cpu") -> dict:
     """Read and check a detector checkpoint; FormatError on a bad file."""
-    ckpt = load_torch_file(path, map_location)
-    path = Path(path)
-    if not isinstance(ckpt, dict) or ckpt.get("schema") != CHECKPOINT_SCHEMA:
-        got = ckpt.get("schema") if isinstance(ckpt, dict) else type(ckpt).__name__
-        raise FormatError(f"schema is {got!r}, expected {CHECKPOINT_SCHEMA!r}", path=path)
-    missing = [k for k in ("model", "optimizer", "step", "config", "categories", "image_size", "rng", "finished")
-               if k not in ckpt]
-    if missing:
-        raise FormatError(f"checkpoint lacks {missing}", path=path)
-    return ckpt
+    return read_checkpoint(path, CHECKPOINT_SCHEMA, CHECKPOINT_KEYS, map_location)
 
 
-class DetectorJob(Job):
-    """The detector's training: model, AdamW, whole-image samples, the step, held-out COCO AP."""
+class DetectorTask(Task):
+    """The detector's training: model, AdamW, whole-image samples, forward and losses, held-out COCO AP."""
 
-    def __init__(self, cfg: DetectRunConfig, dist, train_items, val_items, categories: list[int], precision: str,
-                 progress: Progress | None):
-        self.cfg, self.dist, self.name, self.precision, self.progress = cfg, dist, NAME, precision, progress
-        out = Path(cfg.out)
-        self.ckpt_file, self.metrics_file = out / NAME / "checkpoint.pt", out / NAME / "metrics.jsonl"
-        self.categories = categories
+    name = NAME
+    checkpoint_schema = CHECKPOINT_SCHEMA
+    checkpoint_required = CHECKPOINT_KEYS
+
+    def __init__(self, cfg: DetectRunConfig, device: torch.device, train_items, val_items, categories: list[int]):
+        self.cfg, self.device, self.categories = cfg, device, categories
         torch.manual_seed(cfg.train.seed)
         self.encoder, state = trunk_encoder(cfg.model.encoder)
         self.model = DenseDetector(cfg.model, len(categories), self.encoder)
         if state:  # a resumed run then loads its own checkpoint over it
             self.model.encoder.load_state_dict(state)
-        self.model.to(dist.device).to(memory_format=torch.channels_last)  # 1.4x the steps on CPU (oneDNN)
-        self.opt = self.new_optimizer(self.model.parameters())
+        self.model.to(device).to(memory_format=torch.channels_last)  # 1.4x the steps on CPU (oneDNN)
         mk = lambda items, train: DetectDataset(items, categories, cfg.data, cfg.model.input_width,  # noqa: E731
                                                 cfg.augment, cfg.train.seed, train=train)
         self.ds = mk(train_items, True)
         self.val_ds = mk(val_items, False) if val_items else None
-        self.has_validation = self.val_ds is not None and cfg.val.every > 0
 
     def new_optimizer(self, params) -> torch.optim.Optimizer:
         return torch.optim.AdamW(params, lr=self.cfg.train.lr, weight_decay=self.cfg.train.weight_decay)
@@ -125,46 +112,46 @@ class DetectorJob(Job):
     def epoch_len(self) -> int:
         return len(self.ds)
 
-    def plan(self) -> tuple[int, int]:
+    def plan(self, world: int) -> tuple[int, int]:
         return self.cfg.train.steps, self.cfg.train.steps
 
-    def loader(self, start: int, total: int):
-        return make_loader(self.ds, self.cfg.data, self.cfg.train.batch_size, start, total, self.dist.rank,
-                           self.dist.world)
+    def loader(self, start: int, total: int, dist: Dist):
+        return make_loader(self.ds, self.cfg.data, self.cfg.train.batch_size, start, total, dist.rank, dist.world)
 
-    def step(self, net, model, opt, batch, step: int, pre: int, total: int) -> dict:
-        dev = self.dist.device
-        batch = {k: v.to(dev, non_blocking=True) for k, v in batch.items()}
-        with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=self.precision == "bf16"):
-            out = net(batch["image"].contiguous(memory_format=torch.channels_last))
-        losses = detection_losses(out, batch, self.cfg)
-        for group in opt.param_groups:
-            group["lr"] = lr_at(self.cfg, step, total)
-        opt.zero_grad(set_to_none=True)
-        losses["loss"].backward()
-        opt.step()
-        return losses
+    def forward(self, net: torch.nn.Module, batch: dict, phase: int):
+        return net(batch["image"].contiguous(memory_format=torch.channels_last))
+
+    def losses(self, outputs, batch: dict, phase: int) -> dict:
+        return detection_losses(outputs, batch, self.cfg)
+
+    @property
+    def has_validation(self) -> bool:
+        return self.val_ds is not None and self.cfg.val.every > 0
 
     def validate(self, step: int) -> dict:
         from ..evaluation.detection import coco_ap, gt_coco
 
         ds = self.val_ds
-        dets = detect_samples(self.model, ds, self.categories, self.dist.device)
+        dets = detect_samples(self.model, ds, self.categories, self.device)
         images = {(it.scene_id, it.im_id) for it in ds.items}
         split = self.cfg.val.split or self.cfg.data.split
         res = coco_ap(gt_coco(self.cfg.data.dataset, split, images=images), dets)
         return {"images": len(ds.items), "instances": res["instances"], "AP": round(res["AP"], 4),
                 "AP50": round(res["AP50"], 4), "AP75": round(res["AP75"], 4)}
 
-    def read_checkpoint(self, path: Path) -> dict:
-        return read_detector_checkpoint(path, map_location=self.dist.device)
-
     def checkpoint_keys(self) -> dict:
         return {"schema": CHECKPOINT_SCHEMA, "categories": self.categories, "image_size": list(self.ds.size),
                 "input_size": list(self.ds.input_size), "encoder": self.encoder}
 
-    def plot(self) -> None:
-        plot_detector(self.metrics_file, self.metrics_file.parent / "curves.png")
+    def plot(self, metrics: Path, out_png: Path) -> None:
+        plot_curves(metrics, out_png, "detector", DETECTOR_PANELS)
+
+
+#: The detector's curves (beside the learning rate): the losses and the held-out bbox AP.
+DETECTOR_PANELS = (
+    Panel("losses", (("loss", "loss"), ("cls", "cls"), ("box", "box"), ("ctr", "ctr"), ("cat", "cat")), log=True),
+    Panel("held-out bbox AP", (("AP", "AP"), ("AP50", "AP50"), ("AP75", "AP75")), val=True, ylim=(0.0, 1.0)),
+)
 
 
 def detect_samples(model: DenseDetector, ds: DetectDataset, categories: list[int], device, batch: int = 8,
@@ -185,51 +172,9 @@ def detect_samples(model: DenseDetector, ds: DetectDataset, categories: list[int
     return dets
 
 
-def plot_detector(metrics: Path, out_png: Path) -> None:
-    """Losses, held-out AP / AP50 and the learning rate against the step (written atomically)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    rows = read_metrics(metrics)
-    vals = [(r["step"], r["val"]) for r in rows if "val" in r]
-    rows = [r for r in rows if "loss" in r]
-    if not rows:
-        return
-    steps = [r["step"] for r in rows]
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.4))
-    for key in ("loss", "cls", "box", "ctr", "cat"):
-        if key in rows[0]:
-            axes[0].plot(steps, [r.get(key, float("nan")) for r in rows], lw=1.2 if key == "loss" else 0.9, label=key)
-    axes[0].set_yscale("log")
-    axes[0].set_title("losses")
-    axes[0].legend(fontsize=7)
-    for key in ("AP", "AP50", "AP75"):
-        axes[1].plot([s for s, _ in vals], [v.get(key, float("nan")) for _, v in vals], marker=".", lw=0.9, label=key)
-    axes[1].set_ylim(0.0, 1.0)
-    axes[1].set_title("held-out bbox AP")
-    axes[1].legend(fontsize=7)
-    axes[2].plot(steps, [r["lr"] for r in rows], color="tab:gray", lw=0.9)
-    axes[2].set_title("learning rate")
-    for ax in axes:
-        ax.set_xlabel("step")
-    fig.suptitle("detector")
-    fig.tight_layout()
-    with atomic_path(out_png) as tmp:
-        fig.savefig(tmp, dpi=90, format="png")
-    plt.close(fig)
-
-
 def train_detector(cfg: DetectRunConfig, *, resume: bool = False, progress: Progress | None = None) -> Outcome:
     """Train the detector of a config into ``cfg.out`` (see the module docstring); returns where it got."""
-    dist = setup_distributed(cfg.train.device)
-    try:
-        if cfg.train.threads > 0:
-            torch.set_num_threads(cfg.train.threads)
-        elif dist.world > 1 and dist.device.type == "cpu":  # as the pose networks: the cores shared by the ranks
-            torch.set_num_threads(max(1, (os.cpu_count() or 1) // dist.world))
-        out = Path(cfg.out)
+    with distributed(cfg.train) as dist:
         holdout = cfg.val.holdout if cfg.val.every > 0 and not cfg.val.split else 0.0
         train_items = index_images(cfg.data, holdout=holdout, part="train" if holdout else "all")
         if cfg.val.every > 0:
@@ -243,37 +188,13 @@ def train_detector(cfg: DetectRunConfig, *, resume: bool = False, progress: Prog
         if not categories:
             raise FormatError(f"no object at least {cfg.data.min_visib_fract} visible in the split",
                               path=Path(cfg.data.dataset) / cfg.data.split)
-        saved = out / "config.yaml"
-        check_run_folder(out, cfg, resume, RESUMABLE_CHANGES)
-        if dist.world > 1:
-            torch.distributed.barrier()  # every rank has checked the folder before rank 0 writes to it
-        job = DetectorJob(cfg, dist, train_items, val_items, categories, resolve_precision(cfg.train.precision,
-                                                                                            dist.device), progress)
-        budgets = read_budgets(out) if resume else {}
-        info = {"schema": RUN_SCHEMA, "categories": categories, "image_size": list(job.ds.size),
-                "input_size": list(job.ds.input_size), "precision": job.precision,
-                "networks": [{"name": NAME, **({"budget": budgets[NAME]} if NAME in budgets else {})}]}
-
-        def write_info() -> None:
-            if dist.main:
-                write_text_atomic(out / "run.json", json.dumps(info, indent=2))
-
-        if dist.main:
-            out.mkdir(parents=True, exist_ok=True)
-            if not saved.is_file():
-                save_config(cfg, saved)
-            write_info()
-        if dist.world > 1:
-            torch.distributed.barrier()
-
-        def record(budget: dict) -> None:
-            info["networks"][0]["budget"] = budget
-            write_info()
-
-        return job.run(resume, info["networks"][0].get("budget"), record)
-    finally:
-        if dist.created_group:
-            torch.distributed.destroy_process_group()
+        task = DetectorTask(cfg, dist.device, train_items, val_items, categories)
+        precision = resolve_precision(cfg.train.precision, dist.device)
+        info = {"schema": RUN_SCHEMA, "categories": categories, "image_size": list(task.ds.size),
+                "input_size": list(task.ds.input_size), "precision": precision, "networks": [{"name": NAME}]}
+        folder = RunFolder(cfg, dist, info, resume=resume, resumable=RESUMABLE_CHANGES)
+        engine = Engine(task, dist, precision=precision, progress=progress)
+        return engine.run(resume, folder.budget(NAME), lambda b: folder.record_budget(NAME, b))
 
 
 def saved_detect_config(run_dir: str | Path) -> DetectRunConfig:

@@ -15,7 +15,6 @@ with ``weights_only=True``): see :data:`CHECKPOINT_SCHEMA` and ``docs/formats.md
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -24,8 +23,9 @@ import torch
 
 from ..config import TrainRunConfig, train_config_from_dict
 from ..errors import FormatError
-from ..fileio import atomic_path, write_text_atomic
 from ..geometry.symmetry import SymmetrySpec
+from ..training.checkpoint import read_checkpoint as _read_checkpoint
+from ..training.run_folder import read_run_info
 from .model import CslNet, build_model
 
 CHECKPOINT_SCHEMA = "cslpose.checkpoint/1"
@@ -40,10 +40,6 @@ def checkpoint_path(out: str | Path, name: str) -> Path:
     return Path(out) / name / "checkpoint.pt"
 
 
-def metrics_path(out: str | Path, name: str) -> Path:
-    return Path(out) / name / "metrics.jsonl"
-
-
 def spec_to_dict(spec: SymmetrySpec) -> dict:
     return spec.as_dict()
 
@@ -52,66 +48,13 @@ def spec_from_dict(d: dict) -> SymmetrySpec:
     return SymmetrySpec(int(d["order"]), np.asarray(d["axis"], dtype=np.float64), np.asarray(d["point"], dtype=np.float64))
 
 
-def save_checkpoint(path: str | Path, ckpt: dict) -> None:
-    """Write a checkpoint dict atomically (a killed write leaves the previous one intact)."""
-    with atomic_path(path) as tmp:
-        torch.save(ckpt, tmp)
-
-
-#: Runs of the other schema, for the error that names them.
-RUN_KINDS = {"cslpose.run/1": "a pose run: pass it as --model", "cslpose.detector-run/1": "a detector run: pass it as --detector"}
-
-
-def read_run_info(run_dir: Path, schema: str, kind: str) -> dict:
-    """``run_dir/run.json`` of a run of ``schema`` (``kind`` names it in errors); FormatError when
-    it is missing, unreadable or of another schema (with a hint when it is the other kind of run)."""
-    info_path = run_dir / "run.json"
-    if not info_path.is_file():
-        raise FormatError(f"not a cslpose {kind} (no run.json)", path=run_dir)
-    try:
-        info = json.loads(info_path.read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError) as err:
-        raise FormatError(f"cannot read run.json ({err})", path=info_path) from None
-    got = info.get("schema") if isinstance(info, dict) else None
-    if got != schema:
-        hint = f" ({RUN_KINDS[got]})" if got in RUN_KINDS else ""
-        raise FormatError(f"schema is {got!r}, expected {schema!r}{hint}", path=info_path)
-    return info
-
-
-def load_torch_file(path: str | Path, map_location: str | torch.device = "cpu") -> dict:
-    """``torch.load`` of a checkpoint (tensors and plain data only); FormatError saying what is wrong
-    with a missing, empty, cut-off or corrupt file."""
-    path = Path(path)
-    if not path.is_file():
-        raise FormatError("checkpoint not found", path=path)
-    if path.stat().st_size == 0:
-        raise FormatError("the checkpoint is empty (0 bytes): a copy or a save that did not finish; copy it "
-                          "again, or train again", path=path)
-    try:
-        return torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as err:  # truncated/corrupt zip, pickle errors
-        detail = f"{type(err).__name__}: {err}" if str(err) else type(err).__name__
-        raise FormatError(f"cannot read the checkpoint, the file is cut off or corrupt ({detail}); copy it "
-                          "again, or train again", path=path) from None
+#: The pose checkpoint's own keys (beside the training engine's, ``training.checkpoint.ENGINE_KEYS``).
+CHECKPOINT_KEYS = ("method", "obj_ids", "symmetries", "coord_scale_mm")
 
 
 def read_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict:
-    """Read and check a checkpoint (schema string and keys). FormatError on a bad file."""
-    ckpt = load_torch_file(path, map_location)
-    path = Path(path)
-    if not isinstance(ckpt, dict) or ckpt.get("schema") != CHECKPOINT_SCHEMA:
-        got = ckpt.get("schema") if isinstance(ckpt, dict) else type(ckpt).__name__
-        raise FormatError(f"schema is {got!r}, expected {CHECKPOINT_SCHEMA!r}", path=path)
-    missing = [k for k in ("model", "optimizer", "step", "config", "method", "obj_ids", "symmetries",
-                           "coord_scale_mm", "rng", "finished") if k not in ckpt]
-    if missing:
-        raise FormatError(f"checkpoint lacks {missing}", path=path)
-    return ckpt
-
-
-def write_run_info(out: str | Path, info: dict) -> None:
-    write_text_atomic(Path(out) / "run.json", json.dumps({"schema": RUN_SCHEMA, **info}, indent=2))
+    """Read and check a pose checkpoint (schema string and keys). FormatError on a bad file."""
+    return _read_checkpoint(path, CHECKPOINT_SCHEMA, CHECKPOINT_KEYS, map_location)
 
 
 @dataclass

@@ -1,26 +1,19 @@
-"""Training the pose networks: phases, losses, crops (the loop itself is :mod:`.loop`).
+"""Training the pose networks: phases, losses, crops (the loop is :mod:`cslpose_cli.training`).
 
 ``train(cfg)`` trains one network per object (default, as the paper: each object has its own
 symmetry, star targets and full capacity, and networks of different objects can train in
 parallel on different machines) or one network for all objects (``train.share_objects``: shared
-trunk, a per-object 1 x 1 output slice; less to train and store for many objects).
+trunk, a per-object 1 x 1 output slice; less to train and store for many objects; the trunk's
+pretraining, configs/pretrain-cpu.yaml, is such a run).
 
-Launched by ``torchrun --nproc_per_node N`` (WORLD_SIZE > 1 in the environment) it trains with
-DistributedDataParallel: gloo on the CPU, nccl on CUDA; rank r takes its own slice of every step's
-samples (see ``data.StepBatchSampler``), gradients are averaged, rank 0 writes the files.
+Under ``torchrun --nproc_per_node N`` rank r takes its own slice of every step's samples (see
+``training.loader``), gradients are averaged, rank 0 writes the files.
 
 A step is one optimizer update over ``batch_size x world_size`` samples. Phase 1 (``pretrain``)
-trains segmentation and coordinates; phase 2 (``finetune``) adds the NLLs. Checkpoints are written
-every ``checkpoint_every`` steps and at the end (with ``NAME/curves.png``, the training curves,
-redrawn at most once a minute); a resumed run reloads model, optimizer, step and
-RNG states and continues the deterministic sample stream, so it ends with the weights of an
-uninterrupted run.
-
-Training by time (``train.minutes``): before the first step, a copy of the network trains a few
-steps on the run's first batches and is thrown away; the step count that fills the budget (with
-the validations it implies) follows from their speed, is split into the phases in the ratio of
-``pretrain : finetune``, and is written to run.json, so a resumed run keeps it. The budget is
-shared equally by the networks of a run and starts once the crop cache is ready.
+trains segmentation and coordinates; phase 2 (``finetune``) adds the NLLs. Checkpoints, resume and
+training by time (``train.minutes``, the step count split into the phases in the ratio of
+``pretrain : finetune`` and shared equally by the networks of a run, starting once the crop cache
+is ready) are the engine's (:mod:`cslpose_cli.training.engine`).
 
 Validation (``validate``, see :mod:`cslpose_cli.validate`) runs at step 0, every ``val.every``
 steps and at the end, on rank 0, with the network in eval mode; its figures go into
@@ -30,27 +23,28 @@ metrics.jsonl as lines ``{"step", "val": {...}}`` and to the progress callback.
 from __future__ import annotations
 
 import math
-import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
 import torch
 
-from ..config import TrainRunConfig, load_yaml, save_config, train_config_from_dict
+from ..config import TrainRunConfig, load_yaml, train_config_from_dict
+from ..training.dist import Dist, distributed, resolve_precision
+from ..training.engine import Engine, Progress, Task
+from ..training.loader import make_loader
+from ..training.metrics import Panel, plot_curves
+from ..training.run_folder import RESUMABLE_CHANGES as ENGINE_RESUMABLE
+from ..training.run_folder import RunFolder
 from .cache import open_or_build
-from .curves import plot_training
-from .data import CropDataset, coord_scales, index_instances, make_loader, object_symmetries
+from .data import CropDataset, coord_scales, index_instances, object_symmetries
 from .losses import SymmetryTable, compute_losses
-from .loop import (Dist, Job, Progress, check_run_folder, lr_at, read_budgets, resolve_precision,
-                   setup_distributed)
 from .model import CslNet, build_model
-from .run import checkpoint_path, metrics_path, network_name, read_checkpoint, spec_to_dict, write_run_info
+from .run import CHECKPOINT_KEYS, CHECKPOINT_SCHEMA, RUN_SCHEMA, network_name, spec_to_dict
 from .trunk import Trunk, read_trunk, resolve_init
 
 #: Keys that may differ between a run's saved config and the config it is resumed with.
-RESUMABLE_CHANGES = {"out", "data.workers", "data.prefetch", "data.cache", "data.cache_dir", "train.device",
-                     "train.threads", "train.log_every", "train.checkpoint_every", "train.finetune"}
+RESUMABLE_CHANGES = ENGINE_RESUMABLE | {"data.cache", "data.cache_dir", "train.finetune"}
 #: validate(network name, model (eval mode), obj_ids, step) -> {metric: value}
 Validate = Callable[[str, torch.nn.Module, list, int], dict]
 
@@ -90,25 +84,12 @@ def train(cfg: TrainRunConfig, *, resume: bool = False, progress: Progress | Non
     crop cache is built with {"network", "cache": (done, total)}.
     validate: the held-out validation (see the module docstring); None = none.
     """
-    dist = setup_distributed(cfg.train.device)
-    try:
+    with distributed(cfg.train) as dist:
         return _train_all(cfg, dist, resume, progress, validate)
-    finally:
-        if dist.created_group:
-            torch.distributed.destroy_process_group()
 
 
 def _train_all(cfg: TrainRunConfig, dist: Dist, resume: bool, progress: Progress | None,
                validate: Validate | None) -> list[TrainedNetwork]:
-    if cfg.train.threads > 0:
-        torch.set_num_threads(cfg.train.threads)
-    elif dist.world > 1 and dist.device.type == "cpu":
-        torch.set_num_threads(max(1, (os.cpu_count() or 1) // dist.world))
-    if cfg.train.deterministic:
-        torch.backends.cudnn.deterministic = True
-        torch.backends.cudnn.benchmark = False
-
-    out = Path(cfg.out)
     method = cfg.train.method
     holdout = cfg.val.holdout if cfg.val.every > 0 and not cfg.val.split else 0.0
     instances = index_instances(cfg.data, method, holdout=holdout, part="train")
@@ -125,63 +106,41 @@ def _train_all(cfg: TrainRunConfig, dist: Dist, resume: bool, progress: Progress
         trunk.check_fits(cfg.model)  # before anything is written
     groups = [obj_ids] if cfg.train.share_objects else [[o] for o in obj_ids]
     names = [network_name(g, cfg.train.share_objects) for g in groups]
-
-    saved_cfg = out / "config.yaml"
-    check_run_folder(out, cfg, resume, RESUMABLE_CHANGES)
-    if dist.world > 1:
-        torch.distributed.barrier()  # every rank has checked the folder before rank 0 writes to it
     precision = resolve_precision(cfg.train.precision, dist.device)
-    budgets = read_budgets(out) if resume else {}
-    info = {"method": method, "share_objects": cfg.train.share_objects, "input_size": cfg.crop.input_size,
-            "output_size": cfg.crop.input_size // 2, "precision": precision,
+    info = {"schema": RUN_SCHEMA, "method": method, "share_objects": cfg.train.share_objects,
+            "input_size": cfg.crop.input_size, "output_size": cfg.crop.input_size // 2, "precision": precision,
             "init": trunk.info if trunk is not None else {"init": "scratch"},
             "networks": [{"name": n, "objects": g, "symmetries": {str(o): spec_to_dict(specs[o]) for o in g},
-                          "coord_scale_mm": [scales[o] for o in g], **({"budget": budgets[n]} if n in budgets else {})}
-                         for n, g in zip(names, groups)]}
-    if dist.main:
-        out.mkdir(parents=True, exist_ok=True)
-        if not saved_cfg.is_file():
-            save_config(cfg, saved_cfg)
-        write_run_info(out, info)
-    if dist.world > 1:
-        torch.distributed.barrier()
-
-    def record_budget(entry: dict, budget: dict) -> None:
-        entry["budget"] = budget
-        if dist.main:
-            write_run_info(out, info)
-
+                          "coord_scale_mm": [scales[o] for o in g]} for n, g in zip(names, groups)]}
+    folder = RunFolder(cfg, dist, info, resume=resume, resumable=RESUMABLE_CHANGES)
     results = []
-    for index, (name, group, entry) in enumerate(zip(names, groups, info["networks"])):
+    for index, (name, group) in enumerate(zip(names, groups)):
         insts = [i for i in instances if i.obj_id in set(group)]
-        net = _Network(cfg, dist, name, index, len(groups), group, insts, specs, scales, precision, progress, validate,
-                       trunk)
-        done = net.run(resume, entry.get("budget"), lambda b, e=entry: record_budget(e, b))
-        results.append(TrainedNetwork(name, group, net.model, done.step, done.total_steps, done.finished, done.val))
+        task = PoseTask(cfg, dist.device, name, group, insts, specs, scales, validate, trunk)
+        engine = Engine(task, dist, precision=precision, index=index, count=len(groups), progress=progress)
+        done = engine.run(resume, folder.budget(name), lambda b, n=name: folder.record_budget(n, b))
+        results.append(TrainedNetwork(name, group, task.model, done.step, done.total_steps, done.finished, done.val))
     return results
 
 
-class _Network(Job):
-    """One pose network's training: model, optimizer, crops, the step with its losses, validation."""
+class PoseTask(Task):
+    """One pose network's training: model, optimizer, crops, forward and losses, validation."""
 
-    def __init__(self, cfg: TrainRunConfig, dist: Dist, name: str, index: int, count: int, obj_ids: list[int],
-                 instances, specs, scales, precision: str, progress: Progress | None, validate: Validate | None,
-                 trunk: Trunk | None = None):
-        self.cfg, self.dist, self.name, self.index, self.count = cfg, dist, name, index, count
-        self.obj_ids, self.specs, self.scales = obj_ids, specs, scales
-        self.precision, self.progress, self.validator = precision, progress, validate
-        self.has_validation = validate is not None
+    checkpoint_schema = CHECKPOINT_SCHEMA
+    checkpoint_required = CHECKPOINT_KEYS
+
+    def __init__(self, cfg: TrainRunConfig, device: torch.device, name: str, obj_ids: list[int], instances, specs,
+                 scales, validate: Validate | None, trunk: Trunk | None = None):
+        self.cfg, self.name, self.obj_ids, self.specs, self.scales = cfg, name, obj_ids, specs, scales
+        self.validator = validate
         self.method = cfg.train.method
-        out = Path(cfg.out)
-        self.ckpt_file, self.metrics_file = checkpoint_path(out, name), metrics_path(out, name)
         torch.manual_seed(cfg.train.seed)
-        self.model = build_model(cfg.model, self.method, len(obj_ids), [scales[o] for o in obj_ids])
+        model = build_model(cfg.model, self.method, len(obj_ids), [scales[o] for o in obj_ids])
         if trunk is not None:
-            trunk.apply(self.model)  # encoder, decoder(s), context; the output layers stay fresh
-        self.model = self.model.to(dist.device).to(memory_format=torch.channels_last)
-        self.opt = self.new_optimizer(self.model.parameters())
+            trunk.apply(model)  # encoder, decoder(s), context; the output layers stay fresh
+        self.model = model.to(device).to(memory_format=torch.channels_last)
         self.ds = CropDataset(instances, obj_ids, specs, self.method, cfg.data, cfg.crop, cfg.augment, cfg.train.seed)
-        self.table = SymmetryTable.build([specs[o] for o in obj_ids], cfg.train.continuous_samples).to(dist.device)
+        self.table = SymmetryTable.build([specs[o] for o in obj_ids], cfg.train.continuous_samples).to(device)
         self.coord_heads = ["seg", "star", "dash"] if self.method == "csl" else ["seg", "xyz"]
 
     def new_optimizer(self, params) -> torch.optim.Optimizer:
@@ -190,70 +149,74 @@ class _Network(Job):
     def epoch_len(self) -> int:
         return len(self.ds)
 
-    def plan(self) -> tuple[int, int]:
-        pre, total, _ = phase_steps(self.cfg, len(self.ds), self.dist.world)
+    def plan(self, world: int) -> tuple[int, int]:
+        pre, total, _ = phase_steps(self.cfg, len(self.ds), world)
         return pre, total
 
     def phase1_fraction(self) -> float:
         t = self.cfg.train
         return t.pretrain / (t.pretrain + t.finetune)
 
-    def prepare(self) -> None:
-        """Open (or build) the crop cache."""
-        cfg, dist = self.cfg, self.dist
-        if not cfg.data.cache:
+    def prepare(self, dist: Dist, progress: Progress | None) -> None:
+        """Open (or build) the crop cache: rank 0 builds it, the others open it once it is there."""
+        data = self.cfg.data
+        if not data.cache:
             return
 
         def report(done: int, total: int) -> None:
-            if self.progress is not None:
-                self.progress({"network": self.name, "index": self.index, "count": self.count, "cache": (done, total)})
+            if progress is not None:
+                progress({"cache": (done, total)})
 
         if dist.main:
-            self.ds.cache = open_or_build(self.ds, cfg.data.dataset, cfg.data.split, cfg.data.cache_dir or None, report,
-                                          cfg.data.models_info)
-        if dist.world > 1:
-            torch.distributed.barrier()
-            if not dist.main:
-                self.ds.cache = open_or_build(self.ds, cfg.data.dataset, cfg.data.split, cfg.data.cache_dir or None,
-                                              models_info=cfg.data.models_info)
+            self.ds.cache = open_or_build(self.ds, data.dataset, data.split, data.cache_dir or None, report,
+                                          data.models_info)
+        dist.barrier()
+        if not dist.main:
+            self.ds.cache = open_or_build(self.ds, data.dataset, data.split, data.cache_dir or None,
+                                          models_info=data.models_info)
 
-    def loader(self, start: int, total: int):
-        return make_loader(self.ds, self.cfg.data, self.cfg.train.batch_size, start, total, self.dist.rank,
-                           self.dist.world)
+    def loader(self, start: int, total: int, dist: Dist):
+        return make_loader(self.ds, self.cfg.data, self.cfg.train.batch_size, start, total, dist.rank, dist.world)
 
-    def step(self, net: torch.nn.Module, model: CslNet, opt, batch: dict, step: int, pre: int, total: int) -> dict:
-        dev = self.dist.device
-        batch = {k: v.to(dev, non_blocking=True) for k, v in batch.items()}
+    def forward(self, net: torch.nn.Module, batch: dict, phase: int):
         image = batch["image"].contiguous(memory_format=torch.channels_last)
-        phase = 1 if step < pre else 2
-        with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=self.precision == "bf16"):
-            outputs = net(image, batch["obj_index"], None if phase >= 2 else self.coord_heads)
-        scale = model.coord_scale_mm[batch["obj_index"]]
-        losses = compute_losses(outputs, batch, self.method, phase, self.table, self.cfg.loss, scale)
-        lr = lr_at(self.cfg, step, total)
-        for group in opt.param_groups:
-            group["lr"] = lr
-        opt.zero_grad(set_to_none=True)
-        losses["loss"].backward()
-        opt.step()
-        return losses
+        return net(image, batch["obj_index"], None if phase >= 2 else self.coord_heads)
+
+    def losses(self, outputs, batch: dict, phase: int) -> dict:
+        scale = self.model.coord_scale_mm[batch["obj_index"]]
+        return compute_losses(outputs, batch, self.method, phase, self.table, self.cfg.loss, scale)
 
     def find_unused(self, phase: int) -> bool:
         return phase == 1  # phase 1 skips the uncertainty heads
 
+    @property
+    def has_validation(self) -> bool:
+        return self.validator is not None
+
     def validate(self, step: int) -> dict:
         return self.validator(self.name, self.model, self.obj_ids, step)
 
-    def read_checkpoint(self, path: Path) -> dict:
-        return read_checkpoint(path, map_location=self.dist.device)
-
     def checkpoint_keys(self) -> dict:
-        return {"schema": "cslpose.checkpoint/1", "method": self.method, "obj_ids": self.obj_ids,
+        return {"schema": CHECKPOINT_SCHEMA, "method": self.method, "obj_ids": self.obj_ids,
                 "symmetries": {str(o): spec_to_dict(self.specs[o]) for o in self.obj_ids},
                 "coord_scale_mm": [float(self.scales[o]) for o in self.obj_ids]}
 
-    def plot(self) -> None:
-        plot_training(self.metrics_file, self.metrics_file.parent / "curves.png", f"{self.name} ({self.method})")
+    def plot(self, metrics: Path, out_png: Path) -> None:
+        plot_curves(metrics, out_png, f"{self.name} ({self.method})", POSE_PANELS)
+
+
+#: The pose networks' curves (beside the learning rate): the losses (total, segmentation,
+#: coordinates: star + dash for csl, xyz for the baselines), the mean distance of the recovered
+#: object point to the ground truth (mm) and the held-out validation (coordinate error as a
+#: fraction of the best constant output's, below 1 = better than a constant; segmentation IoU;
+#: AR_MSSD, AR_MSPD).
+POSE_PANELS = (
+    Panel("losses", (("loss", "loss"), ("seg", "seg"), ("star", "star"), ("dash", "dash"), ("xyz", "xyz")), log=True),
+    Panel("object point error (mm)", (("point_err_mm", "point error"),)),
+    Panel("held-out validation", (("star_ratio", "star / constant"), ("dash_ratio", "dash / constant"),
+                                  ("xyz_ratio", "xyz / constant"), ("seg_iou", "seg IoU"), ("ar_mssd", "AR_MSSD"),
+                                  ("ar_mspd", "AR_MSPD")), val=True, ylim=(0.0, 1.5), hline=1.0),
+)
 
 
 def saved_config(run_dir: str | Path) -> TrainRunConfig:

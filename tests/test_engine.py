@@ -1,0 +1,147 @@
+"""The training engine driven by a toy task (a linear model on a synthetic stream): a killed and
+resumed run ends with the weights and metrics of an uninterrupted one, the metrics after the
+checkpoint are cut back on resume, and a run by minutes fixes its step count once and keeps it."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+
+import pytest
+import torch
+
+from cslpose_cli.config import ScheduleConfig, ValSchedule
+from cslpose_cli.training.dist import Dist
+from cslpose_cli.training.engine import Engine, StopTraining, Task
+from cslpose_cli.training.run_folder import RESUMABLE_CHANGES, RunFolder
+
+TRUE_W = torch.tensor([[1.5], [-2.0], [0.5]])
+
+
+@dataclass
+class LineTrain(ScheduleConfig):
+    steps: int = 20
+
+
+@dataclass
+class LineConfig:
+    out: str = ""
+    train: LineTrain = field(default_factory=LineTrain)
+    val: ValSchedule = field(default_factory=ValSchedule)
+
+
+class LineTask(Task):
+    """y = x W + noise, noise drawn from the global RNG in the forward (so exact resume needs the
+    RNG state of the checkpoint); phase 2 doubles the loss weight."""
+
+    name = "line"
+    checkpoint_schema = "test.line/1"
+
+    def __init__(self, cfg: LineConfig, validation: bool = False):
+        self.cfg, self.validation = cfg, validation
+        torch.manual_seed(0)
+        self.model = torch.nn.Linear(3, 1)
+
+    def new_optimizer(self, params):
+        return torch.optim.SGD(params, lr=self.cfg.train.lr, momentum=0.9)
+
+    def epoch_len(self) -> int:
+        return 64
+
+    def plan(self, world: int) -> tuple[int, int]:
+        return self.cfg.train.steps // 2, self.cfg.train.steps
+
+    def loader(self, start: int, total: int, dist: Dist):
+        for s in range(start, total):
+            x = torch.randn(self.cfg.train.batch_size, 3, generator=torch.Generator().manual_seed(s))
+            yield {"x": x, "y": x @ TRUE_W}
+
+    def forward(self, net, batch: dict, phase: int):
+        return net(batch["x"]) + 0.01 * torch.randn(len(batch["x"]), 1)
+
+    def losses(self, outputs, batch: dict, phase: int) -> dict:
+        mse = torch.mean((outputs - batch["y"]) ** 2)
+        return {"loss": mse * phase, "mse": float(mse.detach())}
+
+    @property
+    def has_validation(self) -> bool:
+        return self.validation
+
+    def validate(self, step: int) -> dict:
+        return {"instances": 1, "w_err": float((self.model.weight.T - TRUE_W).abs().max())}
+
+    def checkpoint_keys(self) -> dict:
+        return {"schema": self.checkpoint_schema}
+
+
+def _train(out, progress=None, resume=False, validation=False, **train):
+    opts = {"batch_size": 4, "lr": 0.05, "log_every": 1, "checkpoint_every": 5, **train}
+    cfg = LineConfig(out=str(out), train=LineTrain(**opts), val=ValSchedule(every=5 if validation else 0))
+    dist = Dist(0, 1, 0, torch.device("cpu"))
+    task = LineTask(cfg, validation)
+    folder = RunFolder(cfg, dist, {"schema": "test.line-run/1", "networks": [{"name": "line"}]}, resume=resume,
+                       resumable=RESUMABLE_CHANGES)
+    engine = Engine(task, dist, progress=progress)
+    done = engine.run(resume, folder.budget("line"), lambda b: folder.record_budget("line", b))
+    return task, done
+
+
+def _metrics(out) -> list[dict]:
+    return [json.loads(line) for line in (out / "line" / "metrics.jsonl").read_text().splitlines()]
+
+
+def _stop_at(n):
+    def progress(ev):
+        if ev["step"] == n:
+            raise StopTraining
+    return progress
+
+
+def test_a_killed_and_resumed_run_ends_as_an_uninterrupted_one(tmp_path):
+    start = LineTask(LineConfig()).model.weight.detach().clone()
+    whole, done = _train(tmp_path / "a")
+    assert done.finished and done.step == 20
+    err = lambda w: float((w.detach() - TRUE_W.T).abs().max())  # noqa: E731
+    assert err(whole.model.weight) < 0.5 * err(start)  # it learns
+    with pytest.raises(StopTraining):
+        _train(tmp_path / "b", progress=_stop_at(8))
+    assert [m["step"] for m in _metrics(tmp_path / "b")] == list(range(1, 9))  # past the checkpoint at 5
+    resumed, done = _train(tmp_path / "b", resume=True)
+    assert done.finished and done.step == 20
+    a, b = whole.model.state_dict(), resumed.model.state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    # Steps 6-8 were cut back and trained again: each step once, with the uninterrupted run's losses.
+    ma, mb = _metrics(tmp_path / "a"), _metrics(tmp_path / "b")
+    assert [m["step"] for m in mb] == list(range(1, 21))
+    assert [m["loss"] for m in ma] == [m["loss"] for m in mb]
+    assert [m["phase"] for m in mb] == [1] * 10 + [2] * 10  # plan: 10 of 20 in phase 1
+    # A finished run resumed again trains nothing.
+    _, again = _train(tmp_path / "b", resume=True)
+    assert again.finished and again.step == 20 and len(_metrics(tmp_path / "b")) == 20
+
+
+def test_a_run_by_minutes_fixes_its_step_count_once(tmp_path):
+    with pytest.raises(StopTraining):
+        _train(tmp_path / "m", progress=_stop_at(7), minutes=0.02, validation=True)
+    budget = json.loads((tmp_path / "m" / "run.json").read_text())["networks"][0]["budget"]
+    assert budget["minutes"] == 0.02 and budget["steps"] >= 7 and budget["pretrain_steps"] == budget["steps"]
+    assert len(budget["seconds_per_step"]) == 2 and budget["seconds_per_step"][0] > 0
+    # Resumed, it keeps the count (no new measurement) and finishes it.
+    _, done = _train(tmp_path / "m", resume=True, minutes=0.02, validation=True)
+    assert done.finished and done.total_steps == budget["steps"]
+    assert json.loads((tmp_path / "m" / "run.json").read_text())["networks"][0]["budget"] == budget
+    vals = [m for m in _metrics(tmp_path / "m") if "val" in m]
+    assert vals[0]["step"] == 0 and vals[-1]["step"] == budget["steps"]
+    assert all("elapsed_s" in v["val"] and v["step"] % 5 == 0 or v["step"] == budget["steps"] for v in vals)
+
+
+def test_a_changed_config_is_refused_unless_only_resumable_keys_differ(tmp_path):
+    from cslpose_cli.errors import ConfigError
+
+    _train(tmp_path / "r", steps=4)
+    with pytest.raises(ConfigError, match="already holds a run"):
+        _train(tmp_path / "r", steps=4)
+    with pytest.raises(ConfigError, match="differs from the run's saved config in train.lr"):
+        _train(tmp_path / "r", resume=True, steps=4, lr=0.01)
+    _, done = _train(tmp_path / "r", resume=True, steps=4, threads=1)  # where it runs, not what it learns
+    assert done.finished and done.step == 4
