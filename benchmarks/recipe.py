@@ -21,12 +21,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 from pathlib import Path
 
-from sixdof import (ROOT, _finished, _row, cslpose_parallel, last_validation, prepare_data, report_commands,
-                    write_with_analysis)
+from sixdof import finished, last_validation, prepare_data
+from toolbox import ROOT, cslpose_parallel, machine, report_commands, save_report, table_row
 
 #: The base recipe of the one-at-a-time comparisons: configs/cpu.yaml with the four changes that the
 #: comparisons singled out (one network per object, a 2x wider network, l1, global context) taken back.
@@ -101,7 +99,7 @@ def main() -> None:
         todo = []
         for name in names:
             run = run_dir(work, name, args.minutes)
-            if _finished(run):
+            if finished(run):
                 continue
             sets = ["data.objects=[1,2,4]", "val.split=val_synth", f"val.every={args.val_every}", "train.init=scratch",
                     *(["train.threads=1"] if args.parallel > 1 else []), *([] if name.startswith("final") else BASE),
@@ -149,11 +147,10 @@ def write_report(args, work: Path, log: Path, names: list[str]) -> None:
             rows.append({"variant": name, "change": VARIANTS[name][0], "overrides": VARIANTS[name][1], **s})
         elif name in earlier:
             rows.append(earlier[name])
-    json_path.write_text(json.dumps(rows, indent=1) + "\n")
     head = ["variant", "change", "steps", "star / const", "dash / const", "seg IoU", "AR_MSSD", "AR_MSPD"]
-    table = [_row(head), _row(["---"] * len(head))]
+    table = [table_row(head), table_row(["---"] * len(head))]
     for r in rows:
-        table.append(_row([f"`{r['variant']}`", r["change"], r["steps"], *(r.get(k, "") for k in KEYS[:5])]))
+        table.append(table_row([f"`{r['variant']}`", r["change"], r["steps"], *(r.get(k, "") for k in KEYS[:5])]))
     picture = ROOT / "docs" / "images" / "recipe-curves.png"
     if all(curves(run_dir(work, n, args.minutes)) for n in ("before", "recipe")):
         _plot(work, args.minutes, rows, picture)
@@ -172,9 +169,9 @@ def write_report(args, work: Path, log: Path, names: list[str]) -> None:
              "the variants differ in speed. Figures also in `docs/results/recipe.json`.", "", *table, "",
              "![held-out star error against training minutes, and every variant after the budget](../images/recipe-curves.png)", "",
              "## Machine and commands", "",
-             f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}. Reproduce: "
+             f"{machine()}. Reproduce: "
              "`.venv/bin/python benchmarks/recipe.py`, which ran:", "", "```", *report_commands(args.out, log), "```", ""]
-    write_with_analysis(args.out, lines)
+    save_report(args.out, lines, rows)
     print("\n".join(table))
     print(f"-> {args.out}, {json_path}, {picture}")
 

@@ -28,15 +28,10 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
-import shlex
-import subprocess
-import sys
-import time
-from dataclasses import dataclass
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+from toolbox import ROOT, cslpose, cslpose_parallel, machine, report_commands, save_report, table_row
+
 METHODS = ("csl", "plain", "pmos", "imos")
 #: input -> (label, `cslpose infer` options). rgb and rgbd are the comparison as first measured (no
 #: refinement, one pose hypothesis, the detection score); the refined ones are infer's defaults.
@@ -44,67 +39,6 @@ INPUTS = {"rgb": ("RGB", ["--refine", "none", "--hypotheses", "1", "--score", "d
           "rgbd": ("RGB-D", ["--use-depth", "--refine", "none", "--hypotheses", "1", "--score", "det"]),
           "rgb-verified": ("RGB, verified hypotheses", []),
           "rgbd-icp": ("RGB-D, ICP + verified hypotheses", ["--use-depth"])}
-#: Everything after this line of an existing report is kept when the report is rewritten.
-ANALYSIS_MARK = "<!-- analysis: written by hand, kept when the report is rewritten -->"
-
-
-def write_with_analysis(path: Path, lines: list[str]) -> None:
-    """Write a report: ``lines``, then ANALYSIS_MARK and whatever followed it in the existing file."""
-    old = path.read_text(encoding="utf-8") if path.is_file() else ""
-    kept = old.split(ANALYSIS_MARK, 1)[1].lstrip("\n") if ANALYSIS_MARK in old else ""
-    path.write_text("\n".join([*lines, ANALYSIS_MARK, kept]))
-
-
-def command_text(args) -> str:
-    return "cslpose " + " ".join(shlex.quote(str(a)) for a in args)
-
-
-def log_command(log: Path, text: str, seconds: float, **extra) -> None:
-    with open(log, "a", encoding="utf-8") as f:
-        f.write(json.dumps({"cmd": text.replace(str(ROOT) + "/", ""), "seconds": round(seconds, 1), **extra}) + "\n")
-
-
-def cslpose(*args, log: Path) -> None:
-    """Run one cslpose command; append it with its wall time to the command log (commands.jsonl)."""
-    text = command_text(args)
-    print("$", text, flush=True)
-    t0 = time.time()
-    subprocess.run([sys.executable, "-m", "cslpose_cli", *map(str, args)], check=True, cwd=ROOT)
-    log_command(log, text, time.time() - t0)
-
-
-@dataclass
-class _Running:
-    """A command of cslpose_parallel while it runs."""
-
-    proc: subprocess.Popen
-    text: str
-    start: float
-    at_once: int = 0
-
-
-def cslpose_parallel(commands: list[list], log: Path, parallel: int) -> None:
-    """Run cslpose commands ``parallel`` at a time; stop at the first failure. Each is logged with its
-    wall time and ``at_once``: the most commands that ran at the same time while it ran (itself included)."""
-    pending = list(commands)
-    running: list[_Running] = []
-    while pending or running:
-        while pending and len(running) < parallel:
-            text = command_text(pending[0])
-            print("$", text, flush=True)
-            proc = subprocess.Popen([sys.executable, "-m", "cslpose_cli", *map(str, pending.pop(0))], cwd=ROOT,
-                                    stdout=subprocess.DEVNULL)
-            running.append(_Running(proc, text, time.time()))
-        for r in running:
-            r.at_once = max(r.at_once, len(running))
-        time.sleep(2)
-        for r in [r for r in running if r.proc.poll() is not None]:
-            running.remove(r)
-            if r.proc.returncode != 0:
-                for other in running:
-                    other.proc.terminate()
-                raise SystemExit(f"failed ({r.proc.returncode}): {r.text}")
-            log_command(log, r.text, time.time() - r.start, at_once=r.at_once)
 
 
 def prepare_data(data: Path, log: Path, *, train_images: int = 2000, test_images: int = 60,
@@ -177,7 +111,7 @@ def main() -> None:
         prepare_data(data, log, train_images=args.train_images, test_images=args.test_images, objects=args.objects,
                      jitter=args.jitter)
         todo = [train_command(args.preset, m, b, run_dir(work, m, b), data, args) for m, b in runs
-                if not _finished(run_dir(work, m, b))]
+                if not finished(run_dir(work, m, b))]
         cslpose_parallel(todo, log, args.parallel)
         for m, b in runs:
             for inp in inputs:
@@ -201,7 +135,7 @@ def run_dir(work: Path, method: str, minutes: float) -> Path:
     return work / "runs" / f"{method}-{minutes:g}min"
 
 
-def _finished(run: Path) -> bool:
+def finished(run: Path) -> bool:
     """Whether every network of a run has finished (its checkpoint says so)."""
     info = run / "run.json"
     if not info.is_file():
@@ -213,10 +147,6 @@ def _finished(run: Path) -> bool:
         if not ckpt.is_file() or not torch.load(ckpt, map_location="cpu", weights_only=True).get("finished"):
             return False
     return True
-
-
-def _row(cells) -> str:
-    return "| " + " | ".join(str(c) for c in cells) + " |"
 
 
 def last_validation(run: Path) -> dict | None:
@@ -271,16 +201,14 @@ def collect(work: Path, runs) -> list[dict]:
 def write_report(args, work: Path, log: Path, runs) -> None:
     rows = collect(work, runs)
     json_path = args.out.with_suffix(".json")
-    json_path.parent.mkdir(parents=True, exist_ok=True)
-    json_path.write_text(json.dumps(rows, indent=1) + "\n")
     head = ["method", "input", "minutes", "steps", "AR", "AR_VSD", "AR_MSSD", "AR_MSPD", "AR discrete",
             "AR continuous", "held-out coord / const", "held-out seg IoU"]
-    table = [_row(head), _row(["---"] * len(head))]
+    table = [table_row(head), table_row(["---"] * len(head))]
     for r in sorted(rows, key=lambda r: (r["minutes"], METHODS.index(r["method"]), list(INPUTS).index(r["input"]))):
-        table.append(_row([r["method"], INPUTS[r["input"]][0], f"{r['minutes']:g}", r["steps"],
-                           *(f"{r[k]:.3f}" for k in ("AR", "AR_VSD", "AR_MSSD", "AR_MSPD", "AR_discrete",
-                                                      "AR_continuous")),
-                           r["val_star_or_xyz_ratio"], r["val_seg_iou"]]))
+        table.append(table_row([r["method"], INPUTS[r["input"]][0], f"{r['minutes']:g}", r["steps"],
+                                *(f"{r[k]:.3f}" for k in ("AR", "AR_VSD", "AR_MSSD", "AR_MSPD", "AR_discrete",
+                                                           "AR_continuous")),
+                                r["val_star_or_xyz_ratio"], r["val_seg_iou"]]))
     preset = os.path.relpath(args.preset.resolve(), ROOT)
     from cslpose_cli.config import load_train_config
 
@@ -300,32 +228,13 @@ def write_report(args, work: Path, log: Path, runs) -> None:
              "the best constant output's, on `val_synth`. Figures also in `"
              f"{os.path.relpath(json_path, ROOT)}`.", "", *table, "",
              "## Machine and commands", "",
-             f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}. "
+             f"{machine()}. "
              "Reproduce: `.venv/bin/python benchmarks/sixdof.py` (the defaults are the settings above), which ran "
              "these commands (wall time of each; a rerun skips finished steps):", "",
              "```", *report_commands(args.out, log), "```", ""]
-    write_with_analysis(args.out, lines)
+    save_report(args.out, lines, rows)
     print("\n".join(table))
     print(f"-> {args.out}, {json_path}")
-
-
-def _command_lines(log: Path) -> list[str]:
-    """Each logged command once (its latest wall time), in the order first run."""
-    runs: dict[str, float] = {}
-    if log.is_file():
-        for line in log.read_text(encoding="utf-8").splitlines():
-            entry = json.loads(line)
-            runs[entry["cmd"]] = entry["seconds"]
-    return [f"{cmd.replace(str(ROOT) + '/', '')}   # {sec / 60:.1f} min" for cmd, sec in runs.items()]
-
-
-def report_commands(report: Path, log: Path) -> list[str]:
-    """The command lines of the previous report (runs made before this work folder) and then the
-    logged ones that it does not list yet."""
-    old = report.read_text(encoding="utf-8").split("```") if report.is_file() else []
-    listed = [x for x in old[1].splitlines() if x.strip()] if len(old) > 2 else []
-    seen = {x.split("   # ")[0] for x in listed}
-    return listed + [x for x in _command_lines(log) if x.split("   # ")[0] not in seen]
 
 
 if __name__ == "__main__":

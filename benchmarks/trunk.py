@@ -25,14 +25,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 from pathlib import Path
 
 from cslpose_cli.render.random_parts import MANIFEST, class_name
-from sixdof import (ROOT, _finished, _row, cslpose_parallel, infer_and_score,
-                    last_validation, prepare_data, report_commands,
-                    write_with_analysis)
+from sixdof import finished, infer_and_score, last_validation, prepare_data
+from toolbox import ROOT, cslpose_parallel, machine, report_commands, save_report, table_row
 
 INITS = ("trunk", "scratch")
 CLASSES = ("discrete", "continuous", "none")  # the symmetry classes of `cslpose eval`
@@ -107,18 +104,17 @@ def merged(new: list[dict], old_json: Path) -> list[dict]:
 def write_report(args, work: Path, log: Path, runs) -> None:
     out = Path(args.out)
     rows = merged(collect(work, log, runs), out.with_suffix(".json"))
-    out.with_suffix(".json").write_text(json.dumps(rows, indent=1) + "\n")
     classes = [c for c in CLASSES if any(r.get(f"AR_{c}") is not None for r in rows)]
     head = ["init", "trunk", "input", "minutes", "steps", "precision", "at once", "AR", *(f"AR {c}" for c in classes),
             "held-out star / const", "held-out seg IoU"]
-    table = [_row(head), _row(["---"] * len(head))]
+    table = [table_row(head), table_row(["---"] * len(head))]
     for r in sorted(rows, key=lambda r: (r["minutes"], INITS.index(r["init"]), r.get("trunk_fingerprint") or "",
                                          r["input"])):
-        table.append(_row([r["init"], r.get("trunk_fingerprint") or "-", "RGB-D" if r["input"] == "rgbd" else "RGB",
-                           f"{r['minutes']:g}", r["steps"], r.get("precision") or "-", r.get("at_once") or "-",
-                           *("-" if r.get(k) is None else f"{r[k]:.3f}" for k in ["AR", *(f"AR_{c}" for c in classes)]),
-                           r["val_star_ratio"],
-                           r["val_seg_iou"]]))
+        table.append(table_row([
+            r["init"], r.get("trunk_fingerprint") or "-", "RGB-D" if r["input"] == "rgbd" else "RGB",
+            f"{r['minutes']:g}", r["steps"], r.get("precision") or "-", r.get("at_once") or "-",
+            *("-" if r.get(k) is None else f"{r[k]:.3f}" for k in ["AR", *(f"AR_{c}" for c in classes)]),
+            r["val_star_ratio"], r["val_seg_iou"]]))
     trunk = json.loads((ROOT / "cslpose_cli" / "data" / "trunk" / "trunk.json").read_text())
     src = trunk["source"]
     if args.random_parts:
@@ -146,10 +142,10 @@ def write_report(args, work: Path, log: Path, runs) -> None:
              f"error as a fraction of the best constant output's. Figures also in `{out.with_suffix('.json').name}`; "
              "rows whose runs were not in this working folder are kept from it.", "",
              *table, "", "## Machine and commands", "",
-             f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}. Reproduce: "
+             f"{machine()}. Reproduce: "
              f"`.venv/bin/python benchmarks/trunk.py{' --random-parts %d:%d' % args.random_parts if args.random_parts else ''}`, which ran (wall time of each; a rerun skips finished steps):",
              "", "```", *report_commands(out, log), "```", ""]
-    write_with_analysis(out, lines)
+    save_report(out, lines, rows)
     print("\n".join(table))
     print(f"-> {out}, {out.with_suffix('.json')}")
 
@@ -180,7 +176,7 @@ def main() -> None:
     if not args.report_only:
         prepare_data(data, log, objects=args.objects, random_parts=args.random_parts)
         todo = [train_command(args, i, b, run_dir(work, i, b), data) for i, b in runs
-                if not _finished(run_dir(work, i, b))]
+                if not finished(run_dir(work, i, b))]
         cslpose_parallel(todo, log, args.parallel)
         for init, b in runs:
             for inp in ("rgb", "rgbd"):
