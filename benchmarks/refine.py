@@ -9,7 +9,7 @@ seed 3000) twice: split `test` with exact depth and split `test_primesense` with
 `cslpose infer` with each setting of --refine / --hypotheses and scores it with `cslpose eval
 --errors-csv`. Prints the table and writes docs/results/refine.json (a list of rows: refine,
 hypotheses, depth_noise, input, AR, AR_VSD, AR_MSSD, AR_MSPD, ms_per_detection, by_visib) and the
-table of docs/results/refine.md (the text after its "## Analysis" heading is kept).
+table of docs/results/refine.md (the hand-written text after its analysis mark is kept).
 
 by_visib: per visible-fraction bin of the GT instances, how many have their best estimate within 0.1
 of the diameter (MSSD), between 0.1 and 0.5, and beyond 0.5 (or none).
@@ -20,25 +20,17 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import os
-import platform
-import subprocess
-import sys
 import tempfile
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-RESULTS = REPO / "docs" / "results"
+from toolbox import RESULTS, cslpose, machine, save_report
+
 BINS = ((0.0, 0.3), (0.3, 0.5), (0.5, 0.8), (0.8, 1.01))
 
 #: (input, depth noise, --refine, --hypotheses) of each row.
 ROWS = [("RGB", "none", "none", 1), ("RGB", "none", "none", 5),
         *[("RGB-D", noise, refine, k) for noise in ("none", "primesense")
           for refine, k in (("none", 1), ("place", 1), ("icp", 1), ("icp", 5))]]
-
-
-def cli(*args) -> None:
-    subprocess.run([sys.executable, "-m", "cslpose_cli", *map(str, args)], check=True, stdout=subprocess.DEVNULL)
 
 
 def by_visib(errors_csv: Path) -> dict:
@@ -62,7 +54,7 @@ def ms_per_detection(poses_json: Path) -> float:
     return round(sum(sum(e["timings_ms"].values()) for e in ests) / max(len(ests), 1), 1)
 
 
-def report(rows: list[dict], machine: str, command: str, images: int) -> str:
+def report(rows: list[dict], machine: str, command: str, images: int) -> list[str]:
     instances = sum(sum(b) for b in rows[0]["by_visib"].values())
     lines = ["# Refinement with depth and verified hypotheses (`cslpose infer --refine --hypotheses`)", "",
              f"Command: `{command}` ({machine}). The shipped demo networks on the built-in parts' {images}-image "
@@ -78,12 +70,11 @@ def report(rows: list[dict], machine: str, command: str, images: int) -> str:
         lines.append(f"| {r['input']} | {r['depth_noise'] if r['input'] == 'RGB-D' else '-'} | {r['refine']} | "
                      f"{r['hypotheses']} | {r['AR']:.3f} | {r['AR_VSD']:.3f} | {r['AR_MSSD']:.3f} | "
                      f"{r['AR_MSPD']:.3f} | {r['ms_per_detection']:.0f} | {bins} |")
-    return "\n".join(lines) + "\n"
+    return lines
 
 
 def main() -> None:
     from cslpose_cli.demo import DISTANCE, IMAGE_SIZE, SHIPPED_RUN
-    from cslpose_cli.fileio import write_text_atomic
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--model", type=Path, default=SHIPPED_RUN)
@@ -93,21 +84,21 @@ def main() -> None:
     args = ap.parse_args()
     data, work = args.data / "data", args.data / "runs"
     if not (data / "models" / "models_info.json").exists():
-        cli("models", "builtin", data)
+        cslpose("models", "builtin", data)
     for split, noise in (("test", "none"), ("test_primesense", "primesense")):
-        cli("render-gt", data / "models", "--out", data, "--split", split, "-n", args.images, "--size", IMAGE_SIZE,
-            "--distance", DISTANCE, "--objects-per-image", "3-5", "--seed", 3000, "--depth-noise", noise)
-        cli("gt-detections", data, "--split", split, "--jitter", 0.05, "--out", data / f"{split}_dets.json")
+        cslpose("render-gt", data / "models", "--out", data, "--split", split, "-n", args.images, "--size", IMAGE_SIZE,
+                "--distance", DISTANCE, "--objects-per-image", "3-5", "--seed", 3000, "--depth-noise", noise)
+        cslpose("gt-detections", data, "--split", split, "--jitter", 0.05, "--out", data / f"{split}_dets.json")
     rows = []
     for inp, noise, refine, k in ROWS:
         split = "test" if noise == "none" else "test_primesense"
         name = f"{inp.lower().replace('-', '')}-{noise}-{refine}-{k}"
         out = work / name
-        cli("infer", "--dataset", data, "--split", split, "--detections", data / f"{split}_dets.json",
-            "--model", args.model, "--refine", refine, "--hypotheses", k, "--name", name, "--out", out,
-            *(["--use-depth"] if inp == "RGB-D" else []))
+        cslpose("infer", "--dataset", data, "--split", split, "--detections", data / f"{split}_dets.json",
+                "--model", args.model, "--refine", refine, "--hypotheses", k, "--name", name, "--out", out,
+                *(["--use-depth"] if inp == "RGB-D" else []))
         csv_path = out / f"{name}_data-test.csv"
-        cli("eval", csv_path, "--dataset", data, "--split", split, "--out", out, "--errors-csv")
+        cslpose("eval", csv_path, "--dataset", data, "--split", split, "--out", out, "--errors-csv")
         s = json.loads((out / f"{name}_data-test_scores_bop19.json").read_text())
         row = {"refine": refine, "hypotheses": k, "depth_noise": noise, "input": inp,
                "AR": round(s["bop19_average_recall"], 4), "AR_VSD": round(s["bop19_average_recall_vsd"], 4),
@@ -117,17 +108,10 @@ def main() -> None:
                "by_visib": by_visib(out / f"{name}_data-test_errors.csv")}
         rows.append(row)
         print(json.dumps(row), flush=True)
-    machine = f"{platform.machine()}, {os.cpu_count()} cores, {platform.processor() or 'cpu'}"
-    text = report(rows, machine, "python benchmarks/refine.py", args.images)
-    print(text)
-    if args.no_write:
-        return
-    write_text_atomic(RESULTS / "refine.json", json.dumps(rows, indent=1) + "\n")
-    md = RESULTS / "refine.md"
-    kept = ""
-    if md.exists() and "## Analysis" in md.read_text():
-        kept = "\n## Analysis" + md.read_text().split("## Analysis", 1)[1]
-    write_text_atomic(md, text + kept)
+    lines = report(rows, machine(), "python benchmarks/refine.py", args.images)
+    print("\n".join(lines) + "\n")
+    if not args.no_write:
+        save_report(RESULTS / "refine.md", [*lines, ""], rows)
 
 
 if __name__ == "__main__":
