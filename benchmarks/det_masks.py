@@ -14,11 +14,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from detect import REPO, RESULTS, cli  # noqa: E402  (the suite's commands, run as a user would)
+from toolbox import ROOT, RESULTS, cslpose  # the suite's commands, run as a user would
 
 
 def dilated(dets: list[dict], px: int) -> list[dict]:
@@ -58,22 +56,23 @@ def with_visible_masks(dets: list[dict], data: Path) -> list[dict]:
 
 def main() -> None:
     from cslpose_cli.demo import DISTANCE, IMAGE_SIZE, SHIPPED_DETECTOR, SHIPPED_RUN
+    from cslpose_cli.fileio import write_text_atomic
     from cslpose_cli.infer import results_name
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--detector", type=Path, default=SHIPPED_DETECTOR)
     ap.add_argument("--pose-run", type=Path, default=SHIPPED_RUN)
-    ap.add_argument("--data", type=Path, default=REPO / "bench-detect")
+    ap.add_argument("--data", type=Path, default=ROOT / "bench-detect")
     a = ap.parse_args()
     data, out = a.data, a.data / "out-masks"
     if not (data / "test" / "000000" / "scene_gt_info.json").is_file():
-        cli("models", "builtin", data)
-        cli("render-gt", data / "models", "--out", data, "--split", "test", "-n", 100, "--size", IMAGE_SIZE,
-            "--distance", DISTANCE, "--seed", 2000)
+        cslpose("models", "builtin", data)
+        cslpose("render-gt", data / "models", "--out", data, "--split", "test", "-n", 100, "--size", IMAGE_SIZE,
+                "--distance", DISTANCE, "--seed", 2000)
     out.mkdir(parents=True, exist_ok=True)
     det, gt = out / "detector.json", out / "gt.json"
-    cli("detect", "--dataset", data, "--split", "test", "--model", a.detector, "--out", det, "--score-threshold", 0.3)
-    cli("gt-detections", data, "--split", "test", "--out", gt)
+    cslpose("detect", "--dataset", data, "--split", "test", "--model", a.detector, "--out", det, "--score-threshold", 0.3)
+    cslpose("gt-detections", data, "--split", "test", "--out", gt)
     dets, gts = json.loads(det.read_text()), json.loads(gt.read_text())
     files = {"dilated2": dilated(dets, 2), "dilated5": dilated(dets, 5), "gt_masks": with_visible_masks(gts, data)}
     for name, content in files.items():
@@ -86,17 +85,17 @@ def main() -> None:
         row = {"detections": label, "det_masks": masks}
         for inp, extra in (("rgb", []), ("rgbd", ["--use-depth"])):
             tag = f"v{k}{inp}"
-            cli("infer", "--dataset", data, "--split", "test", "--model", a.pose_run, "--detections", dets_file,
-                *extra, *(["--det-masks"] if masks else []), "--name", tag, "--out", out / tag)
+            cslpose("infer", "--dataset", data, "--split", "test", "--model", a.pose_run, "--detections", dets_file,
+                    *extra, *(["--det-masks"] if masks else []), "--name", tag, "--out", out / tag)
             csv = out / tag / results_name(data, "test", tag)
-            cli("eval", csv, "--dataset", data, "--split", "test", "--out", out)
+            cslpose("eval", csv, "--dataset", data, "--split", "test", "--out", out)
             sc = json.loads((out / f"{csv.stem}_scores_bop19.json").read_text())
             row[f"AR_{inp}"] = round(sc["bop19_average_recall"], 4)
             row[f"AR_{inp}_per_object"] = {o: round(v["ar"], 3) for o, v in sc["recall_per_object"].items()}
         print(f"{label:32s} RGB {row['AR_rgb']:.3f}  RGB-D {row['AR_rgbd']:.3f}", flush=True)
         rows.append(row)
     doc = {"detector": str(a.detector), "pose_run": str(a.pose_run), "test_images": 100, "rows": rows}
-    (RESULTS / "det_masks.json").write_text(json.dumps(doc, indent=1) + "\n")
+    write_text_atomic(RESULTS / "det_masks.json", json.dumps(doc, indent=1) + "\n")
 
 
 if __name__ == "__main__":

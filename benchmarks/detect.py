@@ -25,17 +25,10 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
-import subprocess
-import sys
 import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-RESULTS = REPO / "docs" / "results"
-
-
-def cli(*args) -> None:
-    subprocess.run([sys.executable, "-m", "cslpose_cli", *map(str, args)], check=True, stdout=subprocess.DEVNULL)
+from toolbox import ROOT, RESULTS, cslpose
 
 
 def _ious(anns: list, dets: list):
@@ -106,11 +99,12 @@ def diagnose(gt: dict, dets: list) -> dict:
 
 def main() -> None:
     from cslpose_cli.demo import DISTANCE, IMAGE_SIZE, SHIPPED_RUN
+    from cslpose_cli.fileio import write_text_atomic
     from cslpose_cli.infer import results_name
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--detector", type=Path, required=True)
-    ap.add_argument("--data", type=Path, default=REPO / "bench-detect")
+    ap.add_argument("--data", type=Path, default=ROOT / "bench-detect")
     ap.add_argument("--pose-run", type=Path, default=SHIPPED_RUN)
     ap.add_argument("--images", type=int, default=100)
     ap.add_argument("--seed", type=int, default=2000)
@@ -121,16 +115,16 @@ def main() -> None:
     a = ap.parse_args()
     data, out = a.data, a.data / "out"
     if not (data / "test" / "000000" / "scene_gt_info.json").is_file():
-        cli("models", "builtin", data)
-        cli("render-gt", data / "models", "--out", data, "--split", "test", "-n", a.images, "--size", IMAGE_SIZE,
-            "--distance", DISTANCE, "--seed", a.seed)
+        cslpose("models", "builtin", data)
+        cslpose("render-gt", data / "models", "--out", data, "--split", "test", "-n", a.images, "--size", IMAGE_SIZE,
+                "--distance", DISTANCE, "--seed", a.seed)
     dets = out / "detector.json"
     out.mkdir(parents=True, exist_ok=True)
-    cli("detect", "--dataset", data, "--split", "test", "--model", a.detector, "--out", dets)
-    cli("eval", "--detections", dets, "--dataset", data, "--split", "test", "--out", out)
+    cslpose("detect", "--dataset", data, "--split", "test", "--model", a.detector, "--out", dets)
+    cslpose("eval", "--detections", dets, "--dataset", data, "--split", "test", "--out", out)
     coco = json.loads((out / "detector_coco.json").read_text())
     gt = out / "gt.json"
-    cli("gt-detections", data, "--split", "test", "--out", gt)
+    cslpose("gt-detections", data, "--split", "test", "--out", gt)
     common = ["infer", "--dataset", data, "--split", "test", "--model", a.pose_run]
     ar = {}
     det_flags = [] if a.det_threshold is None else ["--det-threshold", a.det_threshold]
@@ -138,9 +132,9 @@ def main() -> None:
     for name, src in (("gt", ["--detections", gt]), ("det", ["--detector", a.detector, *det_flags])):
         for inp, extra in (("RGB", []), ("RGB-D", ["--use-depth"])):
             tag = f"csl-{name}-{inp.lower().replace('-', '')}"
-            cli(*common, *src, *extra, "--name", tag, "--out", out / tag)
+            cslpose(*common, *src, *extra, "--name", tag, "--out", out / tag)
             csv = out / tag / results_name(data, "test", tag)
-            cli("eval", csv, "--dataset", data, "--split", "test", "--out", out)
+            cslpose("eval", csv, "--dataset", data, "--split", "test", "--out", out)
             sc = json.loads((out / f"{csv.stem}_scores_bop19.json").read_text())
             ar[(name, inp)] = sc["bop19_average_recall"]
             ar[(name, inp, "time")] = sc["bop19_average_time_per_image"]
@@ -183,7 +177,7 @@ def main() -> None:
     path = RESULTS / "detect.json"
     rows = [r for r in (json.loads(path.read_text()) if path.is_file() else []) if r["label"] != row["label"]]
     rows.append(row)
-    path.write_text(json.dumps(rows, indent=1) + "\n")
+    write_text_atomic(path, json.dumps(rows, indent=1) + "\n")
 
 
 if __name__ == "__main__":
