@@ -8,8 +8,8 @@ on the same images, augmentation and held-out test split, scored with the same C
 torchvision's compiled ops need the torch build they were made for: torchvision 0.28.0 from PyPI
 (a CUDA build) does not load beside the CPU torch 2.13.0 that scripts/install.sh installs, so the
 torchvision rows ran in a separate environment (torch 2.14.1 + torchvision 0.29.1, see
-docs/results/detect.md); the ours row runs in either. The script adds the repository to
-sys.path so it can use the suite's data path in that environment.
+docs/results/detect.md); the ours row runs in either. In an environment without the suite
+installed, run it with ``PYTHONPATH=.`` (from the repository root) so it finds the suite's data path.
 """
 
 from __future__ import annotations
@@ -17,21 +17,18 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from cslpose_cli.detect.config import DetectRunConfig  # noqa: E402
-from cslpose_cli.detect.data import STRIDE, DetectDataset, index_images, split_categories  # noqa: E402
-from cslpose_cli.detect.model import DenseDetector, decode  # noqa: E402
-from cslpose_cli.detect.train import detection_losses  # noqa: E402
-from cslpose_cli.evaluation.detection import coco_ap, gt_coco  # noqa: E402
-from cslpose_cli import bop  # noqa: E402
+from cslpose_cli import bop
+from cslpose_cli.detect.config import DetectRunConfig
+from cslpose_cli.detect.data import STRIDE, DetectDataset, index_images, split_categories
+from cslpose_cli.detect.model import DenseDetector, decode
+from cslpose_cli.detect.train import detection_losses
+from cslpose_cli.evaluation.detection import coco_ap, gt_coco
+from cslpose_cli.fileio import write_text_atomic
 
 
 def boxes_of(batch: dict, k: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -139,7 +136,7 @@ def main() -> None:
            "AP75": round(res["AP75"], 4), "ms_per_image": round(1e3 * float(np.median(t_inf)), 1),
            "parameters": sum(p.numel() for p in model.parameters()), "torch": torch.__version__}
     print(json.dumps(row))
-    Path(a.out).write_text(json.dumps(row, indent=1))
+    write_text_atomic(a.out, json.dumps(row, indent=1))
 
 
 if __name__ == "__main__":
