@@ -28,6 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
+from toolbox import RESULTS, cslpose_argv, machine
+
 
 def _tree_rss_mib(root: int) -> float:
     """Summed resident memory (MiB) of process ``root`` and all its descendants, from /proc."""
@@ -167,7 +169,7 @@ def main() -> None:
     ap.add_argument("--toolkit", type=Path, help="BOP toolkit checkout (outside this repository)")
     ap.add_argument("--toolkit-python", type=Path, help="python of the toolkit's venv")
     ap.add_argument("--toolkit-workers", type=int, default=None, help="the toolkit's num_workers (default --workers)")
-    ap.add_argument("--report", type=Path, default=Path(__file__).resolve().parents[1] / "docs" / "results" / "eval_benchmark.json")
+    ap.add_argument("--report", type=Path, default=RESULTS / "eval_benchmark.json")
     ap.add_argument("--as", dest="as_dataset", choices=("lm", "tless"), default="lm",
                     help="which of the toolkit's dataset tables the synthetic set poses as")
     ap.add_argument("--seed", type=int, default=0)
@@ -178,6 +180,7 @@ def main() -> None:
 
     from cslpose_cli import bop
     from cslpose_cli.evaluation.synthetic import SyntheticSpec, make_dataset, make_results
+    from cslpose_cli.fileio import write_text_atomic
 
     work = args.work
     name = args.as_dataset
@@ -199,12 +202,13 @@ def main() -> None:
     verts = len(bop.read_model(bop.model_path(root / "models_eval", 1)).vertices)
 
     ours_out = work / "ours"
-    entry = "from cslpose_cli.cli import app; import cslpose_cli.cli.eval; app()"  # = the cslpose script
-    cmd = [sys.executable, "-c", entry, "eval", str(csv), "--dataset", str(root), "--split", split, "--out", str(ours_out),
-           "-j", str(args.workers), "--errors-csv"]
+    cmd = cslpose_argv(["eval", csv, "--dataset", root, "--split", split, "--out", ours_out, "-j", args.workers,
+                        "--errors-csv"])
     wall, rss = _run(cmd, log=work / "ours.log")
     ours = json.loads((ours_out / f"{csv.stem}_scores_bop19.json").read_text())
-    report = {"machine": "shared 2-core CPU box (other jobs running)", "as_dataset": name,
+    load = os.getloadavg()
+    report = {"machine": f"{machine()}; load average {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f} (1 / 5 / 15 min)",
+              "as_dataset": name,
               "image_size": [width, height], "estimates": n_est,
               "images": args.images, "model_vertices": verts, "workers": args.workers,
               "ours": {"wall_s": round(wall, 2), "peak_rss_mib": round(rss, 1),
@@ -246,8 +250,7 @@ def main() -> None:
             print(f"  max |diff| of the per-threshold recalls, {k}: {v:.2e}")
         for k, v in cmp["per_pair_errors"].items():
             print(f"  per-pair {k}: {v}")
-    args.report.parent.mkdir(parents=True, exist_ok=True)
-    args.report.write_text(json.dumps(report, indent=2) + "\n")
+    write_text_atomic(args.report, json.dumps(report, indent=2) + "\n")
     print(f"wrote {args.report}")
 
 

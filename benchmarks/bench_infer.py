@@ -11,17 +11,13 @@ docs/results/infer.md.
 from __future__ import annotations
 
 import argparse
-import platform
 import resource
 import statistics
-import subprocess
-import sys
 import tempfile
 import time
 from pathlib import Path
 
-
-ROOT = Path(__file__).resolve().parents[1]
+from toolbox import ROOT, cslpose, machine
 
 
 def _rel(path: Path) -> str:
@@ -32,6 +28,7 @@ def _rel(path: Path) -> str:
 def main() -> None:
     from cslpose_cli.demo import SHIPPED_RUN
     from cslpose_cli.detections import gt_detections
+    from cslpose_cli.fileio import write_text_atomic
     from cslpose_cli.infer import InferConfig, NetworkPredictor, infer_image, split_jobs
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -46,11 +43,9 @@ def main() -> None:
     if ds is None:
         tmp = tempfile.TemporaryDirectory()
         ds = Path(tmp.name) / "ds"
-        run = lambda *a: subprocess.run([sys.executable, "-m", "cslpose_cli", *map(str, a)], check=True,  # noqa: E731
-                                        capture_output=True)
-        run("models", "builtin", ds)
-        run("render-gt", ds / "models", "--out", ds, "--split", "test", "-n", args.images, "--size", "400x300",
-            "--objects-per-image", "8", "--seed", 7)
+        cslpose("models", "builtin", ds, capture=True)
+        cslpose("render-gt", ds / "models", "--out", ds, "--split", "test", "-n", args.images, "--size", "400x300",
+                "--objects-per-image", "8", "--seed", 7, capture=True)
     dets = gt_detections(ds, "test", jitter=0.05)
     predictor = NetworkPredictor(args.model, device="cpu")
     jobs = split_jobs(ds, "test", dets, use_depth=args.depth)
@@ -71,7 +66,7 @@ def main() -> None:
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     med = {k: 1e3 * statistics.median(v) for k, v in per_det.items() if v}
     lines = ["# Inference speed", "",
-             f"Machine: {platform.machine()}, Python {platform.python_version()}; run `{_rel(args.model)}` "
+             f"Machine: {machine()}; run `{_rel(args.model)}` "
              f"(input {predictor.input_size} px); {len(jobs) - 1} images after a warm-up, {n_dets} detections, "
              f"batches of 8; {'RGB-D' if args.depth else 'RGB'}.", "",
              "Command: `.venv/bin/python benchmarks/bench_infer.py" + (" --depth" if args.depth else "") + "`", "",
@@ -81,8 +76,7 @@ def main() -> None:
              f"Peak memory (max RSS of this process): {peak_mb:.0f} MB.", ""]
     text = "\n".join(lines)
     print(text)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(text)
+    write_text_atomic(args.out, text)
 
 
 if __name__ == "__main__":

@@ -10,10 +10,11 @@ Prints one line per mesh (median over the repeats, after one warm-up run) and wr
 from __future__ import annotations
 
 import argparse
-import platform
 import statistics
 import time
 from pathlib import Path
+
+from toolbox import machine
 
 
 def _refined(mesh, target_faces: int):
@@ -42,6 +43,7 @@ def main() -> None:
 
     import trimesh
 
+    from cslpose_cli.fileio import write_text_atomic
     from cslpose_cli.render.builtin import builtin_object
     from cslpose_cli.symmetry_detect import analyse_mesh
 
@@ -55,7 +57,7 @@ def main() -> None:
         cases.append(("ellipsoid 120 x 80 x 50", _refined(ell, target) if target == 10_000 else ell))
 
     analyse_mesh(cases[0][1].vertices, cases[0][1].faces)  # warm-up (imports, caches)
-    lines = [f"# cslpose models info: seconds per model (median of {args.repeats}), {platform.processor() or platform.machine()}, "
+    lines = [f"# cslpose models info: seconds per model (median of {args.repeats}), {machine()}, "
              f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}",
              "# command: .venv/bin/python benchmarks/bench_models_info.py; machine shared with other jobs",
              f"{'mesh':34s} {'faces':>8s} {'group':>6s} {'seconds':>8s}"]
@@ -69,8 +71,7 @@ def main() -> None:
         line = f"{name:34s} {len(mesh.faces):8d} {det.group:>6s} {statistics.median(times):8.2f}"
         print(line, flush=True)
         lines.append(line)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text("\n".join(lines) + "\n")
+    write_text_atomic(args.out, "\n".join(lines) + "\n")
     print(f"wrote {args.out}")
 
 

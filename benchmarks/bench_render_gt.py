@@ -23,6 +23,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from toolbox import machine
+
 
 def _cpu() -> float:
     """CPU seconds (user + system) of this process and its finished workers (incl. llvmpipe threads)."""
@@ -97,7 +99,7 @@ def main() -> None:
         "# render-gt benchmark",
         "",
         f"Command: `.venv/bin/python benchmarks/bench_render_gt.py --images {args.images} --workers {args.workers}`",
-        f"Machine: {os.cpu_count()} CPU cores, no GPU (Mesa llvmpipe over EGL); load average at the end "
+        f"Machine: {machine()}, no GPU (Mesa llvmpipe over EGL); load average at the end "
         f"{load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f} (1 / 5 / 15 min; the machine was shared).",
         "Images 720 x 540, 5 objects each (built-in set), 1-4 clutter shapes; all outputs written.",
         "",
@@ -117,7 +119,9 @@ def main() -> None:
     text = "\n".join(lines) + "\n"
     print(text)
     if args.out:
-        args.out.write_text(text)
+        from cslpose_cli.fileio import write_text_atomic
+
+        write_text_atomic(args.out, text)
 
 
 if __name__ == "__main__":

@@ -22,13 +22,11 @@ import subprocess
 import sys
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
+from cslpose_cli.fileio import write_text_atomic
+from toolbox import RESULTS, ROOT, cslpose, cslpose_argv
+
 BASE_IMAGES = 10
 PER_SCENE = 1000
-
-
-def cli(*args) -> None:
-    subprocess.run([sys.executable, "-m", "cslpose_cli", *map(str, args)], check=True, stdout=subprocess.DEVNULL)
 
 
 def measured(*args) -> tuple[float, float]:
@@ -36,7 +34,7 @@ def measured(*args) -> tuple[float, float]:
     code = ("import resource, subprocess, sys, time; t = time.perf_counter(); "
             "subprocess.run(sys.argv[1:], check=True, stdout=subprocess.DEVNULL); "
             "print(time.perf_counter() - t, resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)")
-    out = subprocess.run([sys.executable, "-c", code, sys.executable, "-m", "cslpose_cli", *map(str, args)],
+    out = subprocess.run([sys.executable, "-c", code, *cslpose_argv(args)],
                          check=True, capture_output=True, text=True).stdout.split()
     return float(out[0]), int(out[1]) / 2**20  # ru_maxrss is in KiB on Linux
 
@@ -44,10 +42,10 @@ def measured(*args) -> tuple[float, float]:
 def base(root: Path) -> Path:
     ds = root / "base"
     if not (ds / "test" / "000000" / "csl").is_dir():
-        cli("models", "builtin", ds)
-        cli("render-gt", ds / "models", "--out", ds, "--split", "test", "-n", BASE_IMAGES, "--size", "200x150",
-            "--distance", "300-400", "--objects-per-image", "3-4", "-j", "1")
-        cli("encode", ds, "--split", "test", "-j", "1")
+        cslpose("models", "builtin", ds)
+        cslpose("render-gt", ds / "models", "--out", ds, "--split", "test", "-n", BASE_IMAGES, "--size", "200x150",
+                "--distance", "300-400", "--objects-per-image", "3-4", "-j", "1")
+        cslpose("encode", ds, "--split", "test", "-j", "1")
     return ds
 
 
@@ -90,12 +88,12 @@ def grown(src: Path, root: Path, n: int) -> Path:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--sizes", default="1000,10000")
-    ap.add_argument("--root", type=Path, default=REPO / "bench-scale")
+    ap.add_argument("--root", type=Path, default=ROOT / "bench-scale")
     ap.add_argument("--stages", default="infer,eval", help="which commands to measure (the other's figures are kept)")
     a = ap.parse_args()
     stages = set(a.stages.split(","))
     src = base(a.root)
-    path = REPO / "docs" / "results" / "bench_scale.json"
+    path = RESULTS / "bench_scale.json"
     rows = {r["images"]: r for r in (json.loads(path.read_text()) if path.is_file() else [])}
     for n in (int(v) for v in a.sizes.split(",")):
         ds = grown(src, a.root, n)
@@ -109,7 +107,7 @@ def main() -> None:
             t_ev, rss_ev = measured("eval", csv, "--dataset", ds, "--split", "test", "-j", "1", "--out", out)
             row.update(eval_s_per_image=round(t_ev / n, 4), eval_peak_gb=round(rss_ev, 3))
         print(json.dumps(row), flush=True)
-        path.write_text(json.dumps([rows[k] for k in sorted(rows)], indent=1) + "\n")
+        write_text_atomic(path, json.dumps([rows[k] for k in sorted(rows)], indent=1) + "\n")
 
 
 if __name__ == "__main__":

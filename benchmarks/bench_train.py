@@ -24,19 +24,16 @@ import threading
 import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-
-
-def _cli(*args: str) -> None:
-    subprocess.run([sys.executable, "-m", "cslpose_cli", *args], check=True, stdout=subprocess.DEVNULL)
+from cslpose_cli.fileio import write_text_atomic
+from toolbox import RESULTS, ROOT, cslpose
 
 
 def make_data(root: Path, images: int) -> Path:
     if (root / "train_synth" / "000000" / "csl").is_dir():
         return root
-    _cli("models", "builtin", str(root))
-    _cli("render-gt", str(root / "models"), "--out", str(root), "-n", str(images), "--size", "720x540")
-    _cli("encode", str(root), "--split", "train_synth")
+    cslpose("models", "builtin", root)
+    cslpose("render-gt", root / "models", "--out", root, "-n", images, "--size", "720x540")
+    cslpose("encode", root, "--split", "train_synth")
     return root
 
 
@@ -136,7 +133,7 @@ def measure(config: str, overrides: list[str], args, ddp: int = 0) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--config", default=str(REPO / "configs" / "cpu.yaml"))
+    ap.add_argument("--config", default=str(ROOT / "configs" / "cpu.yaml"))
     ap.add_argument("--data", default=str(Path(tempfile.gettempdir()) / "cslpose-bench-train"))
     ap.add_argument("--images", type=int, default=30)
     ap.add_argument("--steps", type=int, default=100, help="steps per phase")
@@ -147,7 +144,7 @@ def main() -> None:
     ap.add_argument("--compare", action="store_true", help="the rows of COMPARE and the preset under torchrun "
                     "with 2 ranks, each in its own process")
     ap.add_argument("--json", action="store_true", help=argparse.SUPPRESS)  # one measurement as JSON on stdout
-    ap.add_argument("--out", default=str(REPO / "docs" / "results" / "bench_train.json"))
+    ap.add_argument("--out", default=str(RESULTS / "bench_train.json"))
     args = ap.parse_args()
     if args.json:
         print(json.dumps(measure(args.config, args.overrides, args, args.ddp)))
@@ -166,10 +163,9 @@ def main() -> None:
         print(f"{label}: {r['phase1_images_per_s']} / {r['phase2_images_per_s']} img/s, loader "
               f"{r['phase1_loader_frac']:.1%} / {r['phase2_loader_frac']:.1%}, peak RSS {r['peak_rss_gb']} GB "
               f"(anonymous {r['peak_rss_anon_gb']} GB)", flush=True)
-    doc = {"config": str(Path(args.config).relative_to(REPO)) if Path(args.config).is_relative_to(REPO) else args.config,
+    doc = {"config": str(Path(args.config).relative_to(ROOT)) if Path(args.config).is_relative_to(ROOT) else args.config,
            "command": "python benchmarks/bench_train.py " + " ".join(sys.argv[1:]), "results": results}
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(doc, indent=2) + "\n")
+    write_text_atomic(args.out, json.dumps(doc, indent=2) + "\n")
     print(f"-> {args.out}")
 
 
