@@ -29,12 +29,19 @@ def test_demo_runs_end_to_end(cli, tmp_path):
     assert "cslpose demo" in proc.stdout and "RGB-D" in proc.stdout and "$ cslpose infer" in proc.stdout
     assert "AR with our detections / AR with GT boxes" in proc.stdout and "bbox AP" in proc.stdout
     coco = json.loads((out / "test_detector_coco.json").read_text())
-    assert 0.0 <= coco["bbox"]["AP"] <= 1.0
-    for name in ("csl_data-test", "csl-rgbd_data-test", "csl-rgbd-fusion_data-test", "csl-det_data-test",
-                 "csl-det-rgbd_data-test"):
+    assert coco["bbox"]["AP"] >= 0.6 and coco["bbox"]["instances"] == 7  # 0.854 measured
+    # Floors well below what the shipped networks score on these 2 images (measured: RGB 0.469,
+    # RGB-D 0.724, RGB-D without refinement 0.579, from our detections 0.412 / 0.707), and far above
+    # what a broken stage gives (a wrong decoding, frame or metric scores about 0).
+    floors = {"csl_data-test": 0.3, "csl-rgbd_data-test": 0.55, "csl-rgbd-fusion_data-test": 0.4,
+              "csl-det_data-test": 0.25, "csl-det-rgbd_data-test": 0.5}
+    ar = {}
+    for name, floor in floors.items():
         scores = json.loads((out / f"{name}_scores_bop19.json").read_text())
-        assert 0.0 <= scores["bop19_average_recall"] <= 1.0 and scores["num_estimates"] > 0
+        ar[name] = scores["bop19_average_recall"]
+        assert ar[name] >= floor and scores["num_estimates"] >= 7, (name, ar[name])
         assert (out / f"{name}_recall.png").exists()
+    assert ar["csl-rgbd_data-test"] > ar["csl-rgbd-fusion_data-test"]  # the refinement helps
     assert list((out / "rgb" / "vis").glob("*.png"))
 
 

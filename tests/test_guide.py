@@ -73,9 +73,16 @@ def test_every_command_of_the_guide_runs(tmp_path):
     assert list((tmp_path / "parts" / "train_synth" / "overview").glob("*.png"))
     assert list((tmp_path / "parts" / "train_synth").glob("*/csl/*.png"))  # encode --show
     assert list((tmp_path / "runs" / "parts").glob("obj_*/curves.png"))
+    # The targets eval scored: every test instance at least 10 % visible (BOP's rule), counted here
+    # from the split's own scene_gt_info. (The guide's networks train a few steps only: their
+    # poses are the benchmarks' business, not this test's.)
+    visible = sum(info["visib_fract"] >= 0.1 for f in (tmp_path / "parts" / "test").glob("*/scene_gt_info.json")
+                  for infos in json.loads(f.read_text()).values() for info in infos)
+    assert visible > 0
     for stem in ("csl_parts-test", "csl-rgbd_parts-test"):
         scores = json.loads((tmp_path / "results" / f"{stem}_scores_bop19.json").read_text())
-        assert 0.0 <= scores["bop19_average_recall"] <= 1.0 and "recall_per_symmetry_class" in scores
+        classes = scores["recall_per_symmetry_class"].values()
+        assert sum(c["targets"] for c in classes) == visible and 0.0 <= scores["bop19_average_recall"] <= 1.0
         assert (tmp_path / "results" / f"{stem}_recall.png").is_file()
     assert list((tmp_path / "results" / "vis").glob("*.png")) and list((tmp_path / "single").glob("*.csv"))
     assert list((tmp_path / "results-onnx").glob("*.csv"))

@@ -51,7 +51,8 @@ def test_a_run_that_learns_beats_the_constant_and_one_that_cannot_does_not(datas
     first, last = vals[0][1], vals[-1][1]
     assert first["star_ratio"] > 1.0 and last["star_ratio"] < 0.5, (first, last)
     assert last["seg_iou"] > first["seg_iou"] and last["instances"] > 0
-    assert 0.0 <= last["ar_mssd"] <= 1.0 and 0.0 <= last["ar_mspd"] <= 1.0
+    # A memorised part gives poses (about 0.84 / 0.74 measured); the untrained start gives none.
+    assert first["ar_pose"] == 0.0 and last["ar_mssd"] >= 0.5 and last["ar_mspd"] >= 0.4 and last["pose_failed"] == 0
     assert "not below the best constant" not in ok.stderr and "x const" in ok.stdout
     assert (tmp_path / "ok" / "obj_000004" / "curves.png").stat().st_size > 1000
 
