@@ -1,12 +1,15 @@
 """Pictures (floor 4): mask overviews with object ids, star/dash map images, reusable overlays.
 
-All functions are pure: numpy arrays in, (H, W, 3) uint8 RGB arrays out (write them with
-``bop.write_image``). Colours come from one palette so an object keeps its colour across pictures.
+All functions but :func:`write_pose_overlays` are pure: numpy arrays in, (H, W, 3) uint8 RGB
+arrays out (write them with ``bop.write_image``); that one renders the models at the estimated
+poses and writes infer's overlay PNGs. Colours come from one palette so an object keeps its colour
+across pictures.
 """
 
 from __future__ import annotations
 
-from typing import Sequence
+from pathlib import Path
+from typing import Callable, Iterable, Iterator, Sequence
 
 import numpy as np
 
@@ -110,4 +113,55 @@ def csl_panel(crop: np.ndarray, mask: np.ndarray, star: np.ndarray, dash: np.nda
     return panel
 
 
-__all__ = ["color_of", "to_rgb", "draw_masks", "gt_overview", "vectors_to_rgb", "csl_panel"]
+def pose_overlay(image: np.ndarray, masks: Sequence[np.ndarray], obj_ids: Sequence[int],
+                 scores: Sequence[float]) -> np.ndarray:
+    """The infer overlay of one image: each estimate's rendered silhouette ((H, W) bool) tinted and
+    outlined in its object's colour, labelled ``obj {id} {score:.2f}``. image (H, W) or (H, W, 3)
+    uint8 -> (H, W, 3) uint8."""
+    labels = [f"obj {o} {s:.2f}" for o, s in zip(obj_ids, scores)]
+    return draw_masks(image, masks, labels, [color_of(o) for o in obj_ids], fill=0.15)
+
+
+def write_pose_overlays(folder: Path, images: Iterable[tuple[int, int]], estimates: Iterable, models: Path,
+                        image_of: Callable[[int, int], Path], camera_of: Callable[[int, int], np.ndarray], *,
+                        track: Callable[..., Iterator] | None = None) -> None:
+    """One PNG per image, ``folder/SCENE_IM.png`` (ids with 6 digits): the image with the model's
+    silhouette contour at each estimated pose (:func:`pose_overlay`).
+
+    images: (scene_id, im_id) pairs to draw even without an estimate (none drawn there); estimates:
+    ``infer.Estimate`` objects (R (3, 3), t (3,) mm; their images are drawn too); models: a BOP
+    models folder (objects without a model are left out); image_of(scene_id, im_id) -> image path;
+    camera_of(scene_id, im_id) -> K (3, 3) px; track(items, description): a progress bar.
+    """
+    from . import bop
+    from .render.jobs import load_models
+    from .render.renderer import Renderer
+
+    loaded = load_models(models)
+    by_image: dict[tuple[int, int], list] = {key: [] for key in images}
+    for e in estimates:
+        by_image.setdefault((e.scene_id, e.im_id), []).append(e)
+    todo = sorted(by_image.items())
+    renderer = None
+    try:
+        for (scene_id, im_id), group in (track(todo, "overlays") if track is not None else todo):
+            img = bop.read_image(image_of(scene_id, im_id))
+            H, W = img.shape[:2]
+            if renderer is None or (renderer.width, renderer.height) != (W, H):
+                if renderer is not None:
+                    renderer.close()
+                renderer = Renderer(W, H)
+                for obj_id, m in loaded.items():
+                    renderer.add_model(obj_id, m.mesh)
+            K = camera_of(scene_id, im_id)
+            shown = [e for e in group if e.obj_id in loaded]
+            masks = [renderer.render_depth(e.obj_id, K, e.R, e.t) > 0 for e in shown]
+            overlay = pose_overlay(img, masks, [e.obj_id for e in shown], [e.score for e in shown])
+            bop.write_image(folder / f"{scene_id:06d}_{im_id:06d}.png", overlay)
+    finally:
+        if renderer is not None:
+            renderer.close()
+
+
+__all__ = ["color_of", "to_rgb", "draw_masks", "gt_overview", "vectors_to_rgb", "csl_panel", "pose_overlay",
+           "write_pose_overlays"]
