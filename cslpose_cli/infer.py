@@ -730,11 +730,84 @@ def infer_from_maps(maps_dir: Path, dataset: Path, split: str, cfg: InferConfig,
         yield ests, skips
 
 
+def output_stem(method: str, *, dataset: Path | None = None, split: str = "test", image: Path | None = None) -> str:
+    """The name every output of one infer run starts with (before any shard): ``METHOD_DATASET-SPLIT``
+    for a split (DATASET the folder's name, SPLIT the BOP split without its type, each '_' as '-'),
+    else ``METHOD_IMAGE-image`` for one image (IMAGE its file name without the suffix, '_' as '-'),
+    else METHOD. No '_' allowed in METHOD (BOP splits the results file name at the first '_')."""
+    if dataset is not None:
+        return f"{method}_{Path(dataset).resolve().name.replace('_', '-')}-{split.split('_')[0]}"
+    if image is not None:
+        return f"{method}_{Path(image).stem.replace('_', '-')}-image"
+    return method
+
+
 def results_name(dataset: Path, split: str, method: str = "csl") -> str:
     """BOP results file name ``METHOD_DATASET-SPLIT.csv`` (no '_' allowed in METHOD). SPLIT is the
     BOP split without its type, as the BOP toolkit and site expect: folder test_primesense of T-LESS
     -> ``csl_tless-test.csv``."""
-    return f"{method}_{Path(dataset).resolve().name.replace('_', '-')}-{split.split('_')[0]}.csv"
+    return output_stem(method, dataset=dataset, split=split) + ".csv"
+
+
+@dataclass(frozen=True)
+class InferOutputs:
+    """The files of one ``cslpose infer`` run, named here and nowhere else (docs/formats.md).
+
+    folder: the --out folder; base: :func:`output_stem`; split: the split (the maps' folder);
+    shard: (K, N) of ``--shard K/N``, which every output but the detector's detections carries
+    (``_shardKofN``: the shards of a split run side by side into one folder).
+    """
+
+    folder: Path
+    base: str
+    split: str = "test"
+    shard: tuple[int, int] | None = None
+
+    @classmethod
+    def of(cls, folder: Path, method: str, *, dataset: Path | None = None, split: str = "test",
+           image: Path | None = None, shard: tuple[int, int] | None = None) -> "InferOutputs":
+        """The outputs of a run on ``dataset``'s split (when given), else on ``image``."""
+        return cls(Path(folder), output_stem(method, dataset=dataset, split=split, image=image), split, shard)
+
+    @property
+    def stem(self) -> str:
+        """``base`` plus the shard: ``METHOD_DATASET-SPLIT[_shardKofN]``."""
+        return self.base if self.shard is None else f"{self.base}_shard{self.shard[0]}of{self.shard[1]}"
+
+    @property
+    def csv(self) -> Path:
+        """The BOP results CSV."""
+        return self.folder / f"{self.stem}.csv"
+
+    @property
+    def poses(self) -> Path:
+        """Every pose with its covariance, and every skip (``ResultsWriter``)."""
+        return self.folder / f"{self.stem}.poses.json"
+
+    @property
+    def progress(self) -> Path:
+        """A split's finished images, so that a rerun continues (``resume.ProgressLog``)."""
+        return self.folder / f"{self.stem}.progress.jsonl"
+
+    @property
+    def lock(self) -> Path:
+        """Held while the run writes (``fileio.output_lock``), beside the progress file."""
+        return self.folder / f".{self.stem}.lock"
+
+    @property
+    def detections(self) -> Path:
+        """What ``--detector`` found (the whole split or image: no shard)."""
+        return self.folder / f"{self.base}.detections.json"
+
+    @property
+    def maps(self) -> Path:
+        """The root of ``--save-maps``'s NPZ files (``SCENE/csl/IM_K.npz`` under it)."""
+        return self.folder / "maps" / self.split
+
+    @property
+    def vis(self) -> Path:
+        """The folder of ``--vis``'s overlays (``SCENE_IM.png``)."""
+        return self.folder / "vis"
 
 
 def check_camera(K: np.ndarray, source: str) -> np.ndarray:

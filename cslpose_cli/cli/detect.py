@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 from typing import Optional
 
@@ -28,22 +27,6 @@ def check_objects(objects: Optional[set[int]], categories: list[int], run: Path)
     if unknown:
         raise FormatError(f"object(s) {unknown} are not categories of this detector (it knows {categories})",
                           path=run)
-
-
-def run_detector(detector, *, image: Optional[Path], dataset: Optional[Path], split: str, threshold: float,
-                 top_k: int, objects: Optional[set[int]]) -> tuple[list[bop.Detection], list]:
-    """Detections of one image or a split, and the skipped images (split mode)."""
-    from ..detect.run import detect_image, detect_split, split_images
-
-    if dataset is not None:
-        skipped: list = []
-        per_image = detect_split(detector, dataset, split, threshold=threshold, top_k=top_k, objects=objects,
-                                 skipped=skipped)
-        dets = [d for ds in track(per_image, "detecting", total=len(split_images(dataset, split))) for d in ds]
-        return dets, skipped
-    if image is None:
-        raise FormatError("give an IMAGE or --dataset DATASET (see cslpose detect --help)")
-    return detect_image(detector, bop.read_image(image), threshold=threshold, top_k=top_k, objects=objects), []
 
 
 @app.command("detect")
@@ -74,7 +57,7 @@ def detect_cmd(
     that cannot be read, or whose size is not camera.json's, is skipped and listed in
     OUT.skipped.json. Score it with `cslpose eval --detections OUT --dataset DATA --split S`.
     """
-    from ..detect.run import load_detector
+    from ..detect.run import load_detector, record_skipped, run_detector
 
     wanted = parse_objects(objects)
     detector = load_detector(model, device, threads)
@@ -82,23 +65,8 @@ def detect_cmd(
     if not detector.finished:
         warn(f"{model}: the detector's training stopped at step {detector.step} (rerun cslpose train --resume)")
     dets, skipped = run_detector(detector, image=image, dataset=dataset, split=split, threshold=threshold,
-                                 top_k=top_k, objects=wanted)
-    write_skipped(out, skipped, strict)
+                                 top_k=top_k, objects=wanted, track=track)
+    record_skipped(out, skipped, strict, warn)
     bop.write_detections(out, dets)
     images = len({(d.scene_id, d.im_id) for d in dets})
     console.print(f"{len(dets)} detections in {images} images -> {out}", highlight=False)
-
-
-def write_skipped(out: Path, skipped: list, strict: bool) -> None:
-    """Warn about skipped images, record them in OUT.skipped.json; with ``strict`` fail instead."""
-    if not skipped:
-        return
-    for s in skipped[:10]:
-        warn(f"skipped scene {s.scene_id} image {s.im_id}: {s.reason}")
-    if strict:
-        raise FormatError(f"{len(skipped)} image(s) could not be used (--strict)", path=skipped[0].path)
-    from ..fileio import write_text_atomic
-
-    side = out.with_name(out.stem + ".skipped.json")
-    write_text_atomic(side, json.dumps([s.as_dict() for s in skipped], indent=1))
-    warn(f"{len(skipped)} image(s) skipped, see {side}")

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
+import contextlib
+import functools
 from pathlib import Path
 from typing import Optional
 
-import numpy as np
 import typer
 
-from .. import bop
 from ..errors import FormatError
 from . import app
 from ._common import console, handle_errors, hold_lock, progress_bars, track, warn, warn_skips
@@ -91,228 +91,50 @@ def infer_cmd(
     image or depth that cannot be read, or of another size than camera.json, skips that image
     (recorded in the poses.json; --strict fails instead).
     """
-    from .. import infer as core
-    from ..render.jobs import parse_shard
+    from ..infer_run import InferOptions, RunHooks, run_infer
 
     if "_" in name:
         raise FormatError(f"--name must not contain '_' (BOP results are METHOD_DATASET-SPLIT.csv), got {name!r}")
     if score_mode not in ("auto", "det", "det*conf"):
         raise FormatError(f"--score must be auto, det or det*conf, got {score_mode!r}")
-    models_dir = models if models is not None else dataset / "models" if dataset is not None else None
-    mode, k, clouds, why = core.refinement_plan(refine, hypotheses, use_depth or depth is not None, models_dir)
-    if why:
-        warn(why)
-    cfg = core.InferConfig(seg_threshold=seg_threshold, score_mode=score_mode, use_uncertainty=not no_uncertainty,
-                           use_det_masks=det_masks, refine=mode, hypotheses=k)
-    shard_kn = parse_shard(shard) if shard else None
-    progress = None
-
-    if from_maps is not None:
-        if dataset is None:
-            raise FormatError("--from-maps needs --dataset (for the cameras)")
-        results = track(core.infer_from_maps(from_maps, dataset, split, cfg, use_depth=use_depth, shard=shard_kn,
-                                             clouds=clouds), "decoding maps")
-        stem = core.results_name(dataset, split, name)[:-4]
-    else:
-        if (detections is None) == (detector is None):
-            raise FormatError("give --detections DETS.json (BOP default-detection JSON) or --detector DET_RUN")
-        if detections is not None:
-            dets = bop.read_detections(detections)
-        else:
-            predictor = core.NetworkPredictor(model, onnx=onnx, device=device, threads=threads)
-            dets = _detect_first(detector, set(predictor.obj_ids), image, dataset, split, det_threshold, device,
-                                 out, name)
-        if dataset is not None:
-            tg = bop.read_targets(targets) if targets is not None else None
-            jobs = core.split_jobs(dataset, split, dets, use_depth=use_depth, targets=tg, shard=shard_kn,
-                                   max_per_object=max_detections)
-            stem = core.results_name(dataset, split, name)[:-4]
-        elif image is not None:
-            if (camera is None) == (K_text is None):
-                raise FormatError("give exactly one of --camera K.json or --K fx,fy,cx,cy for a single image")
-            K = bop.read_camera(camera).K if camera is not None else bop.parse_intrinsics(K_text)
-            jobs = [core.ImageJob(0, 0, image, core.check_camera(K, str(camera or "--K")), depth, depth_scale,
-                                  core.top_detections(dets, max_detections))]
-            stem = f"{name}_{image.stem.replace('_', '-')}-image"
-        else:
-            raise FormatError("give an IMAGE or --dataset DATASET (see cslpose infer --help)")
-        del dets  # the jobs hold what is needed
-        crowded = [j for j in jobs if len(j.detections) > core.CROWDED_IMAGE]
-        if crowded:
-            top = max(crowded, key=lambda j: len(j.detections))
-            warn(f"{len(crowded)} image(s) with more than {core.CROWDED_IMAGE} detections (scene {top.scene_id} image "
-                 f"{top.im_id}: {len(top.detections)}); BOP's default detections carry at most a few hundred per "
-                 "image: --max-detections N keeps the N best per image and object")
-    if shard_kn is not None:
-        stem += f"_shard{shard_kn[0]}of{shard_kn[1]}"
-    hold_lock(out / f".{stem}.lock", "these results")  # before the network loads: a second process stops at once
-    if from_maps is None:
-        if detections is not None:  # after the cheap checks
-            predictor = core.NetworkPredictor(model, onnx=onnx, device=device, threads=threads)
-        maps_writer = _maps_writer(out / "maps" / split, predictor) if save_maps else None
-        if dataset is not None:  # a split: finished images go to a progress file, a rerun continues
-            from ..resume import ProgressLog, fingerprint
-
-            key = fingerprint(detections, detector, det_threshold, model, onnx, str(dataset.resolve()), split, targets,
-                              use_depth, shard_kn, cfg, save_maps, max_detections)
-            progress = ProgressLog(out / f"{stem}.progress.jsonl", key)
-            if progress.restarted:
-                warn(f"{progress.path}: from a run with other inputs; starting afresh")
-            elif progress.done or progress.unfinished:
-                console.print(f"resuming: {len(progress.done)} of {len(jobs)} images done before" +
-                              (f", {progress.unfinished} in part" if progress.unfinished else ""), highlight=False)
-            todo = [j for j in jobs if (j.scene_id, j.im_id) not in progress.done]
-
-            def infer_one(job):
-                return core.infer_image(job, predictor, cfg, save_maps=maps_writer(job) if maps_writer else None,
-                                        skip_unreadable=True, clouds=clouds)
-
-            with progress_bars() as bars:  # a second bar follows an image inferred in parts
-                images, parts = bars.add_task("inferring", total=len(todo)), []
-
-                def on_part(done: int, total: int) -> None:
-                    if not parts:
-                        parts.append(bars.add_task("  detections of this image", total=total))
-                    bars.update(parts[0], completed=done)
-
-                for job in todo:
-                    progress.run_image(job, infer_one, on_part=on_part)
-                    if parts:
-                        bars.remove_task(parts.pop())
-                    bars.advance(images)
-            results = (progress.get(j.scene_id, j.im_id) for j in jobs)  # read back one image at a time
-        else:
-            results = (core.infer_image(job, predictor, cfg, save_maps=maps_writer(job) if maps_writer else None,
-                                        clouds=clouds) for job in jobs)
-    out.mkdir(parents=True, exist_ok=True)
-    csv_path = out / f"{stem}.csv"
-    writer = core.ResultsWriter(csv_path, out / f"{stem}.poses.json", keep=vis)
-    try:
-        for ests_i, skips_i in results:
-            writer.add(ests_i, skips_i)
-    except BaseException:
-        writer.abort()
-        raise
-    skips = writer.skips
-    bad_images = sorted({(s.scene_id, s.im_id): s.reason for s in skips if s.image}.items())
-    if bad_images and strict:
-        writer.abort()
-        if progress is not None:
-            progress.remove()
-        (scene_id, im_id), reason = bad_images[0]
-        raise FormatError(f"{len(bad_images)} image(s) could not be used (--strict); first: scene {scene_id} "
-                          f"image {im_id}: {reason}")
-    writer.commit()
-    if progress is not None:
-        progress.remove()  # the outputs are complete
-    ests = writer.kept
-    if vis:
-        bad = dict(bad_images)
-        shown = [(j.scene_id, j.im_id) for j in jobs if (j.scene_id, j.im_id) not in bad]
-        if dataset is not None:
-            cams = core.SplitCameras(dataset, split)
-
-            def camera_of(scene_id: int, im_id: int) -> np.ndarray:
-                return cams.get(scene_id, im_id, "the estimates").K
-
-            def image_of(scene_id: int, im_id: int) -> Path:
-                p = bop.image_path(dataset, split, scene_id, im_id, "rgb")
-                return p if p.exists() else bop.image_path(dataset, split, scene_id, im_id, "gray")
-
-            _write_overlays(out / "vis", shown, ests, models or dataset / "models", image_of, camera_of)
-        elif models is None:
-            warn("--vis needs --models DIR for a single image; no overlays written")
-        else:
-            _write_overlays(out / "vis", shown, ests, models, lambda s, i: image, lambda s, i: jobs[0].K)
-    warn_skips([f"skipped scene {scene_id} image {im_id}: {reason}" for (scene_id, im_id), reason in bad_images],
+    opt = InferOptions(out=out, name=name, image=image, detections=detections, detector=detector,
+                       det_threshold=det_threshold, max_detections=max_detections, model=model, onnx=onnx,
+                       camera=camera, K_text=K_text, depth=depth, depth_scale=depth_scale, dataset=dataset, split=split,
+                       targets=targets, use_depth=use_depth, from_maps=from_maps, shard=shard, save_maps=save_maps,
+                       vis=vis, models=models, refine=refine, hypotheses=hypotheses, seg_threshold=seg_threshold,
+                       score_mode=score_mode, use_uncertainty=not no_uncertainty, det_masks=det_masks, device=device,
+                       threads=threads, strict=strict)
+    say = functools.partial(console.print, highlight=False)
+    res = run_infer(opt, RunHooks(warn=warn, say=say, lock=hold_lock, track=track, image_bars=_image_bars))
+    warn_skips([f"skipped scene {scene_id} image {im_id}: {reason}" for (scene_id, im_id), reason in res.bad_images],
                "more skipped images")
     warn_skips([f"skipped scene {s.scene_id} image {s.im_id} detection {s.det_index} (obj {s.obj_id}): {s.reason}"
-                for s in skips if not s.image], f"more skipped detections (see {stem}.poses.json)")
-    if bad_images:
-        warn(f"{len(bad_images)} image(s) skipped, see {out / (stem + '.poses.json')}")
-    mean_ms = writer.mean_ms()
-    console.print(f"{writer.count} poses, {len(skips)} skipped -> {csv_path}")
-    if mean_ms:
-        console.print("mean per detection: " + ", ".join(f"{k} {v:.1f} ms" for k, v in mean_ms.items()))
+                for s in res.skips if not s.image], f"more skipped detections (see {res.outputs.poses.name})")
+    if res.bad_images:
+        warn(f"{len(res.bad_images)} image(s) skipped, see {res.outputs.poses}")
+    console.print(f"{res.count} poses, {len(res.skips)} skipped -> {res.outputs.csv}")
+    if res.mean_ms:
+        console.print("mean per detection: " + ", ".join(f"{k} {v:.1f} ms" for k, v in res.mean_ms.items()))
 
 
-def _detect_first(detector: Path, served: set[int], image: Optional[Path], dataset: Optional[Path], split: str,
-                  threshold: float, device: Optional[str], out: Path, name: str) -> list[bop.Detection]:
-    """Run the detector on the image or split (only the pose run's objects) and keep its detections
-    in OUT beside the results (NAME_DATASET-SPLIT.detections.json, or NAME_IMAGE-image.detections.json)."""
-    from ..detect.run import load_detector
-    from .detect import run_detector, write_skipped
+class _Bars:
+    """A split's bars: the images, and a second one following an image inferred in parts."""
 
-    det = load_detector(detector, device)
-    objects = served & set(det.categories)
-    if not objects:
-        raise FormatError(f"the detector knows objects {det.categories}, the pose run {sorted(served)}: none in common",
-                          path=detector)
-    dets, skipped = run_detector(det, image=image, dataset=dataset, split=split, threshold=threshold, top_k=100,
-                                 objects=objects)
-    from .. import infer as core
+    def __init__(self, bars, total: int):
+        self.bars, self.images, self.parts = bars, bars.add_task("inferring", total=total), []
 
-    stem = core.results_name(dataset, split, name)[:-4] if dataset is not None else \
-        f"{name}_{image.stem.replace('_', '-')}-image" if image is not None else name
-    path = out / f"{stem}.detections.json"
-    out.mkdir(parents=True, exist_ok=True)
-    write_skipped(path, skipped, strict=False)
-    bop.write_detections(path, dets)
-    console.print(f"{len(dets)} detections -> {path}", highlight=False)
-    return dets
+    def part(self, done: int, total: int) -> None:
+        if not self.parts:
+            self.parts.append(self.bars.add_task("  detections of this image", total=total))
+        self.bars.update(self.parts[0], completed=done)
+
+    def image_done(self) -> None:
+        if self.parts:
+            self.bars.remove_task(self.parts.pop())
+        self.bars.advance(self.images)
 
 
-def _maps_writer(root: Path, predictor):
-    """A per-image callback writing each detection's predicted maps in the encode NPZ schema
-    (bbox = the output grid's box in image pixels, rounded; maps at the output resolution)."""
-    from .. import maps
-
-    def for_job(job):
-        def write(k: int, det: bop.Detection, out: dict, uv: np.ndarray) -> None:
-            if "star" not in out:
-                return
-            x0, y0 = int(round(uv[0, 0, 0])), int(round(uv[0, 0, 1]))
-            n = uv.shape[0]
-            mask = out["seg"][0] > 0.5
-            m = maps.EncodedMaps(det.obj_id, np.array([x0, y0, n, n]), mask, np.moveaxis(out["star"], 0, -1),
-                                 np.moveaxis(out["dash"], 0, -1), predictor.symmetry(det.obj_id))
-            path = root / f"{job.scene_id:06d}" / "csl" / f"{job.im_id:06d}_{k:06d}.npz"
-            maps.write_encoded(path, m)
-        return write
-    return for_job
-
-
-def _write_overlays(folder: Path, images, ests, models: Path, image_of, camera_of) -> None:
-    """One PNG per image of ``images`` ((scene_id, im_id) pairs): the image with the model's silhouette
-    contour at each estimated pose (none drawn where no detection gave a pose).
-
-    image_of(scene_id, im_id) -> image path; camera_of(scene_id, im_id) -> K (3, 3).
-    """
-    from ..render.jobs import load_models
-    from ..render.renderer import Renderer
-    from ..vis import color_of, draw_masks
-
-    loaded = load_models(models)
-    by_image: dict[tuple[int, int], list] = {key: [] for key in images}
-    for e in ests:
-        by_image.setdefault((e.scene_id, e.im_id), []).append(e)
-    renderer = None
-    try:
-        for (scene_id, im_id), group in track(sorted(by_image.items()), "overlays"):
-            img = bop.read_image(image_of(scene_id, im_id))
-            H, W = img.shape[:2]
-            if renderer is None or (renderer.width, renderer.height) != (W, H):
-                if renderer is not None:
-                    renderer.close()
-                renderer = Renderer(W, H)
-                for obj_id, m in loaded.items():
-                    renderer.add_model(obj_id, m.mesh)
-            K = camera_of(scene_id, im_id)
-            shown = [e for e in group if e.obj_id in loaded]
-            masks = [renderer.render_depth(e.obj_id, K, e.R, e.t) > 0 for e in shown]
-            labels = [f"obj {e.obj_id} {e.score:.2f}" for e in shown]
-            overlay = draw_masks(img, masks, labels, [color_of(e.obj_id) for e in shown], fill=0.15)
-            bop.write_image(folder / f"{scene_id:06d}_{im_id:06d}.png", overlay)
-    finally:
-        if renderer is not None:
-            renderer.close()
+@contextlib.contextmanager
+def _image_bars(total: int):
+    with progress_bars() as bars:
+        yield _Bars(bars, total)

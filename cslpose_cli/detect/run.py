@@ -5,15 +5,18 @@
 form (:class:`cslpose_cli.bop.Detection`: bbox [x, y, w, h] in the image's pixels, the centre
 score, the visible mask as COCO RLE, the image's detection time in
 seconds); ``detect_split`` does every image of a split, skipping (and reporting) the images that
-cannot be read or whose size is not the camera's.
+cannot be read or whose size is not the camera's. ``run_detector`` picks one of the two (for
+``cslpose detect`` and ``infer --detector``); ``record_skipped`` lists the skipped images beside
+the detections.
 """
 
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
+from typing import Callable, Iterator
 
 import cv2
 import numpy as np
@@ -180,3 +183,37 @@ def detect_split(det: LoadedDetector, dataset: str | Path, split: str, *, thresh
             skipped.append(Skipped(scene_id, im_id, str(path), str(err)))
             yield []
 
+
+def run_detector(det: LoadedDetector, *, image: Path | None, dataset: Path | None, split: str, threshold: float,
+                 top_k: int, objects: set[int] | None,
+                 track: Callable[..., Iterator] | None = None) -> tuple[list[bop.Detection], list[Skipped]]:
+    """The detections of one image (``image``) or of every image of a split (``dataset``, which wins
+    when both are given; scene_id and image_id 0 for one image), and the split's skipped images
+    (``detect_split``; none for one image, whose read errors raise). ``track(items, description,
+    total)``: a progress bar over the split's images. FormatError when neither is given."""
+    if dataset is not None:
+        skipped: list[Skipped] = []
+        per_image = detect_split(det, dataset, split, threshold=threshold, top_k=top_k, objects=objects,
+                                 skipped=skipped)
+        if track is not None:
+            per_image = track(per_image, "detecting", total=len(split_images(dataset, split)))
+        return [d for ds in per_image for d in ds], skipped
+    if image is None:
+        raise FormatError("give an IMAGE or --dataset DATASET (see cslpose detect --help)")
+    return detect_image(det, bop.read_image(image), threshold=threshold, top_k=top_k, objects=objects), []
+
+
+def record_skipped(out: Path, skipped: list[Skipped], strict: bool, warn: Callable[[str], None]) -> None:
+    """Warn about the skipped images (the first 10) and list them all in ``OUT.skipped.json`` beside
+    the detections file ``out`` (atomic); with ``strict`` raise FormatError instead of writing."""
+    if not skipped:
+        return
+    for s in skipped[:10]:
+        warn(f"skipped scene {s.scene_id} image {s.im_id}: {s.reason}")
+    if strict:
+        raise FormatError(f"{len(skipped)} image(s) could not be used (--strict)", path=skipped[0].path)
+    from ..fileio import write_text_atomic
+
+    side = out.with_name(out.stem + ".skipped.json")
+    write_text_atomic(side, json.dumps([s.as_dict() for s in skipped], indent=1))
+    warn(f"{len(skipped)} image(s) skipped, see {side}")
