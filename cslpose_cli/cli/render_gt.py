@@ -92,54 +92,78 @@ def render_gt_cmd(
 
     n_workers = workers if workers > 0 else jobs.default_workers()
     shard_kn = jobs.parse_shard(shard)
-    t0 = time.perf_counter()
     if dataset is not None:
         if models_dir is not None or out is not None:
             raise ConfigError("use either MODELS_DIR --out DATASET (synthesis) or --dataset DATASET --split SPLIT")
         if split is None:
             raise ConfigError("--dataset needs --split (e.g. test, train_pbr)", entry="--split")
-        from ..render.dataset_gt import SKIPPED_NAME, TARGETS_NAME, plan_dataset, run_dataset, write_overviews
+        from ..render.dataset_gt import plan_dataset
 
+        t0 = time.perf_counter()
         plan = plan_dataset(dataset, split, models_dir=models, delta=delta, pixel_convention=pixel_convention,
                             obj_coords=obj_coords, targets=targets, overwrite=overwrite, shard=shard_kn,
                             camera=camera, strict=strict)
-        hold_lock(dataset / f".{split}.render-gt{shard_tag(shard_kn)}.lock", f"split {split}")
-        n = len(plan.jobs)
-        for _ in track(run_dataset(plan, n_workers), f"completing {dataset / split}", total=n):
-            pass
-        dt = time.perf_counter() - t0
-        bad = plan.bad_images
-        warn_skips([f"skipped scene {r['scene_id']} image {r['im_id']}: {r['path']}: {r['reason']}" for r in bad])
-        if bad:
-            warn(f"{len(bad)} image(s) skipped, see {dataset / split / SKIPPED_NAME}")
-            if len(bad) == n:
-                raise FormatError(f"none of the {n} image(s) could be used (first: {bad[0]['reason']})",
-                                  path=bad[0]["path"])
-        console.print(f"{n - len(bad)} images completed, {plan.already_complete} already complete; scene_gt_info.json written for "
-                      f"{len(plan.scenes_info)} scenes" + (f"; {dataset / TARGETS_NAME} written" if plan.targets_written
-                                                           else "; test targets wait for the other shards"
-                                                           if plan.write_targets else "") + f" ({dt:.1f} s, {n / max(dt, 1e-9):.1f} images/s)")
-        if overview > 0:
-            pics = write_overviews(dataset, split, overview)
-            console.print(f"{len(pics)} overviews in {dataset / split / 'overview'}")
-        return
+        return _complete_dataset(plan, shard_kn, n_workers, overview, t0)
     if models_dir is None or out is None:
         raise ConfigError("give MODELS_DIR and --out DATASET (synthesis) or --dataset DATASET --split SPLIT")
-    from ..bop import parse_intrinsics
-    from ..render.synth import DEFAULT_SPLIT, SynthConfig, plan_synthesis, run_synthesis
+    from ..render.synth import DEFAULT_SPLIT, SynthConfig
 
+    t0 = time.perf_counter()
     width, height = _size(size)
-    Kl = None
-    if K is not None:
-        Km = parse_intrinsics(K)
-        Kl = [Km[0, 0], Km[1, 1], Km[0, 2], Km[1, 2]]
-    cfg = SynthConfig(n_images=images, width=width, height=height, K=Kl,
+    cfg = SynthConfig(n_images=images, width=width, height=height, K=_K_list(K),
                       obj_ids=parse_id_list(objects, "--objects") if objects else None, seed=seed,
                       images_per_scene=per_scene, objects_per_image=_range(per_image, "--objects-per-image", int),
                       clutter_per_image=_range(clutter, "--clutter", int), distance=_range(distance, "--distance"),
                       delta=delta, pixel_convention=pixel_convention, depth_noise=depth_noise)
-    name = split or DEFAULT_SPLIT
-    hold_lock(out / f".{name}.render-gt{shard_tag(shard_kn)}.lock", f"split {name}")
+    _synthesise(models_dir, out, split or DEFAULT_SPLIT, cfg, shard_kn, n_workers, overview, overwrite, t0)
+
+
+def _K_list(text: Optional[str]) -> Optional[list[float]]:
+    """``--K fx,fy,cx,cy`` -> [fx, fy, cx, cy] (None when not given)."""
+    if text is None:
+        return None
+    from ..bop import parse_intrinsics
+
+    Km = parse_intrinsics(text)
+    return [Km[0, 0], Km[1, 1], Km[0, 2], Km[1, 2]]
+
+
+def _lock(dataset: Path, split: str, shard_kn: tuple[int, int]) -> None:
+    hold_lock(dataset / f".{split}.render-gt{shard_tag(shard_kn)}.lock", f"split {split}")
+
+
+def _complete_dataset(plan, shard_kn: tuple[int, int], n_workers: int, overview: int, t0: float) -> None:
+    """--dataset mode: run ``render.dataset_gt``'s plan, report the skipped images and what was written."""
+    from ..render.dataset_gt import SKIPPED_NAME, TARGETS_NAME, run_dataset, write_overviews
+
+    dataset, split = plan.dataset, plan.split
+    _lock(dataset, split, shard_kn)
+    n = len(plan.jobs)
+    for _ in track(run_dataset(plan, n_workers), f"completing {dataset / split}", total=n):
+        pass
+    dt = time.perf_counter() - t0
+    bad = plan.bad_images
+    warn_skips([f"skipped scene {r['scene_id']} image {r['im_id']}: {r['path']}: {r['reason']}" for r in bad])
+    if bad:
+        warn(f"{len(bad)} image(s) skipped, see {dataset / split / SKIPPED_NAME}")
+        if len(bad) == n:
+            raise FormatError(f"none of the {n} image(s) could be used (first: {bad[0]['reason']})",
+                              path=bad[0]["path"])
+    console.print(f"{n - len(bad)} images completed, {plan.already_complete} already complete; scene_gt_info.json written for "
+                  f"{len(plan.scenes_info)} scenes" + (f"; {dataset / TARGETS_NAME} written" if plan.targets_written
+                                                       else "; test targets wait for the other shards"
+                                                       if plan.write_targets else "") + f" ({dt:.1f} s, {n / max(dt, 1e-9):.1f} images/s)")
+    if overview > 0:
+        pics = write_overviews(dataset, split, overview)
+        console.print(f"{len(pics)} overviews in {dataset / split / 'overview'}")
+
+
+def _synthesise(models_dir: Path, out: Path, name: str, cfg, shard_kn: tuple[int, int], n_workers: int,
+                overview: int, overwrite: bool, t0: float) -> None:
+    """Synthesis mode: plan and render split ``name`` of ``out`` (``render.synth``), report what was done."""
+    from ..render.synth import plan_synthesis, run_synthesis
+
+    _lock(out, name, shard_kn)
     plan = plan_synthesis(models_dir, out, cfg, split=name, shard=shard_kn, overview=overview, overwrite=overwrite)
     n = len(plan.jobs)
     for _ in track(run_synthesis(plan, n_workers), f"rendering {out / name}", total=n):
