@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import sys
-from contextlib import ExitStack
+from contextlib import contextmanager
 from pathlib import Path
 from typing import List, Optional
 
@@ -18,17 +18,10 @@ from ._common import console, err_console, handle_errors, hold_lock, warn
 
 def _eval_detections(path: Path, dataset: Path, split: str, out: Optional[Path]) -> None:
     """COCO AP of a detections JSON on a split; a table and {stem}_coco.json."""
-    import json
+    from ..evaluation.detection import score_detections
 
-    from .. import bop
-    from ..evaluation.detection import coco_ap, gt_coco
-    from ..fileio import write_text_atomic
-
-    dets = bop.read_detections(path)
-    segm = bool(dets) and all(d.segmentation is not None for d in dets)
-    scores = {"detections_file": str(path), "dataset": str(dataset), "split": split}
-    for kind in ("bbox", "segm") if segm else ("bbox",):
-        scores[kind] = coco_ap(gt_coco(dataset, split, segm=kind == "segm"), dets, segm=kind == "segm")
+    scores, target = score_detections(path, dataset, split, out)
+    segm = "segm" in scores
     table = Table(title=f"{path.name}: COCO AP of {scores['bbox']['detections']} detections, "
                         f"{scores['bbox']['instances']} instances")
     cols = [("bbox", k) for k in ("AP", "AP50", "AP75")] + ([("segm", "AP"), ("segm", "AP50")] if segm else [])
@@ -43,9 +36,6 @@ def _eval_detections(path: Path, dataset: Path, split: str, out: Optional[Path])
         table.add_row(f"obj {obj}", str(g["instances"]), *(f"{scores[kind]['per_object'][obj][k]:.4f}"
                                                           for kind, k in cols))
     console.print(table)
-    target = (out or path.parent) / f"{path.stem}_coco.json"
-    target.parent.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(target, json.dumps(scores, indent=1))
     console.print(f"wrote {target}", highlight=False)
 
 
@@ -101,9 +91,8 @@ def eval_cmd(
         return _eval_detections(detections, dataset, split, out)
     if not results:
         raise FormatError("give results CSV files to score (or --detections DETS.json); see cslpose eval --help")
-    from ..evaluation import EvalConfig, evaluate, load_dataset
-    from ..evaluation.report import errors_csv as errors_writer
-    from ..evaluation.report import output_paths, plot_recalls, write_scores
+    from ..evaluation import EvalConfig, load_dataset
+    from ..evaluation.report import score_file
     from ..evaluation.workers import default_workers
 
     ds = load_dataset(dataset, split)
@@ -112,25 +101,9 @@ def eval_cmd(
     config = EvalConfig(vsd_delta=vsd_delta, workers=workers or default_workers())
     summary = []
     for path in results:
-        columns = [TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn()]
-        with Progress(*columns, console=err_console, transient=True, disable=not sys.stderr.isatty()) as bar:
-            tasks: dict[str, int] = {}
-
-            def progress(stage: str, done: int, total: int) -> None:
-                if stage not in tasks:
-                    tasks[stage] = bar.add_task(f"{path.name}: {stage}", total=total)
-                bar.update(tasks[stage], completed=done)
-
-            paths = output_paths(path, out)
-            hold_lock(paths["json"].parent / f".{paths['json'].stem}.lock", f"the scores of {path.name}")
-            with ExitStack() as stack:
-                on_scene = stack.enter_context(errors_writer(paths["errors"], ds)) if errors_csv else None
-                result = evaluate(path, ds, config, progress=progress, on_scene=on_scene)
-        write_scores(paths["json"], result.scores)
-        written = [paths["json"]] + ([paths["errors"]] if errors_csv else [])
-        if plot:
-            plot_recalls(paths["plot"], result.scores, title=path.name)
-            written.append(paths["plot"])
+        with _stage_bars(path.name) as progress:
+            result, written = score_file(path, ds, config, out, with_errors=errors_csv, plot=plot, progress=progress,
+                                         lock=hold_lock)
         s = result.scores
         if s["num_estimates_without_target"]:
             warn(f"{path}: {s['num_estimates_without_target']} of {s['num_estimates']} estimates name an image and "
@@ -141,12 +114,32 @@ def eval_cmd(
             console.print(f"wrote {p}", highlight=False)
         summary.append((path.name, s))
     if len(summary) > 1:
-        table = Table(title="BOP19 average recall")
-        for col in ("results", "AR", "AR_VSD", "AR_MSSD", "AR_MSPD", "time/image (s)"):
-            table.add_column(col, justify="left" if col == "results" else "right")
-        for name, s in summary:
-            t = s["bop19_average_time_per_image"]
-            table.add_row(name, *(f"{s[k]:.4f}" for k in ("bop19_average_recall", "bop19_average_recall_vsd",
-                                                          "bop19_average_recall_mssd", "bop19_average_recall_mspd")),
-                          "unknown" if t < 0 else f"{t:.3f}")
-        console.print(table)
+        console.print(_summary_table(summary))
+
+
+@contextmanager
+def _stage_bars(name: str):
+    """A transient bar per stage of scoring one results file: yields evaluate's progress(stage, done, total)."""
+    columns = [TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn()]
+    with Progress(*columns, console=err_console, transient=True, disable=not sys.stderr.isatty()) as bar:
+        tasks: dict[str, int] = {}
+
+        def progress(stage: str, done: int, total: int) -> None:
+            if stage not in tasks:
+                tasks[stage] = bar.add_task(f"{name}: {stage}", total=total)
+            bar.update(tasks[stage], completed=done)
+
+        yield progress
+
+
+def _summary_table(summary: list[tuple[str, dict]]) -> Table:
+    """The AR of several results files side by side."""
+    table = Table(title="BOP19 average recall")
+    for col in ("results", "AR", "AR_VSD", "AR_MSSD", "AR_MSPD", "time/image (s)"):
+        table.add_column(col, justify="left" if col == "results" else "right")
+    for name, s in summary:
+        t = s["bop19_average_time_per_image"]
+        table.add_row(name, *(f"{s[k]:.4f}" for k in ("bop19_average_recall", "bop19_average_recall_vsd",
+                                                      "bop19_average_recall_mssd", "bop19_average_recall_mspd")),
+                      "unknown" if t < 0 else f"{t:.3f}")
+    return table

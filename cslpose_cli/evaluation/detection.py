@@ -105,3 +105,23 @@ def coco_ap(gt: dict, detections: Iterable[bop.Detection], *, segm: bool = False
                                 "AP75": ap(prec[5, :, k, 0, -1]), "instances": per_cat.get(cat, 0)}
     return {"AP": float(ev.stats[0]), "AP50": float(ev.stats[1]), "AP75": float(ev.stats[2]),
             "per_object": per_object, "detections": len(dts), "instances": instances}
+
+
+def score_detections(path: Path, dataset: str | Path, split: str, out_dir: Path | None) -> tuple[dict, Path]:
+    """COCO AP of a detections JSON (BOP default-detection form) on a split: "bbox", and "segm"
+    too when every detection has a segmentation (each :func:`coco_ap`'s dict), with the inputs'
+    paths. Written to ``{stem}_coco.json`` in ``out_dir`` (default: beside the detections), atomically.
+    Returns (the scores, that file)."""
+    import json
+
+    from ..fileio import write_text_atomic
+
+    dets = bop.read_detections(path)
+    segm = bool(dets) and all(d.segmentation is not None for d in dets)
+    scores = {"detections_file": str(path), "dataset": str(dataset), "split": split}
+    for kind in ("bbox", "segm") if segm else ("bbox",):
+        scores[kind] = coco_ap(gt_coco(dataset, split, segm=kind == "segm"), dets, segm=kind == "segm")
+    target = (out_dir or path.parent) / f"{path.stem}_coco.json"
+    target.parent.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(target, json.dumps(scores, indent=1))
+    return scores, target

@@ -5,6 +5,8 @@
 * ``{stem}_errors.csv`` (optional): one row per scored (estimate, valid GT) pair with its raw and
   normalised errors and whether it was matched at each error's middle threshold;
 * ``{stem}_recall.png`` (optional): recall against threshold per error type.
+
+:func:`score_file` scores one results file and writes these (what ``cslpose eval`` does per file).
 """
 
 from __future__ import annotations
@@ -12,7 +14,7 @@ from __future__ import annotations
 import csv
 import json
 import math
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 from typing import Callable, Iterator
 
@@ -20,7 +22,7 @@ import numpy as np
 
 from ..fileio import atomic_path, write_text_atomic
 from .dataset import EvalDataset
-from .pipeline import SceneResult, normalised_errors
+from .pipeline import EvalConfig, EvalResult, SceneResult, evaluate, normalised_errors
 from .score import VSD_TAUS
 
 
@@ -110,3 +112,26 @@ def plot_recalls(path: Path, scores: dict, title: str = "") -> None:
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=110)
     plt.close(fig)
+
+
+def score_file(results_path: Path, dataset: EvalDataset, config: EvalConfig, out_dir: Path | None, *,
+               with_errors: bool = False, plot: bool = False,
+               progress: Callable[[str, int, int], None] | None = None,
+               lock: Callable[[Path, str], None] | None = None) -> tuple[EvalResult, list[Path]]:
+    """Score one BOP results CSV (:func:`~cslpose_cli.evaluation.pipeline.evaluate`) and write its
+    outputs (:func:`output_paths`): the scores JSON, with ``with_errors`` the errors CSV, with
+    ``plot`` the recall plot. ``lock(path, what)`` takes the scores' output lock
+    (``.{stem}_scores_bop19.lock`` beside them) before anything is scored. Returns (the result,
+    the files written in that order)."""
+    paths = output_paths(results_path, out_dir)
+    if lock is not None:
+        lock(paths["json"].parent / f".{paths['json'].stem}.lock", f"the scores of {results_path.name}")
+    with ExitStack() as stack:
+        on_scene = stack.enter_context(errors_csv(paths["errors"], dataset)) if with_errors else None
+        result = evaluate(results_path, dataset, config, progress=progress, on_scene=on_scene)
+    write_scores(paths["json"], result.scores)
+    written = [paths["json"]] + ([paths["errors"]] if with_errors else [])
+    if plot:
+        plot_recalls(paths["plot"], result.scores, title=results_path.name)
+        written.append(paths["plot"])
+    return result, written
