@@ -23,7 +23,10 @@ symmetry, and a percentile would hide it.
 from __future__ import annotations
 
 import math
+import re
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Iterator
 
 import numpy as np
 
@@ -763,3 +766,73 @@ def check_model_info(surf: Surface, info: ModelInfo, computed: ModelInfo, det: D
             out.append(CheckProblem("missing", f"{_describe(e.R, e.t)} is a symmetry (residual {e.residual:.3f} mm) "
                                                "but not listed", e.residual))
     return out
+
+
+# ------------------------------------------------------------------------------------------------
+# A models folder (``cslpose models info``)
+
+_MODEL_NAME = re.compile(r"^obj_(\d{6})\.ply$")
+
+
+def model_files(models_dir: Path) -> dict[int, Path]:
+    """obj_id -> mesh of a BOP models folder (``obj_XXXXXX.ply``), by obj_id; FormatError when it
+    is not a folder or holds no such mesh."""
+    from .errors import FormatError
+
+    if not models_dir.is_dir():
+        raise FormatError("not a folder (give a BOP models/ folder with obj_XXXXXX.ply files)", path=models_dir)
+    files = {int(m.group(1)): p for p in sorted(models_dir.iterdir()) if (m := _MODEL_NAME.match(p.name))}
+    if not files:
+        raise FormatError("no obj_XXXXXX.ply meshes here", path=models_dir)
+    return files
+
+
+@dataclass
+class ModelReport:
+    """One object of :func:`analyse_models`: its models_info entry as computed from the mesh (the
+    listed one where the mesh is missing), the symmetry detection (None without a mesh), and, when
+    checking, the problems found ("kind: message" lines; none = it agrees)."""
+
+    obj_id: int
+    info: ModelInfo
+    detection: Detection | None
+    problems: list[str] = field(default_factory=list)
+
+
+def analyse_models(files: dict[int, Path], tolerance: float | None = None, *,
+                   listed: dict[int, ModelInfo] | None = None, listed_name: str = "models_info.json",
+                   track: Callable[..., Iterator] | None = None,
+                   warn: Callable[[str], None] | None = None) -> list[ModelReport]:
+    """:func:`analyse_mesh` of every mesh of ``files`` (:func:`model_files`), in that order; with
+    ``listed`` (the entries of the file ``listed_name``) :func:`check_mesh` instead where an entry
+    exists, a problem for a mesh without an entry, and a report (after the meshes', by obj_id) for
+    each entry without a mesh. tolerance in mm (None: DEFAULT_TOLERANCE_REL x each diameter).
+    ``warn`` gets each mesh's warnings ("PATH: warning"), ``track(items, description, total)`` is a
+    progress bar. The project's errors from a mesh name its file."""
+    from . import bop
+    from .errors import CslposeError
+
+    items = list(files.items())
+    reports = []
+    for obj_id, path in (track(items, "models", total=len(items)) if track is not None else items):
+        mesh = bop.read_model(path)
+        try:
+            if listed is not None and obj_id in listed:
+                info, det, problems = check_mesh(mesh.vertices, mesh.faces, listed[obj_id], tolerance)
+            else:
+                info, det = analyse_mesh(mesh.vertices, mesh.faces, tolerance)
+                problems = []
+        except CslposeError as err:
+            if err.path is None:  # name the mesh in the one-line error
+                err.path = str(path)
+            raise
+        for w in det.warnings if warn is not None else []:
+            warn(f"{path}: {w}")
+        msgs = [f"{p.kind}: {p.message}" for p in problems]
+        if listed is not None and obj_id not in listed:
+            msgs.append(f"missing: object {obj_id} has a mesh but no entry in {listed_name}")
+        reports.append(ModelReport(obj_id, info, det, msgs))
+    for obj_id in sorted(set(listed or ()) - set(files)):
+        reports.append(ModelReport(obj_id, listed[obj_id], None,
+                                   [f"missing: {listed_name} lists object {obj_id} but there is no mesh for it"]))
+    return reports

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import re
 from pathlib import Path
 from typing import Optional
 
@@ -10,21 +9,10 @@ import typer
 from rich.table import Table
 
 from .. import bop
-from ..errors import CslposeError, FormatError
-from ..symmetry_detect import DEFAULT_TOLERANCE_REL, AxisSummary, Detection, analyse_mesh, check_mesh
+from ..errors import FormatError
+from ..symmetry_detect import DEFAULT_TOLERANCE_REL, AxisSummary, Detection, ModelReport, analyse_models, model_files
 from ._common import console, handle_errors, track, warn
 from .models import models_app
-
-_MODEL_NAME = re.compile(r"^obj_(\d{6})\.ply$")
-
-
-def _model_files(models_dir: Path) -> dict[int, Path]:
-    if not models_dir.is_dir():
-        raise FormatError("not a folder (give a BOP models/ folder with obj_XXXXXX.ply files)", path=models_dir)
-    files = {int(m.group(1)): p for p in sorted(models_dir.iterdir()) if (m := _MODEL_NAME.match(p.name))}
-    if not files:
-        raise FormatError("no obj_XXXXXX.ply meshes here", path=models_dir)
-    return files
 
 
 def _vec(v) -> str:
@@ -69,9 +57,9 @@ def models_info_cmd(
     """
     if tolerance is not None and tolerance <= 0:
         raise FormatError(f"--tolerance must be positive, got {tolerance}")
-    files = _model_files(models_dir)
+    files = model_files(models_dir)
     out_path = out if out is not None else models_dir / "models_info.json"
-    listed: dict[int, bop.ModelInfo] = {}
+    listed = None
     if check:
         if not out_path.exists():
             raise FormatError("no models_info.json to check (run without --check to write one)", path=out_path)
@@ -79,59 +67,37 @@ def models_info_cmd(
     elif out_path.exists() and not overwrite:
         raise FormatError("exists already (pass --overwrite to replace it, or --check to compare it with the meshes)",
                           path=out_path)
-
-    infos: dict[int, bop.ModelInfo] = {}
-    rows = []
-    n_problems = 0
-    for obj_id, path in track(list(files.items()), "models", total=len(files)):
-        mesh = bop.read_model(path)
-        try:
-            if check and obj_id in listed:
-                info, det, problems = check_mesh(mesh.vertices, mesh.faces, listed[obj_id], tolerance)
-            else:
-                info, det = analyse_mesh(mesh.vertices, mesh.faces, tolerance)
-                problems = []
-        except CslposeError as err:
-            if err.path is None:  # name the mesh in the one-line error
-                err.path = str(path)
-            raise
-        for w in det.warnings:
-            warn(f"{path}: {w}")
-        infos[obj_id] = info
-        sym, res = _symmetry_cells(det)
-        if check:
-            msgs = [f"{p.kind}: {p.message}" for p in problems]
-            if obj_id not in listed:
-                msgs.append(f"missing: object {obj_id} has a mesh but no entry in {out_path.name}")
-            n_problems += len(msgs)
-            verdict = "[green]ok[/]" if not msgs else f"[red]{len(msgs)} problem{'s' * (len(msgs) > 1)}[/]"
-            rows.append((obj_id, info.diameter, sym, res, verdict, msgs))
-        else:
-            verdict = (f"{det.group}" if det.axes() else "no symmetry") + (" [yellow](warnings)[/]" if det.warnings else "")
-            rows.append((obj_id, info.diameter, sym, res, verdict, []))
-    if check:
-        for obj_id in sorted(set(listed) - set(files)):
-            n_problems += 1
-            rows.append((obj_id, listed[obj_id].diameter, "-", "-", "[red]1 problem[/]",
-                         [f"missing: {out_path.name} lists object {obj_id} but there is no mesh for it"]))
-
+    reports = analyse_models(files, tolerance, listed=listed, listed_name=out_path.name, track=track, warn=warn)
     title = f"{'check of ' + str(out_path) if check else 'models_info from ' + str(models_dir)}"
-    table = Table(title=title)
-    for col, just in (("obj_id", "right"), ("diameter (mm)", "right"), ("symmetries found in the mesh", "left"),
-                      ("residual (mm)", "right"), ("verdict", "left")):
-        table.add_column(col, justify=just)
-    for obj_id, diameter, sym, res, verdict, _ in rows:
-        table.add_row(str(obj_id), f"{diameter:.2f}", sym, res, verdict)
-    console.print(table)
+    console.print(_table(title, reports, check))
     tol_text = f"{tolerance:g} mm" if tolerance is not None else f"{DEFAULT_TOLERANCE_REL:g} x diameter"
     if check:
-        for obj_id, *_, msgs in rows:
-            for m in msgs:
-                console.print(f"[red]object {obj_id}[/]: {m}", highlight=False, soft_wrap=True)
+        for r in reports:
+            for m in r.problems:
+                console.print(f"[red]object {r.obj_id}[/]: {m}", highlight=False, soft_wrap=True)
+        n_problems = sum(len(r.problems) for r in reports)
         if n_problems:
             console.print(f"[bold red]{n_problems} problem(s)[/] in {out_path} (tolerance {tol_text})")
             raise typer.Exit(1)
         console.print(f"[green]{out_path} agrees with the meshes[/] (tolerance {tol_text})")
         return
+    infos = {r.obj_id: r.info for r in reports}
     bop.write_models_info(out_path, infos)
     console.print(f"wrote {out_path} ({len(infos)} objects, tolerance {tol_text})")
+
+
+def _table(title: str, reports: list[ModelReport], check: bool) -> Table:
+    """One row per object: diameter, the symmetries found with their residuals, the verdict."""
+    table = Table(title=title)
+    for col, just in (("obj_id", "right"), ("diameter (mm)", "right"), ("symmetries found in the mesh", "left"),
+                      ("residual (mm)", "right"), ("verdict", "left")):
+        table.add_column(col, justify=just)
+    for r in reports:
+        det, msgs = r.detection, r.problems
+        sym, res = _symmetry_cells(det) if det is not None else ("-", "-")
+        if check:
+            verdict = "[green]ok[/]" if not msgs else f"[red]{len(msgs)} problem{'s' * (len(msgs) > 1)}[/]"
+        else:
+            verdict = (f"{det.group}" if det.axes() else "no symmetry") + (" [yellow](warnings)[/]" if det.warnings else "")
+        table.add_row(str(r.obj_id), f"{r.info.diameter:.2f}", sym, res, verdict)
+    return table
