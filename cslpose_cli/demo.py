@@ -114,11 +114,27 @@ def _detector_budget(opt: DemoOptions) -> list[str]:
 def result_files(opt: DemoOptions) -> list[Path]:
     """The results CSVs the demo writes: RGB, RGB-D, RGB-D without refinement from GT boxes, then RGB,
     RGB-D from our detector."""
-    return [opt.out / "rgb" / "csl_data-test.csv", opt.out / "rgbd" / "csl-rgbd_data-test.csv",
-            opt.out / "rgbd-fusion" / "csl-rgbd-fusion_data-test.csv",
-            opt.out / "rgb-det" / "csl-det_data-test.csv", opt.out / "rgbd-det" / "csl-det-rgbd_data-test.csv"]
+    from .infer import InferOutputs
+
+    runs = [("rgb", "csl"), ("rgbd", "csl-rgbd"), ("rgbd-fusion", "csl-rgbd-fusion"), ("rgb-det", "csl-det"),
+            ("rgbd-det", "csl-det-rgbd")]
+    return [InferOutputs.of(opt.out / folder, name, dataset=opt.out / "data", split="test").csv
+            for folder, name in runs]
 
 
 def detector_file(opt: DemoOptions) -> Path:
     """The detections of the detector on the test split (all scores, for COCO AP)."""
     return opt.out / "data" / "test_detector.json"
+
+
+def read_scores(opt: DemoOptions) -> tuple[list[dict], dict]:
+    """What the demo's evaluations wrote: the BOP19 scores of each of :func:`result_files` (the
+    ``{stem}_scores_bop19.json`` contents, in that order) and the detector's COCO bbox scores
+    (``coco_ap``'s dict: AP, AP50, AP75, ...)."""
+    import json
+
+    from .evaluation.report import output_paths
+
+    scores = [json.loads(output_paths(csv, opt.out)["json"].read_text()) for csv in result_files(opt)]
+    coco = json.loads((opt.out / f"{detector_file(opt).stem}_coco.json").read_text())["bbox"]
+    return scores, coco

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import shlex
 import time
 from pathlib import Path
@@ -44,8 +43,7 @@ def demo_cmd(
     """
     from typer.main import get_command
 
-    from ..demo import DemoOptions, demo_commands, detector_file, result_files
-    from ..evaluation.report import output_paths
+    from ..demo import DemoOptions, demo_commands, read_scores
 
     opt = DemoOptions(out=out, train=train, test_images=test_images, train_images=train_images,
                       train_minutes=train_minutes, detector_minutes=detector_minutes, train_steps=train_steps,
@@ -60,6 +58,18 @@ def demo_cmd(
         code = cli.main(args=args, prog_name="cslpose", standalone_mode=False)
         if code:
             raise CslposeError(f"demo step {i} ({what}) failed; rerun it by hand to see why", path=out)
+    scores, coco = read_scores(opt)
+    table, detector_line = _scores_table(scores, coco, test_images)
+    console.rule()
+    console.print(table)
+    console.print(detector_line, highlight=False)
+    console.print(f"overlays: {out / 'rgb' / 'vis'}   recall plots: {out}/*_recall.png   "
+                  f"({time.perf_counter() - t_start:.0f} s)")
+
+
+def _scores_table(scores: list[dict], coco: dict, test_images: int) -> tuple[Table, str]:
+    """The demo's BOP scores (one row per results file of ``demo.result_files``), and the line
+    after them: the detector's COCO AP and the AR with its detections over the AR with GT boxes."""
     table = Table(title=f"cslpose demo: built-in objects, {test_images} test images")
     for col in ("detections", "input", "AR", "AR_VSD", "AR_MSSD", "AR_MSPD", "time / image"):
         table.add_column(col, justify="left" if col in ("detections", "input") else "right")
@@ -68,20 +78,14 @@ def demo_cmd(
     labels = [("GT boxes, 5 % jitter", "RGB", (False, "RGB")), ("", "RGB-D", (False, "RGB-D")),
               ("", "RGB-D, no refinement", None), ("our detector", "RGB", (True, "RGB")),
               ("", "RGB-D", (True, "RGB-D"))]
-    for k, ((dets, inp, key), csv) in enumerate(zip(labels, result_files(opt))):
-        s = json.loads(output_paths(csv, out)["json"].read_text())
+    for k, ((dets, inp, key), s) in enumerate(zip(labels, scores)):
         t = s["bop19_average_time_per_image"]
         if key is not None:
             ar[key] = s["bop19_average_recall"]
         table.add_row(dets, inp, *(f"{s[k]:.3f}" for k in ("bop19_average_recall", "bop19_average_recall_vsd",
                                                             "bop19_average_recall_mssd", "bop19_average_recall_mspd")),
                       "unknown" if t < 0 else f"{t:.2f} s", end_section=k == 2)
-    console.rule()
-    console.print(table)
-    coco = json.loads((out / f"{detector_file(opt).stem}_coco.json").read_text())["bbox"]
     ratios = ", ".join(f"{inp} {ar[(True, inp)] / ar[(False, inp)]:.2f}" if ar[(False, inp)] > 0 else f"{inp} -"
                        for inp in ("RGB", "RGB-D"))
-    console.print(f"detector: bbox AP {coco['AP']:.3f}, AP50 {coco['AP50']:.3f}, AP75 {coco['AP75']:.3f}; "
-                  f"AR with our detections / AR with GT boxes: {ratios}", highlight=False)
-    console.print(f"overlays: {out / 'rgb' / 'vis'}   recall plots: {out}/*_recall.png   "
-                  f"({time.perf_counter() - t_start:.0f} s)")
+    return table, (f"detector: bbox AP {coco['AP']:.3f}, AP50 {coco['AP50']:.3f}, AP75 {coco['AP75']:.3f}; "
+                   f"AR with our detections / AR with GT boxes: {ratios}")
