@@ -29,7 +29,10 @@ def main() -> None:
     from cslpose_cli.demo import SHIPPED_RUN
     from cslpose_cli.detections import gt_detections
     from cslpose_cli.fileio import write_text_atomic
-    from cslpose_cli.infer import InferConfig, NetworkPredictor, infer_image, split_jobs
+    from cslpose_cli.infer.decode import InferConfig
+    from cslpose_cli.infer.predictor import NetworkPredictor
+    from cslpose_cli.infer.pipeline import infer_image
+    from cslpose_cli.infer.jobs import split_jobs
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--model", type=Path, default=SHIPPED_RUN)

@@ -44,8 +44,8 @@ def main() -> None:
     import trimesh
 
     from cslpose_cli.fileio import write_text_atomic
-    from cslpose_cli.render.builtin import builtin_object
-    from cslpose_cli.symmetry_detect import analyse_mesh
+    from cslpose_cli.models.builtin import builtin_object
+    from cslpose_cli.models.symmetry import analyse_mesh
 
     cases = []
     for target in (10_000, 100_000):

@@ -33,7 +33,7 @@ def _cpu() -> float:
 
 
 def _phase_synth(root: Path, images: int, workers: int) -> dict:
-    from cslpose_cli.render.builtin import write_builtin
+    from cslpose_cli.models.builtin import write_builtin
     from cslpose_cli.render.synth import SynthConfig, plan_synthesis, run_synthesis
 
     write_builtin(root)

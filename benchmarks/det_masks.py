@@ -24,7 +24,7 @@ def dilated(dets: list[dict], px: int) -> list[dict]:
     import cv2
 
     from cslpose_cli import bop
-    from cslpose_cli.infer import decode_rle
+    from cslpose_cli.bop import decode_rle
 
     kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * px + 1, 2 * px + 1))
     out = []
@@ -57,7 +57,7 @@ def with_visible_masks(dets: list[dict], data: Path) -> list[dict]:
 def main() -> None:
     from cslpose_cli.demo import DISTANCE, IMAGE_SIZE, SHIPPED_DETECTOR, SHIPPED_RUN
     from cslpose_cli.fileio import write_text_atomic
-    from cslpose_cli.infer import results_name
+    from cslpose_cli.infer.results import results_name
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--detector", type=Path, default=SHIPPED_DETECTOR)

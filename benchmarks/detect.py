@@ -100,7 +100,7 @@ def diagnose(gt: dict, dets: list) -> dict:
 def main() -> None:
     from cslpose_cli.demo import DISTANCE, IMAGE_SIZE, SHIPPED_RUN
     from cslpose_cli.fileio import write_text_atomic
-    from cslpose_cli.infer import results_name
+    from cslpose_cli.infer.results import results_name
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--detector", type=Path, required=True)

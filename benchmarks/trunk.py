@@ -27,7 +27,7 @@ import argparse
 import json
 from pathlib import Path
 
-from cslpose_cli.render.random_parts import MANIFEST, class_name
+from cslpose_cli.models.random_parts import MANIFEST, class_name
 from sixdof import finished, infer_and_score, last_validation, prepare_data
 from toolbox import ROOT, cslpose_parallel, machine, report_commands, save_report, table_row
 

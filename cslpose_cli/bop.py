@@ -21,7 +21,7 @@ from typing import Any, Iterable, Sequence
 
 import numpy as np
 
-from .errors import FormatError
+from .errors import FormatError, GeometryError
 from .fileio import atomic_path, write_error, write_text_atomic
 
 PathLike = str | Path
@@ -681,6 +681,23 @@ def encode_rle(mask: np.ndarray) -> dict:
 
     rle = mask_util.encode(np.asfortranarray(np.asarray(mask, dtype=np.uint8)))
     return {"size": [int(v) for v in rle["size"]], "counts": rle["counts"].decode("ascii")}
+
+
+def decode_rle(segmentation: dict, shape: tuple[int, int]) -> np.ndarray:
+    """A detection's COCO RLE segmentation ({size: [h, w], counts}) -> (H, W) bool mask."""
+    from pycocotools import mask as mask_util
+
+    rle = dict(segmentation)
+    if isinstance(rle.get("counts"), str):
+        rle["counts"] = rle["counts"].encode("ascii")
+    try:
+        m = mask_util.decode(rle).astype(bool)
+    except Exception as err:  # pycocotools raises bare exceptions on malformed RLE
+        raise GeometryError(f"cannot decode the detection's segmentation ({err})") from None
+    if m.shape != tuple(shape):
+        raise GeometryError(f"the detection's segmentation is {m.shape[1]} x {m.shape[0]}, the image "
+                            f"{shape[1]} x {shape[0]}")
+    return m
 
 
 # ----------------------------------------------------------------------------------------------

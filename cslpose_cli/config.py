@@ -1,4 +1,4 @@
-"""Strict dataclass configs loaded from YAML (floor 2).
+"""Strict dataclass configs loaded from YAML (imports only errors and fileio from the package).
 
 A training config (``configs/*.yaml``) has the sections of :class:`TrainRunConfig`. Loading is
 strict: an unknown key is an error that names the key and suggests the closest known one, a value

@@ -114,7 +114,7 @@ def _detector_budget(opt: DemoOptions) -> list[str]:
 def result_files(opt: DemoOptions) -> list[Path]:
     """The results CSVs the demo writes: RGB, RGB-D, RGB-D without refinement from GT boxes, then RGB,
     RGB-D from our detector."""
-    from .infer import InferOutputs
+    from .infer.results import InferOutputs
 
     runs = [("rgb", "csl"), ("rgbd", "csl-rgbd"), ("rgbd-fusion", "csl-rgbd-fusion"), ("rgb-det", "csl-det"),
             ("rgbd-det", "csl-det-rgbd")]

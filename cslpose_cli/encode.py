@@ -1,4 +1,4 @@
-"""``encode``: object-coordinate maps + camera + GT pose + symmetry -> star/dash maps (floor 3).
+"""``encode``: object-coordinate maps + camera + GT pose + symmetry -> star/dash maps.
 
 Reads, per GT instance, ``SPLIT/SCENE/obj_coords/{im:06d}_{gt:06d}.npz`` (written by render-gt),
 the image's K (scene_camera.json), the pose (scene_gt.json) and the object's symmetry (the
@@ -24,7 +24,7 @@ from .geometry.camera import pixel_grid
 from .geometry.csl import dash, star
 from .geometry.symmetry import SymmetrySpec, symmetries_from_models_info
 from .maps import EncodedMaps, ObjCoords, encoded_path, objcoords_path, read_encoded, read_objcoords, write_encoded
-from .render.jobs import in_shard
+from .batch import in_shard
 
 
 def encode_instance(oc: ObjCoords, K: np.ndarray, R_m2c: np.ndarray, spec: SymmetrySpec) -> EncodedMaps:
@@ -163,7 +163,7 @@ def encode_image(job: tuple[int, int, list[int]]) -> tuple[int, int, int, list[d
 
 def run_encode(plan: EncodePlan, workers: int = 1) -> Iterator[tuple[int, int, int, list[dict]]]:
     """Encode the plan's images, yielding (scene_id, im_id, instances written, skipped) as each finishes."""
-    from .render.jobs import run_jobs
+    from .batch import run_jobs
 
     yield from run_jobs(plan.jobs, encode_image, _init_worker,
                         (str(plan.dataset), plan.split, str(plan.models_dir)), workers)

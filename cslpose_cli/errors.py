@@ -1,4 +1,4 @@
-"""The project's exception types (floor 1: imports nothing from the package).
+"""The project's exception types (imports nothing from the package, so every module can use it).
 
 Every error the core raises on bad input is a :class:`CslposeError` whose message names the file,
 the entry and what is wrong, so that the CLI can print it as one line and exit non-zero.

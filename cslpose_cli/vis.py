@@ -1,4 +1,4 @@
-"""Pictures (floor 4): mask overviews with object ids, star/dash map images, reusable overlays.
+"""Pictures (the top of the core, beside the CLI): mask overviews with object ids, star/dash map images, reusable overlays.
 
 All functions but :func:`write_pose_overlays` are pure: numpy arrays in, (H, W, 3) uint8 RGB
 arrays out (write them with ``bop.write_image``); that one renders the models at the estimated
@@ -134,7 +134,7 @@ def write_pose_overlays(folder: Path, images: Iterable[tuple[int, int]], estimat
     camera_of(scene_id, im_id) -> K (3, 3) px; track(items, description): a progress bar.
     """
     from . import bop
-    from .render.jobs import load_models
+    from .batch import load_models
     from .render.renderer import Renderer
 
     loaded = load_models(models)

@@ -228,10 +228,13 @@ def test_infer_on_a_full_disk_stops_in_one_line_and_resumes(rendered8, tmp_path)
 
 def test_encode_on_a_full_disk_stops_in_one_line_and_resumes(rendered8, tmp_path):
     src = tmp_path / "src"
-    shutil.copytree(rendered8, src, ignore=shutil.ignore_patterns("csl", "cslpose-cache", "rgb", "mask", "depth"))
+    # encode's inputs only (models_info, the scenes' JSON, obj_coords, mask_visib), whatever other
+    # tests have added to the shared dataset: about 1 MB of the 2 MB filesystem.
+    shutil.copytree(rendered8, src, ignore=shutil.ignore_patterns(
+        "csl", "cslpose-cache", "rgb", "gray", "mask", "depth", "models_eval", "overview", ".*", "*.png"))
     want = sorted(p.relative_to(rendered8) for p in rendered8.glob("train_synth/*/csl/*.npz"))
     proc = _small_filesystem(tmp_path, f"""
-        cp -r {src} "$MNT/ds"
+        cp -r {src} "$MNT/ds" || {{ echo "the inputs do not fit: $(du -sh {src})" >&2; exit 3; }}
         head -c $(( $(df --output=avail -B1 "$MNT" | tail -1) - 150000 )) /dev/zero > "$MNT/filler"
         "$PY" -m cslpose_cli encode "$MNT/ds" --split train_synth -j 1 > first.out 2> first.err; echo $? > first.rc
         find "$MNT/ds" -name '.*tmp*' > leftovers.txt
@@ -259,7 +262,7 @@ def test_encode_on_a_full_disk_stops_in_one_line_and_resumes(rendered8, tmp_path
 
 
 def test_top_detections_keeps_the_best_per_image_and_object_with_file_indices():
-    from cslpose_cli.infer import top_detections
+    from cslpose_cli.infer.jobs import top_detections
 
     d = [bop.Detection(1, 0, 5, s, (0, 0, 10, 10)) for s in (0.2, 0.9, 0.5)] + \
         [bop.Detection(1, 0, 6, 0.1, (0, 0, 10, 10)), bop.Detection(1, 1, 5, 0.3, (0, 0, 10, 10))]
@@ -286,8 +289,8 @@ def test_an_image_with_too_many_detections_is_warned_about_and_can_be_capped(ren
 
 
 def test_a_kill_within_a_long_image_loses_at_most_one_part(rendered8, tmp_path):
-    """An image with more detections than a part (resume.PART_SIZE) is recorded part by part."""
-    from cslpose_cli.resume import PART_SIZE
+    """An image with more detections than a part (infer.progress.PART_SIZE) is recorded part by part."""
+    from cslpose_cli.infer.progress import PART_SIZE
 
     base = [d for d in gt_detections(rendered8, "train_synth", jitter=0.02) if (d.scene_id, d.im_id) == (0, 0)]
     rng = np.random.default_rng(0)
@@ -303,7 +306,12 @@ def test_a_kill_within_a_long_image_loses_at_most_one_part(rendered8, tmp_path):
                             env=ENV)
     log = _wait_for(out, "*.progress.jsonl", proc)
     deadline = time.monotonic() + 300
-    while proc.poll() is None and time.monotonic() < deadline and b'"part": true' not in log.read_bytes():
+    def a_whole_part_line() -> bool:  # the marker, and the end of its line (a long line lands in pieces)
+        data = log.read_bytes()
+        at = data.find(b'"part": true')
+        return at >= 0 and b"\n" in data[at:]
+
+    while proc.poll() is None and time.monotonic() < deadline and not a_whole_part_line():
         time.sleep(0.005)
     proc.kill()
     proc.wait()
@@ -335,7 +343,7 @@ def test_bad_configs_are_one_line_whatever_the_options(tmp_path, text, extra, me
 
 
 def test_the_wording_of_bad_boxes_scenes_and_checkpoints(rendered8, tmp_path):
-    from cslpose_cli.infer import check_detection, split_jobs
+    from cslpose_cli.infer.jobs import check_detection, split_jobs
     from cslpose_cli.nn.run import read_checkpoint
 
     det = bop.Detection(0, 0, 1, 1.0, (10.0, 10.0, -5.0, 8.0))

@@ -117,7 +117,7 @@ def test_detections_roundtrip(tmp_path):
 
 def test_rle_roundtrip_through_detections_json(tmp_path):
     """A mask encoded as a detection's segmentation survives the JSON file and decodes to itself."""
-    from cslpose_cli.infer import decode_rle
+    from cslpose_cli.bop import decode_rle
 
     rng = np.random.default_rng(3)
     mask = rng.random((30, 41)) > 0.6

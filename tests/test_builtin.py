@@ -9,7 +9,7 @@ from scipy.spatial import cKDTree
 from cslpose_cli import bop
 from cslpose_cli.geometry.rotations import axis_angle_to_matrix
 from cslpose_cli.geometry.symmetry import eval_symmetry_transforms, symmetry_from_info
-from cslpose_cli.render.builtin import builtin_objects, write_builtin
+from cslpose_cli.models.builtin import builtin_objects, write_builtin
 
 OBJECTS = builtin_objects()
 

@@ -301,7 +301,11 @@ def test_detect_split_and_image_forms(data, det_run, cli, tmp_path):
     proc = cli("eval", "--detections", out, "--dataset", data, "--split", "test")
     assert proc.returncode == 0, proc.stderr
     scores = json.loads((tmp_path / "dets_coco.json").read_text())
-    assert 0.0 <= scores["bbox"]["AP"] <= 1.0 and "segm" in scores and scores["bbox"]["per_object"]
+    # The CLI's figure is the scorer's on the file it wrote (a 6-step detector's AP is near 0, so
+    # its value says nothing; that the command reads, matches and scores the file as pycocotools does does).
+    direct = coco_ap(gt_coco(data, "test"), bop.read_detections(out))
+    assert scores["bbox"]["AP"] == pytest.approx(direct["AP"]) and scores["bbox"]["AP50"] == pytest.approx(direct["AP50"])
+    assert "segm" in scores and scores["bbox"]["per_object"] and scores["bbox"]["instances"] == direct["instances"]
 
 
 def test_infer_reads_detect_output_and_runs_the_detector(data, det_run, cli, tmp_path):

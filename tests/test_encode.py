@@ -16,7 +16,7 @@ from cslpose_cli.geometry.csl import dash, star
 from cslpose_cli.geometry.rotations import axis_angle_to_matrix
 from cslpose_cli.maps import encoded_path, objcoords_path, read_encoded, read_objcoords
 from cslpose_cli.render import gtinfo
-from cslpose_cli.render.builtin import builtin_model_info, builtin_objects, write_builtin
+from cslpose_cli.models.builtin import builtin_model_info, builtin_objects, write_builtin
 from cslpose_cli.render.renderer import Renderer
 from cslpose_cli.render.synth import SynthConfig, plan_synthesis, run_synthesis
 

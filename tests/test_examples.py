@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from cslpose_cli.render.builtin import builtin_object
+from cslpose_cli.models.builtin import builtin_object
 
 REPO = Path(__file__).resolve().parents[1]
 EXAMPLES = REPO / "examples"

@@ -18,7 +18,7 @@ from cslpose_cli import bop, maps
 from cslpose_cli.geometry import pixel_grid, solve_pnp_ransac
 from cslpose_cli.geometry.csl import destar
 from cslpose_cli.geometry.symmetry import symmetry_from_info
-from cslpose_cli.infer import InferConfig, decode_instance, sample_depth
+from cslpose_cli.infer.decode import InferConfig, decode_instance, sample_depth
 
 
 @pytest.fixture(scope="module")
@@ -216,7 +216,9 @@ def test_detection_masks_are_used_only_on_request(data, run_dir):
     with use_det_masks an empty mask leaves no pixels."""
     from pycocotools import mask as mask_util
 
-    from cslpose_cli.infer import ImageJob, NetworkPredictor, infer_image
+    from cslpose_cli.infer.jobs import ImageJob
+    from cslpose_cli.infer.predictor import NetworkPredictor
+    from cslpose_cli.infer.pipeline import infer_image
 
     det = next(d for d in bop.read_detections(data / "dets.json") if d.im_id == 0)
     image = bop.image_path(data, "test", 0, 0, "rgb")
@@ -238,7 +240,7 @@ def test_onnx_export_gives_the_same_outputs(data, run_dir, tmp_path, cli):
     coordinates within 0.01 mm, segmentation probabilities within 1e-4), so it gives the same poses
     wherever a pose is well conditioned."""
     pytest.importorskip("onnxruntime")
-    from cslpose_cli.infer import NetworkPredictor, crop_detection
+    from cslpose_cli.infer.predictor import NetworkPredictor, crop_detection
 
     cli("export", run_dir, "--onnx", tmp_path / "net.onnx", check=True)
     torch_net, onnx_net = NetworkPredictor(run_dir, device="cpu"), NetworkPredictor(onnx=tmp_path / "net.onnx")

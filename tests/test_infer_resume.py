@@ -78,7 +78,7 @@ def test_progress_of_other_inputs_is_not_reused(rendered8, tmp_path, cli):
     dets = tmp_path / "dets.json"
     _many_detections(rendered8, dets, per_instance=1)
     out = tmp_path / "out"
-    from cslpose_cli.infer import results_name
+    from cslpose_cli.infer.results import results_name
 
     stale = out / (results_name(rendered8, "train_synth")[:-4] + ".progress.jsonl")
     stale.parent.mkdir(parents=True)
@@ -95,8 +95,8 @@ def test_progress_of_other_inputs_is_not_reused(rendered8, tmp_path, cli):
 def test_progress_log_keeps_offsets_reads_back_exactly_and_drops_a_torn_tail(tmp_path):
     import numpy as np
 
-    from cslpose_cli.infer import Estimate, Skip
-    from cslpose_cli.resume import ProgressLog
+    from cslpose_cli.infer.results import Estimate, Skip
+    from cslpose_cli.infer.progress import ProgressLog
 
     rng = np.random.default_rng(0)
 

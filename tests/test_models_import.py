@@ -8,8 +8,8 @@ import trimesh
 
 from cslpose_cli import bop
 from cslpose_cli.errors import FormatError
-from cslpose_cli.models_import import import_mesh
-from cslpose_cli.render.builtin import builtin_object
+from cslpose_cli.models.importing import import_mesh
+from cslpose_cli.models.builtin import builtin_object
 
 
 def _cad(tmp_path, obj_id: int, suffix: str, scale: float, shift=(0.0, 0.0, 0.0)):

@@ -13,7 +13,7 @@ from cslpose_cli import bop
 from cslpose_cli.errors import GeometryError
 from cslpose_cli.geometry.mesh import diameter
 from cslpose_cli.geometry.symmetry import symmetry_from_info
-from cslpose_cli.symmetry_detect import analyse_mesh, check_mesh
+from cslpose_cli.models.symmetry import analyse_mesh, check_mesh
 
 X, Y, Z = np.eye(3)
 ANY_PERP = None  # expected flip axis: any direction perpendicular to the continuous axis
@@ -175,7 +175,7 @@ def test_cube_at_a_random_pose_has_the_octahedral_group():
 
 
 def test_builtin_objects_and_moved_copies():
-    from cslpose_cli.render.builtin import builtin_model_info, builtin_objects
+    from cslpose_cli.models.builtin import builtin_model_info, builtin_objects
 
     for obj in builtin_objects():
         s = obj.symmetry
@@ -214,7 +214,7 @@ def test_near_symmetries_need_a_tolerance_larger_than_the_feature():
 def test_surface_distance_equals_brute_force():
     from trimesh.triangles import closest_point
 
-    from cslpose_cli.symmetry_detect import Surface
+    from cslpose_cli.models.symmetry import Surface
 
     mesh = SHAPES["square box with a boss: 4-fold z"][0]()
     surf = Surface(mesh.vertices, mesh.faces)
@@ -282,7 +282,7 @@ def _rot(axis, deg, center=(0, 0, 0)):
 
 
 def test_cli_writes_models_info_and_check_catches_wrong_annotations(tmp_path, cli):
-    from cslpose_cli.render.builtin import write_builtin
+    from cslpose_cli.models.builtin import write_builtin
 
     write_builtin(tmp_path, obj_ids=[2, 3, 4, 5])
     models = tmp_path / "models"

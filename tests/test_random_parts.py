@@ -16,7 +16,7 @@ from cslpose_cli import bop
 from cslpose_cli.cli import app
 from cslpose_cli.geometry.rotations import axis_angle_to_matrix
 from cslpose_cli.geometry.symmetry import symmetry_from_info
-from cslpose_cli.render.random_parts import CLASS_MIX, MANIFEST, draw_part, verified_part
+from cslpose_cli.models.random_parts import CLASS_MIX, MANIFEST, draw_part, verified_part
 
 runner = CliRunner()
 

@@ -16,7 +16,7 @@ from cslpose_cli import bop
 from cslpose_cli.cli import app
 from cslpose_cli.geometry.mesh import basic_model_info
 from cslpose_cli.maps import objcoords_path, read_objcoords
-from cslpose_cli.render.builtin import write_builtin
+from cslpose_cli.models.builtin import write_builtin
 
 W, H = 128, 96
 K = np.array([[150.0, 0.0, 63.7], [0.0, 151.0, 47.2], [0.0, 0.0, 1.0]])

@@ -12,7 +12,7 @@ import torch
 from cslpose_cli.config import DataConfig, load_train_config
 from cslpose_cli.nn import data as D
 from cslpose_cli.nn.train import train
-from cslpose_cli.validate import Validator, beaten_constant
+from cslpose_cli.nn.validate import Validator, beaten_constant
 
 torch.set_num_threads(1)
 CONFIGS = Path(__file__).resolve().parents[1] / "configs"

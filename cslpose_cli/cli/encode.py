@@ -37,7 +37,7 @@ def encode_cmd(
     DATASET/SPLIT/encode_skipped.json, a warning and a summary line); rerun after fixing it.
     """
     from ..encode import plan_encode, run_encode, write_pictures
-    from ..render.jobs import default_workers, parse_shard
+    from ..batch import default_workers, parse_shard
 
     t0 = time.perf_counter()
     shard_kn = parse_shard(shard)

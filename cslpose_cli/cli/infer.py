@@ -91,7 +91,7 @@ def infer_cmd(
     image or depth that cannot be read, or of another size than camera.json, skips that image
     (recorded in the poses.json; --strict fails instead).
     """
-    from ..infer_run import InferOptions, RunHooks, run_infer
+    from ..infer.run import InferOptions, RunHooks, run_infer
 
     if "_" in name:
         raise FormatError(f"--name must not contain '_' (BOP results are METHOD_DATASET-SPLIT.csv), got {name!r}")

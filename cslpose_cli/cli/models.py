@@ -39,7 +39,7 @@ def builtin_cmd(
 
     Next: cslpose render-gt OUT/models --out OUT
     """
-    from ..render.builtin import builtin_object, builtin_objects, write_builtin
+    from ..models.builtin import builtin_object, builtin_objects, write_builtin
 
     ids = parse_id_list(objects, "--objects") if objects else None
     objs = [builtin_object(i) for i in ids] if ids else builtin_objects()
@@ -77,7 +77,7 @@ def import_cmd(
 
     Next: cslpose models info OUT (models_info.json with the symmetries found in the meshes)
     """
-    from ..models_import import import_mesh, write_imported
+    from ..models.importing import import_mesh, write_imported
 
     items = [import_mesh(p, first_id + k, units, center) for k, p in enumerate(meshes)]
     write_imported(out, items, overwrite)
@@ -120,10 +120,10 @@ def random_cmd(
     """
     from collections import Counter
 
-    from ..render.jobs import default_workers
+    from ..batch import default_workers
     import json
 
-    from ..render.random_parts import CLASS_MIX, MANIFEST, class_name, contact_sheet, write_random_parts
+    from ..models.random_parts import CLASS_MIX, MANIFEST, class_name, contact_sheet, write_random_parts
 
     models = out / "models"
     for _ in track(write_random_parts(count, out, seed, workers or default_workers()), "random parts", total=count):

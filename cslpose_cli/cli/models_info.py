@@ -10,7 +10,7 @@ from rich.table import Table
 
 from .. import bop
 from ..errors import FormatError
-from ..symmetry_detect import DEFAULT_TOLERANCE_REL, AxisSummary, Detection, ModelReport, analyse_models, model_files
+from ..models.symmetry import DEFAULT_TOLERANCE_REL, AxisSummary, SymmetryFinding, ModelReport, analyse_models, model_files
 from ._common import console, handle_errors, track, warn
 from .models import models_app
 
@@ -26,7 +26,7 @@ def _axis_text(a: AxisSummary) -> str:
     return text + (f" through {_vec(a.center)} mm" if float(abs(a.center).max()) >= 5e-3 else "")
 
 
-def _symmetry_cells(det: Detection) -> tuple[str, str]:
+def _symmetry_cells(det: SymmetryFinding) -> tuple[str, str]:
     axes = det.axes()
     if not axes:
         return "none", "-"

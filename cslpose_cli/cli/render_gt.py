@@ -88,10 +88,10 @@ def render_gt_cmd(
 
     Object coordinates are exact in OpenCV's convention; --pixel-convention (opencv or bop) applies to the BOP files.
     """
-    from ..render import jobs
+    from .. import batch
 
-    n_workers = workers if workers > 0 else jobs.default_workers()
-    shard_kn = jobs.parse_shard(shard)
+    n_workers = workers if workers > 0 else batch.default_workers()
+    shard_kn = batch.parse_shard(shard)
     if dataset is not None:
         if models_dir is not None or out is not None:
             raise ConfigError("use either MODELS_DIR --out DATASET (synthesis) or --dataset DATASET --split SPLIT")

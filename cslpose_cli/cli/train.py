@@ -73,7 +73,7 @@ def train_cmd(
     cfg = load_train_config(config, sets)
     hold_lock(Path(cfg.out) / ".train.lock", "this run")
     from ..nn.train import train  # torch is imported only once the config is valid
-    from ..validate import Validator, beaten_constant
+    from ..nn.validate import Validator, beaten_constant
 
     validator = Validator(cfg) if cfg.val.every > 0 else None
     main = main_process()

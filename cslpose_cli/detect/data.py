@@ -34,7 +34,7 @@ import torch
 from .. import bop
 from ..errors import FormatError
 from ..nn.data import heldout_images, normalise
-from ..render.jobs import skipped_images
+from ..batch import skipped_images
 from .config import DetectAugmentConfig, DetectDataConfig
 
 STRIDE = 4

@@ -41,7 +41,7 @@ from ..config import AugmentConfig, CropConfig, DataConfig
 from ..errors import FormatError
 from ..geometry.csl import undash
 from ..geometry.symmetry import SymmetrySpec, symmetries_from_models_info
-from ..render.jobs import skipped_images
+from ..batch import skipped_images
 
 #: Image normalisation: gray in 0..255 -> (gray - 127.5) / 64 (about zero mean, unit spread).
 NORM_MEAN, NORM_STD = 127.5, 64.0

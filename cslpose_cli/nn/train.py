@@ -15,7 +15,7 @@ training by time (``train.minutes``, the step count split into the phases in the
 ``pretrain : finetune`` and shared equally by the networks of a run, starting once the crop cache
 is ready) are the engine's (:mod:`cslpose_cli.training.engine`).
 
-Validation (``validate``, see :mod:`cslpose_cli.validate`) runs at step 0, every ``val.every``
+Validation (``validate``, see :mod:`cslpose_cli.nn.validate`) runs at step 0, every ``val.every``
 steps and at the end, on rank 0, with the network in eval mode; its figures go into
 metrics.jsonl as lines ``{"step", "val": {...}}`` and to the progress callback.
 """

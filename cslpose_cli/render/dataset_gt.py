@@ -28,7 +28,8 @@ from .. import bop
 from ..errors import FormatError
 from ..fileio import write_text_atomic
 from ..maps import objcoords_path, write_objcoords
-from . import gtinfo, jobs
+from .. import batch
+from . import gtinfo
 from .renderer import PIXEL_CONVENTIONS, Renderer
 
 TARGETS_NAME = "test_targets_bop19.json"
@@ -105,7 +106,7 @@ def plan_dataset(dataset: str | Path, split: str, *, models_dir: str | Path | No
     per_scene: dict[int, list[int]] = {}
     complete = 0
     for index, scene_id in enumerate(all_scenes):
-        if not jobs.in_shard(index, shard):
+        if not batch.in_shard(index, shard):
             continue
         sdir = bop.scene_dir(dataset, split, scene_id)
         gts = bop.read_scene_gt(sdir / "scene_gt.json")
@@ -113,12 +114,12 @@ def plan_dataset(dataset: str | Path, split: str, *, models_dir: str | Path | No
         for poses in gts.values():
             used.update(g.obj_id for g in poses)
         # a scene_gt_info.json written with skipped images is rewritten once they are retried
-        info_missing = overwrite or not (sdir / "scene_gt_info.json").exists() or bool(jobs.skip_records(sdir))
+        info_missing = overwrite or not (sdir / "scene_gt_info.json").exists() or bool(batch.skip_records(sdir))
         if info_missing:
             scenes_info.append(scene_id)
-        have_mask, have_visib = jobs.listing(sdir / "mask"), jobs.listing(sdir / "mask_visib")
-        have_oc = jobs.listing(sdir / "obj_coords")
-        records = jobs.done_images(dataset, split, scene_id)
+        have_mask, have_visib = batch.listing(sdir / "mask"), batch.listing(sdir / "mask_visib")
+        have_oc = batch.listing(sdir / "obj_coords")
+        records = batch.done_images(dataset, split, scene_id)
         per_scene[scene_id] = sorted(gts)
         for im_id in sorted(gts):
             names = [f"{im_id:06d}_{gt_id:06d}" for gt_id in range(len(gts[im_id]))]
@@ -130,10 +131,10 @@ def plan_dataset(dataset: str | Path, split: str, *, models_dir: str | Path | No
                 job_list.append(ImageJob(scene_id, im_id, need_m, need_v, need_o, info_missing))
             else:
                 complete += 1
-    jobs.load_models(models_dir, sorted(used))  # fail early: missing PLY, id not in models_info, metres
+    batch.load_models(models_dir, sorted(used))  # fail early: missing PLY, id not in models_info, metres
     targets_path = dataset / TARGETS_NAME
     if targets is None:  # also rewritten when an earlier run left images out (skipped)
-        had_skips = any(jobs.skip_records(bop.scene_dir(dataset, split, s)) for s in all_scenes)
+        had_skips = any(batch.skip_records(bop.scene_dir(dataset, split, s)) for s in all_scenes)
         targets = split.startswith("test") and (overwrite or not targets_path.exists() or had_skips)
     elif targets and targets_path.exists() and not overwrite:
         raise FormatError("exists; pass --overwrite to replace it", path=targets_path)
@@ -146,7 +147,7 @@ _STATE: dict = {}
 
 def _init_worker(models_dir: str, width: int, height: int, pixel_convention: str, dataset: str, split: str,
                  delta: float) -> None:
-    models = jobs.load_models(models_dir)
+    models = batch.load_models(models_dir)
     r = Renderer(width, height)
     r_bop = Renderer(width, height, pixel_convention="bop") if pixel_convention == "bop" else None
     for obj_id, m in models.items():
@@ -209,7 +210,7 @@ def complete_image(job: ImageJob) -> tuple[int, int, dict | None]:
         if g.obj_id not in st["models"]:
             raise FormatError(f"image {job.im_id}: object {g.obj_id} has no model",
                               path=bop.scene_dir(dataset, split, job.scene_id) / "scene_gt.json")
-    skip = jobs.skip_path(dataset, split, job.scene_id, job.im_id)
+    skip = batch.skip_path(dataset, split, job.scene_id, job.im_id)
     try:
         scene_depth = _scene_depth(job, cam.depth_scale)
     except FormatError as err:
@@ -242,7 +243,7 @@ def complete_image(job: ImageJob) -> tuple[int, int, dict | None]:
                                                st["models"][pose.obj_id].info)
                 write_objcoords(p, oc)
     if job.info:
-        jobs.write_record(jobs.record_path(dataset, split, job.scene_id, job.im_id), None, None,
+        batch.write_record(batch.record_path(dataset, split, job.scene_id, job.im_id), None, None,
                           [g.info for g in gts_conv])
     skip.unlink(missing_ok=True)
     return job.scene_id, job.im_id, None
@@ -257,9 +258,9 @@ def _finalize_info(plan: DatasetPlan, scene_id: int) -> None:
     """The scene's scene_gt_info.json from its records; skipped images have no entry."""
     infos = {}
     for im_id in plan.images_per_scene[scene_id]:
-        if jobs.skip_path(plan.dataset, plan.split, scene_id, im_id).exists():
+        if batch.skip_path(plan.dataset, plan.split, scene_id, im_id).exists():
             continue
-        infos[im_id] = jobs.read_record(jobs.record_path(plan.dataset, plan.split, scene_id, im_id))["scene_gt_info"]
+        infos[im_id] = batch.read_record(batch.record_path(plan.dataset, plan.split, scene_id, im_id))["scene_gt_info"]
     bop.write_scene_gt_info(bop.scene_dir(plan.dataset, plan.split, scene_id) / "scene_gt_info.json", infos)
 
 
@@ -275,7 +276,7 @@ def _write_targets(plan: DatasetPlan) -> Path | None:
         gts = bop.read_scene_gt(sdir / "scene_gt.json")
         infos = bop.read_scene_gt_info(sdir / "scene_gt_info.json")
         for im_id in sorted(gts):
-            if im_id not in infos and jobs.skip_path(plan.dataset, plan.split, scene_id, im_id).exists():
+            if im_id not in infos and batch.skip_path(plan.dataset, plan.split, scene_id, im_id).exists():
                 continue  # skipped: no ground truth to score it against
             if im_id not in infos or len(infos[im_id]) != len(gts[im_id]):
                 raise FormatError(f"image {im_id}: scene_gt_info does not match scene_gt", path=sdir / "scene_gt_info.json")
@@ -299,7 +300,7 @@ def run_dataset(plan: DatasetPlan, workers: int = 1) -> Iterator[tuple[int, int]
     init_args = (str(plan.models_dir), plan.width, plan.height, plan.pixel_convention, str(plan.dataset), plan.split,
                  plan.delta)
     work = _Work(plan.overwrite, plan.strict)
-    for scene_id, im_id, skip in jobs.run_jobs(plan.jobs, work, _init_worker, init_args, workers):
+    for scene_id, im_id, skip in batch.run_jobs(plan.jobs, work, _init_worker, init_args, workers):
         if skip is not None:
             plan.bad_images.append(skip)
         if scene_id in remaining:
@@ -318,7 +319,7 @@ def write_skip_list(dataset: Path, split: str) -> Path | None:
     shards' so far); removed when there is none. Returns its path when written."""
     path = Path(dataset) / split / SKIPPED_NAME
     recs = [json.loads(p.read_text(encoding="utf-8")) for s in bop.scene_ids(dataset, split)
-            for p in jobs.skip_records(bop.scene_dir(dataset, split, s))]
+            for p in batch.skip_records(bop.scene_dir(dataset, split, s))]
     if not recs:
         path.unlink(missing_ok=True)
         return None
@@ -336,7 +337,7 @@ def write_overviews(dataset: str | Path, split: str, count: int) -> list[Path]:
     for scene_id in bop.scene_ids(dataset, split):
         sdir = bop.scene_dir(dataset, split, scene_id)
         images += [(scene_id, im_id) for im_id in sorted(bop.read_scene_gt(sdir / "scene_gt.json"))
-                   if not jobs.skip_path(dataset, split, scene_id, im_id).exists()]
+                   if not batch.skip_path(dataset, split, scene_id, im_id).exists()]
     if count <= 0 or not images:
         return []
     m = min(count, len(images))

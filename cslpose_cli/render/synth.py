@@ -11,7 +11,7 @@ Determinism: image (scene s, image i) draws from ``np.random.default_rng([seed, 
 any order, number of workers or ``--shard`` gives identical files; the sensor noise of
 ``depth_noise`` (:mod:`.depth_noise`) draws from its own ``[seed, s, i, 7]``, so a split with noise
 shows the same scenes as one without. Resumable through per-image
-records (:mod:`cslpose_cli.render.jobs`).
+records (:mod:`cslpose_cli.batch`).
 """
 
 from __future__ import annotations
@@ -29,7 +29,8 @@ from ..errors import ConfigError
 from ..fileio import write_text_atomic
 from ..geometry.camera import check_K
 from ..maps import objcoords_path, write_objcoords
-from . import gtinfo, jobs
+from .. import batch
+from . import gtinfo
 from .depth_noise import DEPTH_NOISE_MODELS, add_depth_noise
 from .renderer import PIXEL_CONVENTIONS, Instance, Light, Renderer
 
@@ -68,7 +69,7 @@ class SynthConfig:
     noise_sigma: tuple[float, float] = (0.0, 3.0)
     depth_noise: str = "none"
 
-    def resolved(self, models: dict[int, jobs.Model]) -> "SynthConfig":
+    def resolved(self, models: dict[int, batch.Model]) -> "SynthConfig":
         """Check values and fill defaults (K from the size, obj_ids from the models)."""
         c = SynthConfig(**asdict(self))
         if c.n_images < 1 or c.width < 8 or c.height < 8 or c.images_per_scene < 1:
@@ -225,7 +226,7 @@ _STATE: dict = {}
 def _init_worker(models_dir: str, cfg_json: dict, out: str, split: str) -> None:
     cfg = SynthConfig(**{k: (tuple(v) if k in ("objects_per_image", "clutter_per_image", "distance", "noise_sigma")
                              else v) for k, v in cfg_json.items()})
-    models = jobs.load_models(models_dir, cfg.obj_ids)
+    models = batch.load_models(models_dir, cfg.obj_ids)
     r = Renderer(cfg.width, cfg.height)
     for obj_id, m in models.items():
         r.add_model(obj_id, m.mesh)
@@ -300,7 +301,7 @@ def render_image(job: tuple[int, int, bool]) -> tuple[int, int]:
         pic = gt_overview(gray, [g.mask_visib for g in gts], [p.obj_id for p in poses],
                           [g.info.visib_fract for g in gts])
         bop.write_image(Path(out) / split / "overview" / f"{scene_id:06d}_{im_id:06d}.png", pic)
-    jobs.write_record(jobs.record_path(out, split, scene_id, im_id), bop.SceneCamera(K, cfg.depth_scale), poses,
+    batch.write_record(batch.record_path(out, split, scene_id, im_id), bop.SceneCamera(K, cfg.depth_scale), poses,
                       [g.info for g in gts])
     return scene_id, im_id
 
@@ -332,7 +333,7 @@ def plan_synthesis(models_dir: str | Path, out: str | Path, cfg: SynthConfig, *,
     for images spread evenly over the whole set.
     """
     models_dir, out = Path(models_dir), Path(out)
-    models = jobs.load_models(models_dir, cfg.obj_ids)
+    models = batch.load_models(models_dir, cfg.obj_ids)
     cfg = cfg.resolved(models)
     check_K(cfg.K_matrix, name="--K")
     split_dir = out / split
@@ -357,10 +358,10 @@ def plan_synthesis(models_dir: str | Path, out: str | Path, cfg: SynthConfig, *,
         bop.write_camera(cam_path, bop.Camera(cfg.K_matrix, cfg.width, cfg.height, cfg.depth_scale))
 
     step = max(1, cfg.n_images // overview) if overview > 0 else 0
-    scenes = [s for s in range(cfg.n_scenes()) if jobs.in_shard(s, shard)]
+    scenes = [s for s in range(cfg.n_scenes()) if batch.in_shard(s, shard)]
     pending, remaining, done = [], {}, 0
     for s in scenes:
-        have = jobs.done_images(out, split, s)
+        have = batch.done_images(out, split, s)
         todo = [i for i in range(cfg.images_in_scene(s)) if i not in have]
         done += cfg.images_in_scene(s) - len(todo)
         remaining[s] = len(todo)
@@ -370,7 +371,7 @@ def plan_synthesis(models_dir: str | Path, out: str | Path, cfg: SynthConfig, *,
     return SynthPlan(cfg, models_dir, out, split, pending, scenes, done, remaining)
 
 
-def _copy_models(models_dir: Path, out: Path, models: dict[int, jobs.Model]) -> None:
+def _copy_models(models_dir: Path, out: Path, models: dict[int, batch.Model]) -> None:
     """Put the models beside the data (OUT/models) unless they are already there."""
     dest = out / "models"
     if dest.resolve() == models_dir.resolve() or (dest / "models_info.json").exists():
@@ -385,7 +386,7 @@ def finalize_scene(out: Path, split: str, scene_id: int, n_images: int) -> None:
     """Assemble a scene's scene_camera / scene_gt / scene_gt_info JSON from its image records."""
     cams, gts, infos = {}, {}, {}
     for im_id in range(n_images):
-        rec = jobs.read_record(jobs.record_path(out, split, scene_id, im_id))
+        rec = batch.read_record(batch.record_path(out, split, scene_id, im_id))
         cams[im_id], gts[im_id], infos[im_id] = rec["scene_camera"], rec["scene_gt"], rec["scene_gt_info"]
     sdir = bop.scene_dir(out, split, scene_id)
     bop.write_scene_camera(sdir / "scene_camera.json", cams)
@@ -402,7 +403,7 @@ def run_synthesis(plan: SynthPlan, workers: int = 1) -> Iterator[tuple[int, int]
         if n == 0 and not (bop.scene_dir(plan.out, plan.split, s) / "scene_gt_info.json").exists():
             finalize_scene(plan.out, plan.split, s, cfg.images_in_scene(s))
     init_args = (str(plan.models_dir), cfg.to_json(), str(plan.out), plan.split)
-    for scene_id, im_id in jobs.run_jobs(plan.jobs, render_image, _init_worker, init_args, workers):
+    for scene_id, im_id in batch.run_jobs(plan.jobs, render_image, _init_worker, init_args, workers):
         remaining[scene_id] -= 1
         if remaining[scene_id] == 0:
             finalize_scene(plan.out, plan.split, scene_id, cfg.images_in_scene(scene_id))

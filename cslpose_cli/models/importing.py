@@ -15,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from . import bop
-from .errors import FormatError
+from .. import bop
+from ..errors import FormatError
 
 #: Millimetres per unit.
 UNITS = {"mm": 1.0, "cm": 10.0, "m": 1000.0, "in": 25.4}

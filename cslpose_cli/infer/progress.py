@@ -24,8 +24,9 @@ from typing import Callable
 
 import numpy as np
 
-from .fileio import append_record, write_text_atomic
-from .infer import Estimate, ImageJob, Skip, detector_time
+from ..fileio import append_record, write_text_atomic
+from .jobs import ImageJob, detector_time
+from .results import Estimate, Skip
 
 SCHEMA = "cslpose.infer-progress/1"
 #: Detections of one image above which it is inferred and recorded in parts of this many.

@@ -30,10 +30,10 @@ from typing import Callable, Iterator
 
 import numpy as np
 
-from .bop import ModelInfo
-from .errors import GeometryError
-from .geometry.mesh import basic_model_info
-from .geometry.rotations import axis_angle_to_matrix, canonical_axis, matrix_to_axis_angle
+from ..bop import ModelInfo
+from ..errors import GeometryError
+from ..geometry.mesh import basic_model_info
+from ..geometry.rotations import axis_angle_to_matrix, canonical_axis, matrix_to_axis_angle
 
 #: Default tolerance, as a fraction of the diameter (1 % = 1 mm on a 100 mm object).
 DEFAULT_TOLERANCE_REL = 0.01
@@ -283,7 +283,7 @@ class AxisSummary:
 
 
 @dataclass
-class Detection:
+class SymmetryFinding:
     """What :func:`detect_symmetries` found for one mesh (model frame, mm).
 
     continuous: continuous axes (one, or three for a sphere); discrete: the non-identity elements
@@ -531,10 +531,10 @@ def _group_name(size: int, max_axis_order: int) -> str:
     return f"G{size}"
 
 
-def detect_symmetries(surf: Surface, tolerance: float, *, max_order: int = MAX_ORDER) -> Detection:
+def detect_symmetries(surf: Surface, tolerance: float, *, max_order: int = MAX_ORDER) -> SymmetryFinding:
     """Find the rotational symmetries of a surface within ``tolerance`` mm (see the module docstring).
 
-    Returns a :class:`Detection`; every listed element was tested on the dense samples.
+    Returns a :class:`SymmetryFinding`; every listed element was tested on the dense samples.
     """
     tol = float(tolerance)
     if not tol > 0:
@@ -549,7 +549,7 @@ def detect_symmetries(surf: Surface, tolerance: float, *, max_order: int = MAX_O
     # moves a variance r^2 by about 2 r tol).
     close = min(max(0.02, 3 * tol / radius), 0.1) * scale
     gap01, gap12 = evals[1] - evals[0], evals[2] - evals[1]
-    det = Detection(tolerance=tol, centroid=c.copy())
+    det = SymmetryFinding(tolerance=tol, centroid=c.copy())
 
     def cont_symmetry(axis: np.ndarray, res: float) -> ContinuousSymmetry:
         a = canonical_axis(axis)
@@ -627,7 +627,7 @@ def detect_symmetries(surf: Surface, tolerance: float, *, max_order: int = MAX_O
     return _finish(det, tst, mats)
 
 
-def _finish(det: Detection, tst: _Tester, mats: list[np.ndarray]) -> Detection:
+def _finish(det: SymmetryFinding, tst: _Tester, mats: list[np.ndarray]) -> SymmetryFinding:
     det.discrete = _sorted_elements(tst, mats)
     if det.continuous:
         det.group = "Dinf" if det.discrete else "Cinf"
@@ -675,7 +675,7 @@ def _analyse(vertices: np.ndarray, faces: np.ndarray, tolerance: float | None, s
 
 
 def analyse_mesh(vertices: np.ndarray, faces: np.ndarray, tolerance: float | None = None, *,
-                 seed: int = 0) -> tuple[ModelInfo, Detection]:
+                 seed: int = 0) -> tuple[ModelInfo, SymmetryFinding]:
     """models_info entry (diameter, extents, symmetries) and the detection report of one mesh.
 
     vertices (V, 3) mm, faces (F, 3) int; tolerance in mm (None: DEFAULT_TOLERANCE_REL x diameter).
@@ -686,7 +686,7 @@ def analyse_mesh(vertices: np.ndarray, faces: np.ndarray, tolerance: float | Non
 
 
 def check_mesh(vertices: np.ndarray, faces: np.ndarray, listed: ModelInfo, tolerance: float | None = None, *,
-               seed: int = 0) -> tuple[ModelInfo, Detection, list["CheckProblem"]]:
+               seed: int = 0) -> tuple[ModelInfo, SymmetryFinding, list["CheckProblem"]]:
     """:func:`analyse_mesh` plus :func:`check_model_info` of the ``listed`` entry against the mesh."""
     info, det, surf = _analyse(vertices, faces, tolerance, seed)
     return info, det, check_model_info(surf, listed, info, det)
@@ -727,7 +727,7 @@ def _in_listed(R: np.ndarray, t: np.ndarray, info: ModelInfo, tol: float) -> boo
     return False
 
 
-def check_model_info(surf: Surface, info: ModelInfo, computed: ModelInfo, det: Detection) -> list[CheckProblem]:
+def check_model_info(surf: Surface, info: ModelInfo, computed: ModelInfo, det: SymmetryFinding) -> list[CheckProblem]:
     """Compare a listed models_info entry with the mesh: measures, listed transforms, missing symmetries.
 
     ``computed`` and ``det`` are :func:`analyse_mesh`'s result for the same mesh; the tolerance is det's.
@@ -777,7 +777,7 @@ _MODEL_NAME = re.compile(r"^obj_(\d{6})\.ply$")
 def model_files(models_dir: Path) -> dict[int, Path]:
     """obj_id -> mesh of a BOP models folder (``obj_XXXXXX.ply``), by obj_id; FormatError when it
     is not a folder or holds no such mesh."""
-    from .errors import FormatError
+    from ..errors import FormatError
 
     if not models_dir.is_dir():
         raise FormatError("not a folder (give a BOP models/ folder with obj_XXXXXX.ply files)", path=models_dir)
@@ -795,7 +795,7 @@ class ModelReport:
 
     obj_id: int
     info: ModelInfo
-    detection: Detection | None
+    detection: SymmetryFinding | None
     problems: list[str] = field(default_factory=list)
 
 
@@ -809,8 +809,8 @@ def analyse_models(files: dict[int, Path], tolerance: float | None = None, *,
     each entry without a mesh. tolerance in mm (None: DEFAULT_TOLERANCE_REL x each diameter).
     ``warn`` gets each mesh's warnings ("PATH: warning"), ``track(items, description, total)`` is a
     progress bar. The project's errors from a mesh name its file."""
-    from . import bop
-    from .errors import CslposeError
+    from .. import bop
+    from ..errors import CslposeError
 
     items = list(files.items())
     reports = []

@@ -6,11 +6,10 @@ of a split or of one image, the output lock, the network, a split's progress fil
 continues where a killed one stopped), the BOP results CSV and poses.json (both written to
 temporary files and renamed at the end), and on request the predicted maps and the overlays.
 ``--from-maps`` decodes given maps instead of running a network. Every output is named by
-:class:`~cslpose_cli.infer.InferOutputs`.
+:class:`~.results.InferOutputs`.
 
 The run talks to its caller through :class:`RunHooks` (the CLI gives rich's console, bars and its
-output locks; the defaults are silent). This module sits beside :mod:`.infer` rather than in it
-because the progress file (:mod:`.resume`) is built on :mod:`.infer`'s types.
+output locks; the defaults are silent).
 """
 
 from __future__ import annotations
@@ -22,9 +21,13 @@ from typing import Callable, ContextManager, Iterable, Iterator, Optional, Proto
 
 import numpy as np
 
-from . import bop
-from . import infer as core
-from .errors import FormatError
+from .. import bop
+from ..errors import FormatError
+from .decode import InferConfig, refinement_plan
+from .jobs import CROWDED_IMAGE, ImageJob, SplitCameras, check_camera, split_jobs, top_detections
+from .pipeline import infer_from_maps, infer_image
+from .predictor import NetworkPredictor
+from .results import Estimate, InferOutputs, ResultsWriter, Skip
 
 
 @dataclass
@@ -33,7 +36,7 @@ class InferOptions:
 
     image, detections, detector, model, onnx, camera, depth, dataset, targets, from_maps, models:
     paths; K_text: "fx,fy,cx,cy"; shard: "K/N"; det_threshold, seg_threshold in [0, 1];
-    depth_scale: mm per depth PNG unit; refine, hypotheses: see ``infer.refinement_plan``.
+    depth_scale: mm per depth PNG unit; refine, hypotheses: see ``decode.refinement_plan``.
     """
 
     out: Path = Path("cslpose-out")
@@ -118,9 +121,9 @@ class InferResult:
     ``image`` set for a skipped image), the skipped images ((scene_id, im_id), reason) sorted, and
     the mean time per detection of each stage (ms, ``ResultsWriter.mean_ms``)."""
 
-    outputs: core.InferOutputs
+    outputs: InferOutputs
     count: int
-    skips: list[core.Skip]
+    skips: list[Skip]
     bad_images: list[tuple[tuple[int, int], str]]
     mean_ms: dict[str, float]
 
@@ -133,25 +136,25 @@ def run_infer(opt: InferOptions, hooks: RunHooks | None = None) -> InferResult:
     stops at once. With ``opt.strict`` a skipped image is a FormatError and nothing is written.
     Raises the project's errors (FormatError, ConfigError, WriteError) with their one-line messages.
     """
-    from .render.jobs import parse_shard
+    from ..batch import parse_shard
 
     hooks = hooks or RunHooks()
     models_dir = opt.models if opt.models is not None else opt.dataset / "models" if opt.dataset is not None else None
-    mode, k, clouds, why = core.refinement_plan(opt.refine, opt.hypotheses, opt.use_depth or opt.depth is not None,
+    mode, k, clouds, why = refinement_plan(opt.refine, opt.hypotheses, opt.use_depth or opt.depth is not None,
                                                 models_dir)
     if why:
         hooks.warn(why)
-    cfg = core.InferConfig(seg_threshold=opt.seg_threshold, score_mode=opt.score_mode,
+    cfg = InferConfig(seg_threshold=opt.seg_threshold, score_mode=opt.score_mode,
                            use_uncertainty=opt.use_uncertainty, use_det_masks=opt.det_masks, refine=mode, hypotheses=k)
     shard = parse_shard(opt.shard) if opt.shard else None
-    outputs = core.InferOutputs.of(opt.out, opt.name, dataset=opt.dataset, split=opt.split, image=opt.image,
+    outputs = InferOutputs.of(opt.out, opt.name, dataset=opt.dataset, split=opt.split, image=opt.image,
                                    shard=shard)
-    jobs: list[core.ImageJob] | None = None
+    jobs: list[ImageJob] | None = None
     progress = predictor = None
     if opt.from_maps is not None:
         if opt.dataset is None:
             raise FormatError("--from-maps needs --dataset (for the cameras)")
-        results = hooks.track(core.infer_from_maps(opt.from_maps, opt.dataset, opt.split, cfg, use_depth=opt.use_depth,
+        results = hooks.track(infer_from_maps(opt.from_maps, opt.dataset, opt.split, cfg, use_depth=opt.use_depth,
                                                    shard=shard, clouds=clouds), "decoding maps")
         hooks.lock(outputs.lock, "these results")
     else:
@@ -167,7 +170,7 @@ def run_infer(opt: InferOptions, hooks: RunHooks | None = None) -> InferResult:
         if opt.dataset is not None:  # a split: finished images go to a progress file, a rerun continues
             progress, results = _split_results(opt, cfg, shard, outputs, jobs, predictor, maps, clouds, hooks)
         else:
-            results = (core.infer_image(job, predictor, cfg, save_maps=maps(job) if maps else None, clouds=clouds)
+            results = (infer_image(job, predictor, cfg, save_maps=maps(job) if maps else None, clouds=clouds)
                        for job in jobs)
     writer = write_results(outputs, results, keep=opt.vis)
     bad_images = sorted({(s.scene_id, s.im_id): s.reason for s in writer.skips if s.image}.items())
@@ -186,11 +189,11 @@ def run_infer(opt: InferOptions, hooks: RunHooks | None = None) -> InferResult:
     return InferResult(outputs, writer.count, writer.skips, bad_images, writer.mean_ms())
 
 
-def _predictor(opt: InferOptions) -> core.NetworkPredictor:
-    return core.NetworkPredictor(opt.model, onnx=opt.onnx, device=opt.device, threads=opt.threads)
+def _predictor(opt: InferOptions) -> NetworkPredictor:
+    return NetworkPredictor(opt.model, onnx=opt.onnx, device=opt.device, threads=opt.threads)
 
 
-def _detections(opt: InferOptions, predictor: core.NetworkPredictor | None, outputs: core.InferOutputs,
+def _detections(opt: InferOptions, predictor: NetworkPredictor | None, outputs: InferOutputs,
                 hooks: RunHooks) -> list[bop.Detection]:
     """``--detections``' file, or what the detector finds (for the objects ``predictor`` serves)."""
     if opt.detections is not None:
@@ -200,26 +203,26 @@ def _detections(opt: InferOptions, predictor: core.NetworkPredictor | None, outp
 
 
 def plan_jobs(opt: InferOptions, shard: tuple[int, int] | None, dets: list[bop.Detection],
-              hooks: RunHooks) -> list[core.ImageJob]:
-    """The images to infer: the split's that have detections (``infer.split_jobs``: ``--targets``,
+              hooks: RunHooks) -> list[ImageJob]:
+    """The images to infer: the split's that have detections (``jobs.split_jobs``: ``--targets``,
     ``--shard``, ``--max-detections``), else the one image with its camera (``--camera`` or ``--K``)
-    and depth. Warns about images with more than ``infer.CROWDED_IMAGE`` detections."""
+    and depth. Warns about images with more than ``jobs.CROWDED_IMAGE`` detections."""
     if opt.dataset is not None:
         tg = bop.read_targets(opt.targets) if opt.targets is not None else None
-        jobs = core.split_jobs(opt.dataset, opt.split, dets, use_depth=opt.use_depth, targets=tg, shard=shard,
+        jobs = split_jobs(opt.dataset, opt.split, dets, use_depth=opt.use_depth, targets=tg, shard=shard,
                                max_per_object=opt.max_detections)
     elif opt.image is not None:
         if (opt.camera is None) == (opt.K_text is None):
             raise FormatError("give exactly one of --camera K.json or --K fx,fy,cx,cy for a single image")
         K = bop.read_camera(opt.camera).K if opt.camera is not None else bop.parse_intrinsics(opt.K_text)
-        jobs = [core.ImageJob(0, 0, opt.image, core.check_camera(K, str(opt.camera or "--K")), opt.depth,
-                              opt.depth_scale, core.top_detections(dets, opt.max_detections))]
+        jobs = [ImageJob(0, 0, opt.image, check_camera(K, str(opt.camera or "--K")), opt.depth,
+                              opt.depth_scale, top_detections(dets, opt.max_detections))]
     else:
         raise FormatError("give an IMAGE or --dataset DATASET (see cslpose infer --help)")
-    crowded = [j for j in jobs if len(j.detections) > core.CROWDED_IMAGE]
+    crowded = [j for j in jobs if len(j.detections) > CROWDED_IMAGE]
     if crowded:
         top = max(crowded, key=lambda j: len(j.detections))
-        hooks.warn(f"{len(crowded)} image(s) with more than {core.CROWDED_IMAGE} detections (scene {top.scene_id} "
+        hooks.warn(f"{len(crowded)} image(s) with more than {CROWDED_IMAGE} detections (scene {top.scene_id} "
                    f"image {top.im_id}: {len(top.detections)}); BOP's default detections carry at most a few hundred "
                    "per image: --max-detections N keeps the N best per image and object")
     return jobs
@@ -230,7 +233,7 @@ def detect_first(detector: Path, served: set[int], *, image: Path | None, datase
     """Run the detector on the image or split (only the pose run's objects ``served``; at most 100
     per image) and keep its detections in ``path`` (``InferOutputs.detections``), the skipped
     images beside them. FormatError when the detector and the pose run share no object."""
-    from .detect.run import load_detector, record_skipped, run_detector
+    from ..detect.run import load_detector, record_skipped, run_detector
 
     det = load_detector(detector, device)
     objects = served & set(det.categories)
@@ -246,11 +249,11 @@ def detect_first(detector: Path, served: set[int], *, image: Path | None, datase
     return dets
 
 
-def _split_results(opt: InferOptions, cfg: core.InferConfig, shard, outputs: core.InferOutputs,
-                   jobs: list[core.ImageJob], predictor, maps, clouds, hooks: RunHooks):
+def _split_results(opt: InferOptions, cfg: InferConfig, shard, outputs: InferOutputs,
+                   jobs: list[ImageJob], predictor, maps, clouds, hooks: RunHooks):
     """Infer a split's images not in its progress file, recording each; returns (the progress file,
     every image's results read back from it one at a time, in the order of ``jobs``)."""
-    from .resume import ProgressLog, fingerprint
+    from .progress import ProgressLog, fingerprint
 
     key = fingerprint(opt.detections, opt.detector, opt.det_threshold, opt.model, opt.onnx,
                       str(opt.dataset.resolve()), opt.split, opt.targets, opt.use_depth, shard, cfg, opt.save_maps,
@@ -264,7 +267,7 @@ def _split_results(opt: InferOptions, cfg: core.InferConfig, shard, outputs: cor
     todo = [j for j in jobs if (j.scene_id, j.im_id) not in progress.done]
 
     def infer_one(job):
-        return core.infer_image(job, predictor, cfg, save_maps=maps(job) if maps else None, skip_unreadable=True,
+        return infer_image(job, predictor, cfg, save_maps=maps(job) if maps else None, skip_unreadable=True,
                                 clouds=clouds)
 
     with hooks.image_bars(len(todo)) as bars:
@@ -274,13 +277,13 @@ def _split_results(opt: InferOptions, cfg: core.InferConfig, shard, outputs: cor
     return progress, (progress.get(j.scene_id, j.im_id) for j in jobs)
 
 
-def write_results(outputs: core.InferOutputs, results: Iterable[tuple[list[core.Estimate], list[core.Skip]]], *,
-                  keep: bool = False) -> core.ResultsWriter:
+def write_results(outputs: InferOutputs, results: Iterable[tuple[list[Estimate], list[Skip]]], *,
+                  keep: bool = False) -> ResultsWriter:
     """Stream ``results`` (per image: estimates, skips) into the results CSV and poses.json of
     ``outputs``, not yet renamed into place: the caller commits or aborts the returned writer (an
     error on the way aborts it here). ``keep``: keep the estimates in memory (for overlays)."""
     outputs.folder.mkdir(parents=True, exist_ok=True)
-    writer = core.ResultsWriter(outputs.csv, outputs.poses, keep=keep)
+    writer = ResultsWriter(outputs.csv, outputs.poses, keep=keep)
     try:
         for ests, skips in results:
             writer.add(ests, skips)
@@ -290,11 +293,11 @@ def write_results(outputs: core.InferOutputs, results: Iterable[tuple[list[core.
     return writer
 
 
-def maps_writer(root: Path, predictor: core.NetworkPredictor):
+def maps_writer(root: Path, predictor: NetworkPredictor):
     """A per-image callback writing each detection's predicted maps in the encode NPZ schema to
     ``root/SCENE/csl/IM_K.npz`` (bbox = the output grid's box in image pixels, rounded; maps at the
     output resolution): ``maps_writer(root, p)(job)`` is ``infer_image``'s ``save_maps``."""
-    from . import maps
+    from .. import maps
 
     def for_job(job):
         def write(k: int, det: bop.Detection, out: dict, uv: np.ndarray) -> None:
@@ -311,16 +314,16 @@ def maps_writer(root: Path, predictor: core.NetworkPredictor):
     return for_job
 
 
-def _overlays(opt: InferOptions, outputs: core.InferOutputs, jobs: list[core.ImageJob] | None, ests: list,
+def _overlays(opt: InferOptions, outputs: InferOutputs, jobs: list[ImageJob] | None, ests: list,
               bad: dict, hooks: RunHooks) -> None:
     """``--vis``: an overlay per image of the jobs that was not skipped (with ``--from-maps``: per
     image with an estimate), from the split's images and cameras or the one image's."""
-    from .vis import write_pose_overlays
+    from ..vis import write_pose_overlays
 
     shown = [(j.scene_id, j.im_id) for j in jobs or [] if (j.scene_id, j.im_id) not in bad]
     if opt.dataset is not None:
         dataset, split = opt.dataset, opt.split
-        cams = core.SplitCameras(dataset, split)
+        cams = SplitCameras(dataset, split)
 
         def camera_of(scene_id: int, im_id: int) -> np.ndarray:
             return cams.get(scene_id, im_id, "the estimates").K

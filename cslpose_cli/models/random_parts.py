@@ -17,7 +17,7 @@ Features sit on one face only, so no part has a flip (a 2-fold rotation perpendi
 axis) it does not state. Each part is then placed in its model frame by a random rotation (axis
 along z, along x or y, or any direction) and, for some symmetric parts, a shift that puts the
 axis off the model origin (like T-LESS 25/26). Every part is verified with the detector of
-`cslpose models info --check` (:func:`cslpose_cli.symmetry_detect.check_mesh`): a part whose
+`cslpose models info --check` (:func:`cslpose_cli.models.symmetry.check_mesh`): a part whose
 mesh has another symmetry group than the stated one is redrawn (attempt 2, 3, ...), so the
 output is a function of the seed alone.
 
@@ -322,7 +322,7 @@ def draw_part(seed: int, index: int, attempt: int = 1, order: int | None = None)
 def verified_part(seed: int, index: int, order: int | None = None) -> RandomPart:
     """The first draw of part ``index`` whose mesh has exactly its stated symmetry group (the check
     of `cslpose models info --check`). GeometryError after MAX_ATTEMPTS failed draws."""
-    from ..symmetry_detect import check_mesh
+    from .symmetry import check_mesh
 
     for attempt in range(1, MAX_ATTEMPTS + 1):
         part = draw_part(seed, index, attempt, order)
@@ -365,7 +365,7 @@ def write_random_parts(n: int, out_dir: str | Path, seed: int, workers: int = 1)
     models_info.json) plus ``OUT/models/random_parts.json`` (family and symmetry of each part),
     yielding obj_ids as parts finish. Resumable: a part whose mesh and record exist is kept
     (``models/.cslpose_records/``); the JSON files are written last, atomically."""
-    from .jobs import run_jobs
+    from ..batch import run_jobs
 
     models = Path(out_dir) / "models"
     models.mkdir(parents=True, exist_ok=True)
@@ -406,7 +406,7 @@ def contact_sheet(models_dir: str | Path, path: str | Path, count: int = 24, til
     import cv2
 
     from .. import bop
-    from .renderer import Instance, Renderer
+    from ..render.renderer import Instance, Renderer
 
     models_dir = Path(models_dir)
     manifest = json.loads((models_dir / MANIFEST).read_text(encoding="utf-8"))["parts"]

@@ -1,4 +1,6 @@
-"""What both ``render-gt`` modes share: model loading with checks, shards, per-image records, a pool.
+"""What the batch stages share: model loading with checks, shards, per-image records, a worker
+pool, skipped images (``render-gt``'s two modes above all; encode, infer, training and the pictures
+use its model loading, shards and skip lists).
 
 Per-image records make both modes resumable and shardable: a worker writes every file of an image
 and then, last and atomically, ``SCENE/.cslpose_records/{im_id:06d}.json`` with that image's
@@ -18,10 +20,10 @@ from typing import Any, Callable, Iterable, Iterator
 
 import numpy as np
 
-from .. import bop
-from ..errors import ConfigError, FormatError
-from ..fileio import write_text_atomic
-from ..geometry.mesh import basic_model_info
+from . import bop
+from .errors import ConfigError, FormatError
+from .fileio import write_text_atomic
+from .geometry.mesh import basic_model_info
 
 RECORDS = ".cslpose_records"
 MIN_DIAMETER_MM = 1.0  # a model smaller than this is almost surely in metres
@@ -191,7 +193,7 @@ def run_jobs(jobs: list, work: Callable[[Any], Any], init: Callable[..., None], 
         for job in jobs:
             yield work(job)
         return
-    from .renderer import select_backend
+    from .render.renderer import select_backend
 
     select_backend()  # probe once here (in a subprocess); the workers inherit the environment
     import sys
