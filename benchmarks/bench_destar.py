@@ -25,7 +25,7 @@ from cslpose_cli.geometry import SymmetrySpec, dash, destar, project, star
 from cslpose_cli.geometry.rotations import canonical_axis, frame_about_axis
 from toolbox import machine
 
-# The random symmetric parts, poses and camera of tests/test_csl.py (copied, so that this script
+# The random symmetric parts, poses and camera of tests/geometry/test_csl.py (copied, so that this script
 # imports nothing from tests/; keep them the same, the committed figures were made with them).
 K = np.array([[600.0, 0.0, 320.0], [0.0, 600.0, 240.0], [0.0, 0.0, 1.0]])
 

@@ -5,8 +5,12 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
+
+#: The repository's root (tests live in folders that mirror the package's).
+REPO = Path(__file__).resolve().parent.parent
 
 
 def run_cli(*args: str, cwd=None, timeout: float = 600, check: bool = False) -> subprocess.CompletedProcess:

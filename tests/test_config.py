@@ -9,8 +9,9 @@ import yaml
 
 from cslpose_cli.config import TrainRunConfig, load_train_config, save_config, to_dict, train_config_from_dict
 from cslpose_cli.errors import ConfigError
+from conftest import REPO
 
-CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+CONFIGS = REPO / "configs"
 
 
 def _write(tmp_path: Path, text: str) -> Path:

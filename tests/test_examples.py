@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from cslpose_cli.models.builtin import builtin_object
+from conftest import REPO
 
-REPO = Path(__file__).resolve().parents[1]
 EXAMPLES = REPO / "examples"
 TINY = {
     "UNITS": "m", "CONFIG": str(REPO / "configs" / "cpu.yaml"), "TRAIN_IMAGES": "6", "TEST_IMAGES": "3", "JOBS": "1",

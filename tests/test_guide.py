@@ -17,8 +17,8 @@ import sys
 from pathlib import Path
 
 import pytest
+from conftest import REPO
 
-REPO = Path(__file__).resolve().parents[1]
 TINY_TRAIN = (" --set train.unit=steps --set train.pretrain=1 --set train.finetune=1 --set train.batch_size=2"
               " --set data.workers=0 --set train.log_every=1 --set model.output_init=1")
 # output_init=1: full-scale output layers, so that a 2-step network segments something (poses, overlays)

@@ -1,6 +1,6 @@
 """The CLI reference (docs/cli.md), generated from the typer app itself so it cannot drift.
 
-``python -m cslpose_cli.cli._reference > docs/cli.md`` rewrites it; ``tests/test_cli_reference.py``
+``python -m cslpose_cli.cli._reference > docs/cli.md`` rewrites it; ``tests/cli/test_cli_reference.py``
 fails when the committed page differs from what the code generates.
 """
 

@@ -11,7 +11,7 @@
 
 Every part is a union of closed, exactly symmetric pieces (revolved profiles with a multiple of 4
 sections, boxes, extruded plates with holes), so each listed symmetry maps the mesh's vertices onto
-its vertices (tested in ``tests/test_builtin.py``). Sizes are T-LESS-like (diameters 110-140 mm),
+its vertices (tested in ``tests/models/test_builtin.py``). Sizes are T-LESS-like (diameters 110-140 mm),
 meshes a few thousand faces (fast on a CPU). Use :func:`builtin_objects` for the list with its
 :class:`SymmetrySpec` and :func:`write_builtin` to write ``models/``, ``models_eval/`` and
 ``models_info.json`` (symmetries in BOP's convention).

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import shutil
-from pathlib import Path
 
 import pytest
 import torch
@@ -17,9 +16,10 @@ from cslpose_cli.nn.run import read_checkpoint
 from cslpose_cli.nn.train import train
 from cslpose_cli.nn.trunk import (TRUNK_PREFIXES, architecture, builtin_trunk_dir, read_trunk, resolve_init,
                                   trunk_from_run)
+from conftest import REPO
 
 torch.set_num_threads(1)
-CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+CONFIGS = REPO / "configs"
 FAST = ["train.unit=steps", "train.pretrain=1", "train.finetune=1", "train.batch_size=2", "data.workers=0",
         "train.log_every=1", "train.threads=1", "train.minutes=0", "val.every=0"]
 

@@ -12,6 +12,7 @@ import torch
 from cslpose_cli.config import AugmentConfig, CropConfig, DataConfig
 from cslpose_cli.nn import data as D
 from cslpose_cli.nn.cache import CropCache, open_or_build
+from conftest import REPO
 
 torch.set_num_threads(1)
 
@@ -109,9 +110,7 @@ def test_training_from_the_cache_gives_the_weights_of_training_without_it(tiny, 
             "train.threads=1", "data.workers=0", "data.crop_variants=2", "val.every=0", "data.objects=[1]",
             "data.min_visib_fract=0.0", "crop.input_size=32"]
     cfgs = "configs/cpu.yaml"
-    from pathlib import Path
-
-    preset = Path(__file__).resolve().parents[1] / cfgs
+    preset = REPO / cfgs
     a = train(load_train_config(preset, [*base, f"out={tmp_path / 'a'}", "data.cache=false"]))[0]
     b = train(load_train_config(preset, [*base, f"out={tmp_path / 'b'}", "data.cache=true",
                                          f"data.cache_dir={tmp_path / 'cache'}"]))[0]

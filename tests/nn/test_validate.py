@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,9 +12,10 @@ from cslpose_cli.config import DataConfig, load_train_config
 from cslpose_cli.nn import data as D
 from cslpose_cli.nn.train import train
 from cslpose_cli.nn.validate import Validator, beaten_constant
+from conftest import REPO
 
 torch.set_num_threads(1)
-CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+CONFIGS = REPO / "configs"
 #: Training crops that are exactly the validation crops (GT visible box, scale 1, no jitter, no
 #: augmentation), validated on the training split itself: a network that learns must beat a constant.
 MEMORISE = ["data.objects=[4]", "data.min_visib_fract=0.3", "crop.scale_std=0", "crop.shift_std=0", "val.jitter=0",

@@ -18,10 +18,11 @@ from cslpose_cli.nn.run import load_run, read_checkpoint
 from cslpose_cli.training.engine import StopTraining
 from cslpose_cli.nn.train import train
 from cslpose_cli.training.engine import lr_at
+from conftest import REPO
 
 torch.set_num_threads(1)  # 2 OpenMP threads on the shared 2-core machine were many times slower
-CONFIGS = Path(__file__).resolve().parents[1] / "configs"
-#: The pose presets (the detector's, task: detect, trains in tests/test_detect.py).
+CONFIGS = REPO / "configs"
+#: The pose presets (the detector's, task: detect, trains in tests/detect/test_detect.py).
 PRESETS = sorted(p.name for p in CONFIGS.glob("*.yaml") if "task: detect" not in p.read_text())
 FAST = ["train.unit=steps", "train.pretrain=1", "train.finetune=1", "train.batch_size=2", "data.workers=0",
         "train.log_every=1", "train.threads=1", "train.minutes=0"]

@@ -8,13 +8,13 @@ import os
 import subprocess
 import sys
 import textwrap
-from pathlib import Path
 
 import torch
 
 from cslpose_cli.nn.run import read_checkpoint
+from conftest import REPO
 
-CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+CONFIGS = REPO / "configs"
 
 SCRIPT = textwrap.dedent("""
     import os, sys, torch

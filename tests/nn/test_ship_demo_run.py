@@ -4,7 +4,6 @@ loads for inference; runs whose configs differ in more than their objects are re
 from __future__ import annotations
 
 import importlib.util
-from pathlib import Path
 
 import pytest
 import torch
@@ -12,8 +11,8 @@ import torch
 from cslpose_cli.config import load_train_config
 from cslpose_cli.nn.run import load_run, read_checkpoint
 from cslpose_cli.nn.train import train
+from conftest import REPO
 
-REPO = Path(__file__).resolve().parents[1]
 FAST = ["train.unit=steps", "train.pretrain=1", "train.finetune=1", "train.batch_size=2", "data.workers=0",
         "train.threads=1", "train.minutes=0", "val.every=0", "train.init=scratch"]
 _spec = importlib.util.spec_from_file_location("ship_demo_run", REPO / "scripts" / "ship_demo_run.py")
