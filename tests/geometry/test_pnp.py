@@ -5,11 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
-from test_csl import K, make_object, random_pose, visible_points
+from test_csl import K
 
 from cslpose_cli.errors import GeometryError
 from cslpose_cli.geometry import project, solve_pnp_ransac
 from cslpose_cli.geometry.pnp import refine_pose
+from cslpose_cli.models.lumps import make_object, random_pose, visible_points
 
 
 def _scene(i, count=800):
