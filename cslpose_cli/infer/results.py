@@ -130,7 +130,7 @@ class InferOutputs:
 
     @property
     def progress(self) -> Path:
-        """A split's finished images, so that a rerun continues (``resume.ProgressLog``)."""
+        """A split's finished images, so that a rerun continues (``infer.progress.ProgressLog``)."""
         return self.folder / f"{self.stem}.progress.jsonl"
 
     @property

@@ -190,7 +190,8 @@ class Engine:
 
     # -- around the loop -------------------------------------------------------------------
 
-    def _task_event(self, ev: dict) -> None:
+    def _event(self, ev: dict) -> None:
+        """Pass ``ev`` to the progress callback with this network's name and place."""
         self.progress({"network": self.task.name, "index": self.index, "count": self.count, **ev})
 
     def _append_metrics(self, line: dict) -> None:
@@ -327,7 +328,7 @@ class Engine:
         if dist.main:
             truncate_metrics(self.metrics_file, step)
         dist.barrier()
-        task.prepare(dist, self._task_event if dist.main and self.progress is not None else None)
+        task.prepare(dist, self._event if dist.main and self.progress is not None else None)
         self.t_start = time.perf_counter()
         self.elapsed_before = self.last_val.get("elapsed_s", 0.0) if self.last_val else 0.0
         if step == 0:
@@ -388,7 +389,6 @@ class Engine:
             if step % cfg.train.checkpoint_every == 0 or step == total:
                 self._checkpoint(step, pre, total)
             if dist.main and self.progress is not None:
-                self.progress({"network": task.name, "index": self.index, "count": self.count, "step": step,
-                               "total": total, "phase": phase, "loss": float(losses["loss"].detach()),
-                               "images_per_s": ips, "val": self.last_val})
+                self._event({"step": step, "total": total, "phase": phase, "loss": float(losses["loss"].detach()),
+                             "images_per_s": ips, "val": self.last_val})
         return Outcome(step, total, step >= total, self.last_val)
