@@ -1,14 +1,24 @@
-"""Training throughput of a preset (default configs/cpu.yaml): images/s, the loader's share of step
-time, and peak memory of all processes together (trainer + DataLoader workers; resident memory and
-its anonymous part, i.e. without the file pages of the memory-mapped crop cache).
+"""Training throughput of the presets: images/s, the loader's share of step time, peak memory of
+all processes together (trainer + DataLoader workers; resident memory and its anonymous part, i.e.
+without the file pages of the memory-mapped crop cache), and the accounting: FLOPs per image of the
+training step (counted by torch.utils.flop_counter.FlopCounterMode), the GFLOP/s achieved, the
+machine's fp32 peak measured in the same run (a large matmul and a conv of the network's shapes,
+all threads), their ratio (MFU) and where the step's time goes (torch.profiler: loader, forward,
+backward, optimizer, the rest = Python and logging).
 
     .venv/bin/python benchmarks/bench_train.py [--config configs/cpu.yaml] [--steps 60] [--set KEY=VALUE ...]
     .venv/bin/python benchmarks/bench_train.py --compare      # the committed preset against the earlier one
+    .venv/bin/python benchmarks/bench_train.py --accounting [--baseline REV] [--repeats 3]
+        # pose (configs/cpu.yaml), detector (configs/detect-cpu.yaml) and pretraining
+        # (configs/pretrain-cpu.yaml, one network for the six built-in parts) with the step compiled
+        # and eager; --baseline: the same presets at git revision REV (a temporary worktree), in the
+        # same run, alternating, so that both see the same machine
 
 The data are the built-in objects rendered by `cslpose render-gt` (720 x 540, cached under
 --data) and encoded by `cslpose encode`. Figures are medians over the logged windows after a
-warm-up; the result is printed and written to docs/results/bench_train.json. The numbers depend on
-what else runs on the machine: say so when quoting them.
+warm-up (and over --repeats); the result is printed and written to docs/results/bench_train.json
+(--compare: its "results"; --accounting: its "accounting"). The numbers depend on what else runs on
+the machine: say so when quoting them.
 """
 
 from __future__ import annotations
@@ -25,7 +35,7 @@ import time
 from pathlib import Path
 
 from cslpose_cli.fileio import write_text_atomic
-from toolbox import RESULTS, ROOT, cslpose
+from toolbox import RESULTS, ROOT, cslpose, machine
 
 
 def make_data(root: Path, images: int) -> Path:
@@ -86,49 +96,226 @@ COMPARE = {
 }
 
 
+#: --accounting: preset -> (config, overrides). The pretraining preset's network is shared by the
+#: six built-in parts here (a slice each; the real pretraining has a thousand random parts).
+PRESETS = {"pose": ("configs/cpu.yaml", ["data.objects=[2]"]),
+           "detector": ("configs/detect-cpu.yaml", []),
+           "pretrain": ("configs/pretrain-cpu.yaml", ["data.objects=null"])}
+
+
+def run_sets(cfg_data: dict, root: Path, out: Path, steps: int) -> list[str]:
+    """The overrides of a short benchmark run of a preset (its raw YAML ``cfg_data``): ``steps``
+    steps per phase (the detector has one phase), no validation, no checkpoint but the last."""
+    if cfg_data.get("task") == "detect":
+        return [f"data.dataset={root}", f"out={out}", f"train.steps={steps}", "train.log_every=5",
+                "train.checkpoint_every=100000", "val.every=0", "train.minutes=0"]
+    return [f"data.dataset={root}", f"out={out}", "train.unit=steps", f"train.pretrain={steps}",
+            f"train.finetune={steps}", "train.log_every=5", "train.checkpoint_every=100000", "val.every=0",
+            "train.minutes=0", "train.init=scratch"]
+
+
+def train_preset(config: str, sets: list[str]):
+    """Train a preset with ``sets`` in this process; returns (config, the network's folder name, its
+    parameter count)."""
+    from cslpose_cli.config import load_yaml
+
+    if load_yaml(config).get("task") == "detect":
+        from cslpose_cli.detect.config import load_detect_config
+        from cslpose_cli.detect.train import train_detector
+
+        cfg = load_detect_config(config, sets)
+        train_detector(cfg)
+        return cfg, "detector", None
+    from cslpose_cli.config import load_train_config
+    from cslpose_cli.nn.train import train
+
+    cfg = load_train_config(config, sets)
+    (net,) = train(cfg)
+    return cfg, net.name, sum(p.numel() for p in net.model.parameters())
+
+
 def measure(config: str, overrides: list[str], args, ddp: int = 0) -> dict:
-    """Train ``2 x args.steps`` steps of the preset with ``overrides`` (in this process, or under
-    torchrun with ``ddp`` ranks of one thread each) and return its speed and peak memory."""
+    """Train ``args.steps`` steps per phase of the preset with ``overrides`` (in this process, or
+    under torchrun with ``ddp`` ranks of one thread each) and return its speed and peak memory."""
     import torch
 
-    from cslpose_cli.config import load_train_config
+    from cslpose_cli.config import load_yaml
 
     root = make_data(Path(args.data), args.images)
     with tempfile.TemporaryDirectory() as tmp:
-        sets = [f"data.dataset={root}", f"out={tmp}/run", "train.unit=steps", f"train.pretrain={args.steps}",
-                f"train.finetune={args.steps}", "train.log_every=5", f"data.objects={args.objects}",
-                "train.checkpoint_every=100000", "val.every=0", "train.minutes=0", "train.init=scratch", *overrides]
-        cfg = load_train_config(config, sets)
+        sets = [*run_sets(load_yaml(config), root, Path(tmp) / "run", args.steps), *overrides]
         sampler = PeakSampler()
         sampler.start()
         t0 = time.perf_counter()
         if ddp:
+            from cslpose_cli.config import load_train_config
+
+            cfg = load_train_config(config, sets)
             subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", f"--nproc_per_node={ddp}", "-m", "cslpose_cli", "train", config,
                             *(x for kv in [*sets, "train.threads=1"] for x in ("--set", kv))], check=True,
                            stdout=subprocess.DEVNULL, env={**os.environ, "OMP_NUM_THREADS": "1"})
             name = json.loads((Path(cfg.out) / "run.json").read_text())["networks"][0]["name"]
             params = None
         else:
-            from cslpose_cli.nn.train import train
-
-            (net,) = train(cfg)
-            name, params = net.name, sum(p.numel() for p in net.model.parameters())
+            cfg, name, params = train_preset(config, sets)
         wall = time.perf_counter() - t0
         sampler.stop.set()
         sampler.join()
         lines = [json.loads(s) for s in (Path(cfg.out) / name / "metrics.jsonl").read_text().splitlines()]
         lines = [m for m in lines if "loss" in m]
     result = {"overrides": overrides, "ddp_ranks": ddp, "batch_size": cfg.train.batch_size,
-              "input_size": cfg.crop.input_size, "workers": cfg.data.workers,
+              "input_size": getattr(cfg, "crop", None) and cfg.crop.input_size, "workers": cfg.data.workers,
               "torch_threads": 1 if ddp else torch.get_num_threads(), "parameters": params,
               "wall_s": round(wall, 1), "peak_rss_gb": round(sampler.peak / 2**30, 3),
               "peak_rss_anon_gb": round(sampler.peak_anon / 2**30, 3)}
     for phase in (1, 2):
         sel = [m for m in lines if m["phase"] == phase and m["step"] > args.warmup + (phase - 1) * args.steps]
-        result[f"phase{phase}_images_per_s"] = round(statistics.median(m["images_per_s"] for m in sel), 1)
-        result[f"phase{phase}_loader_frac"] = round(statistics.median(m["loader_frac"] for m in sel), 4)
+        if sel:
+            result[f"phase{phase}_images_per_s"] = round(statistics.median(m["images_per_s"] for m in sel), 1)
+            result[f"phase{phase}_loader_frac"] = round(statistics.median(m["loader_frac"] for m in sel), 4)
     result["load_average_1min"] = round(os.getloadavg()[0], 2)
     return result
+
+
+# -- accounting -----------------------------------------------------------------------------------
+
+def step_flops(config: str, overrides: list[str], args) -> dict:
+    """FLOPs per image of the training step (forward + backward; the optimizer and elementwise
+    losses are not counted), per phase: a short eager run of the preset under FlopCounterMode."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from cslpose_cli.config import load_yaml
+
+    root = make_data(Path(args.data), args.images)
+    raw = load_yaml(config)
+    out = {}
+    phases = (1,) if raw.get("task") == "detect" else (1, 2)
+    for phase in phases:
+        with tempfile.TemporaryDirectory() as tmp:
+            sets = run_sets(raw, root, Path(tmp) / "run", 2)
+            if phase == 2:
+                sets += ["train.pretrain=0"]
+            elif raw.get("task") != "detect":
+                sets += ["train.finetune=0"]
+            with FlopCounterMode(display=False) as counter:
+                cfg, _, _ = train_preset(config, [*sets, *overrides, "train.compile=false"])
+            out[f"phase{phase}_gflop_per_image"] = round(counter.get_total_flops() / (2 * cfg.train.batch_size) / 1e9, 4)
+    return out
+
+
+def step_breakdown(config: str, overrides: list[str], args) -> dict:
+    """Milliseconds per step in the engine's profiler regions (cslpose.loader, .forward,
+    .backward, .optimizer; "other" = the rest of cslpose.step: Python, logging), from a profiled
+    eager run, the first ``args.warmup`` steps left out."""
+    from torch.profiler import ProfilerActivity, profile
+
+    from cslpose_cli.config import load_yaml
+
+    root = make_data(Path(args.data), args.images)
+    with tempfile.TemporaryDirectory() as tmp:
+        sets = [*run_sets(load_yaml(config), root, Path(tmp) / "run", args.steps), *overrides, "train.compile=false"]
+        with profile(activities=[ProfilerActivity.CPU]) as prof:
+            train_preset(config, sets)
+    events = [e for e in prof.events() if e.name.startswith("cslpose.")]
+    steps = sorted((e for e in events if e.name == "cslpose.step"), key=lambda e: e.time_range.start)[args.warmup:]
+    if not steps:
+        return {}
+    lo = steps[0].time_range.start
+    parts = {"loader": 0.0, "forward": 0.0, "backward": 0.0, "optimizer": 0.0}
+    for e in events:
+        key = e.name.split(".", 1)[1]
+        if key in parts and e.time_range.start >= lo:
+            parts[key] += e.time_range.elapsed_us() / 1e3
+    step_ms = sum(e.time_range.elapsed_us() for e in steps) / 1e3
+    res = {k: round(v / len(steps), 2) for k, v in parts.items()}
+    res["other"] = round(step_ms / len(steps) - sum(res.values()), 2)
+    res["step"] = round(step_ms / len(steps), 2)
+    return res
+
+
+def peak_gflops(repeats: int = 20) -> dict:
+    """The machine's fp32 GFLOP/s with all threads: a 2048 x 2048 matmul, and the 3 x 3 convolution
+    of 64 -> 64 channels on 16 x 32 x 32 (channels_last: the pose network's half-resolution level)."""
+    import torch
+
+    a, b = torch.randn(2048, 2048), torch.randn(2048, 2048)
+    conv = torch.nn.Conv2d(64, 64, 3, padding=1, bias=False).to(memory_format=torch.channels_last)
+    x = torch.randn(16, 64, 32, 32).contiguous(memory_format=torch.channels_last)
+
+    def rate(fn, flops: float) -> float:
+        with torch.no_grad():
+            for _ in range(3):
+                fn()
+            best = float("inf")
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                fn()
+                best = min(best, time.perf_counter() - t0)
+        return round(flops / best / 1e9, 1)
+
+    mm = rate(lambda: a @ b, 2 * 2048**3)
+    cv = rate(lambda: conv(x), 2 * 16 * 64 * 64 * 9 * 32 * 32)
+    return {"matmul_gflops": mm, "conv_gflops": cv, "peak_gflops": max(mm, cv), "threads": torch.get_num_threads()}
+
+
+def child(config: str, sets: list[str], args, *, baseline: Path | None = None, extra: list[str] = ()) -> dict:
+    """One measurement in a fresh process (``baseline``: with the package of that worktree)."""
+    cmd = [sys.executable, __file__, "--json", "--config", config, "--data", args.data, "--images", str(args.images),
+           "--steps", str(args.steps), "--warmup", str(args.warmup), "--objects", args.objects, *extra,
+           *(x for kv in sets for x in ("--set", kv))]
+    env = {**os.environ, "PYTHONPATH": str(baseline)} if baseline else None
+    out = subprocess.run(cmd, check=True, capture_output=True, text=True, env=env).stdout.strip().splitlines()[-1]
+    return json.loads(out)
+
+
+def accounting(args) -> None:
+    """--accounting: every preset, eager and compiled (and at --baseline REV), --repeats times
+    alternating; FLOPs, peak, MFU and the step breakdown."""
+    make_data(Path(args.data), args.images)
+    worktree = None
+    if args.baseline:
+        worktree = Path(tempfile.mkdtemp(prefix="cslpose-baseline-")) / "tree"
+        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(worktree), args.baseline],
+                       check=True, capture_output=True)
+    variants = {"eager": ["train.compile=false"], "compiled": ["train.compile=true"]}
+    try:
+        peak_before = peak_gflops()
+        rows = []
+        for name, (rel, sets) in PRESETS.items():
+            config = str(ROOT / rel)
+            runs: dict[str, list[dict]] = {}
+            for _ in range(args.repeats):
+                if worktree:  # the revision's package and its preset
+                    runs.setdefault("baseline", []).append(child(str(worktree / rel), sets, args, baseline=worktree))
+                for v, vsets in variants.items():
+                    runs.setdefault(v, []).append(child(config, [*sets, *vsets], args))
+            acc = child(config, sets, args, extra=["--account"])
+            row = {"preset": name, "config": rel, "overrides": sets, **acc}
+            for v, results in runs.items():
+                row[v] = {k: round(statistics.median(r[k] for r in results), 1)
+                          for k in ("phase1_images_per_s", "phase2_images_per_s", "wall_s") if k in results[0]}
+                row[v]["runs"] = [{k: r.get(k) for k in ("phase1_images_per_s", "phase2_images_per_s", "wall_s")}
+                                  for r in results]
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+        peak_after = peak_gflops()
+        peak = max(peak_before["peak_gflops"], peak_after["peak_gflops"])
+        for row in rows:
+            for v in (*variants, "baseline"):
+                if v not in row:
+                    continue
+                for ph in (1, 2):
+                    ips, fl = row[v].get(f"phase{ph}_images_per_s"), row.get(f"phase{ph}_gflop_per_image")
+                    if ips and fl:
+                        row[v][f"phase{ph}_gflops"] = round(ips * fl, 1)
+                        row[v][f"phase{ph}_mfu"] = round(ips * fl / peak, 3)
+        update_report(args.out, accounting={
+            "command": "python benchmarks/bench_train.py " + " ".join(sys.argv[1:]), "machine": machine(),
+            "baseline": args.baseline, "peak": {"before": peak_before, "after": peak_after, "peak_gflops": peak},
+            "load_average_1min": round(os.getloadavg()[0], 2), "presets": rows})
+    finally:
+        if worktree:
+            subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(worktree)], check=False)
 
 
 def main() -> None:
@@ -143,30 +330,48 @@ def main() -> None:
     ap.add_argument("--ddp", type=int, default=0, help="run under torchrun with this many ranks (1 thread each)")
     ap.add_argument("--compare", action="store_true", help="the rows of COMPARE and the preset under torchrun "
                     "with 2 ranks, each in its own process")
+    ap.add_argument("--accounting", action="store_true", help="FLOPs, peak, MFU and step breakdown of every preset, "
+                    "eager and compiled")
+    ap.add_argument("--baseline", metavar="REV", help="with --accounting: also measure the presets at this git revision")
+    ap.add_argument("--repeats", type=int, default=2, help="with --accounting: measurements per variant")
     ap.add_argument("--json", action="store_true", help=argparse.SUPPRESS)  # one measurement as JSON on stdout
-    ap.add_argument("--out", default=str(RESULTS / "bench_train.json"))
+    ap.add_argument("--account", action="store_true", help=argparse.SUPPRESS)  # with --json: FLOPs and breakdown
+    ap.add_argument("--out", default=None)
     args = ap.parse_args()
+    args.out = args.out or str(RESULTS / "bench_train.json")
     if args.json:
-        print(json.dumps(measure(args.config, args.overrides, args, args.ddp)))
+        if args.account:
+            print(json.dumps({**step_flops(args.config, args.overrides, args),
+                              "breakdown_ms": step_breakdown(args.config, args.overrides, args)}))
+        else:
+            print(json.dumps(measure(args.config, args.overrides, args, args.ddp)))
+        return
+    if args.accounting:
+        accounting(args)
         return
     rows = [(label, sets, 0) for label, sets in COMPARE.items()] if args.compare else [("run", args.overrides, args.ddp)]
     if args.compare:
         rows.append(("preset under torchrun, 2 ranks x 1 thread", [], 2))
     results = []
     for label, sets, ddp in rows:
-        cmd = [sys.executable, __file__, "--json", "--config", args.config, "--data", args.data, "--images",
-               str(args.images), "--steps", str(args.steps), "--warmup", str(args.warmup), "--objects", args.objects,
-               "--ddp", str(ddp), *(x for kv in sets for x in ("--set", kv))]
-        out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout.strip().splitlines()[-1]
-        results.append({"label": label, **json.loads(out)})
+        results.append({"label": label, **child(args.config, [f"data.objects={args.objects}", *sets], args,
+                                                 extra=["--ddp", str(ddp)])})
         r = results[-1]
         print(f"{label}: {r['phase1_images_per_s']} / {r['phase2_images_per_s']} img/s, loader "
               f"{r['phase1_loader_frac']:.1%} / {r['phase2_loader_frac']:.1%}, peak RSS {r['peak_rss_gb']} GB "
               f"(anonymous {r['peak_rss_anon_gb']} GB)", flush=True)
-    doc = {"config": str(Path(args.config).relative_to(ROOT)) if Path(args.config).is_relative_to(ROOT) else args.config,
-           "command": "python benchmarks/bench_train.py " + " ".join(sys.argv[1:]), "results": results}
-    write_text_atomic(args.out, json.dumps(doc, indent=2) + "\n")
-    print(f"-> {args.out}")
+    config = str(Path(args.config).relative_to(ROOT)) if Path(args.config).is_relative_to(ROOT) else args.config
+    update_report(args.out, config=config, command="python benchmarks/bench_train.py " + " ".join(sys.argv[1:]),
+                  machine=machine(), results=results)
+
+
+def update_report(path: str, **keys) -> None:
+    """Set ``keys`` of the JSON report at ``path``, atomically, keeping its other keys (--compare
+    writes config, command, machine and results; --accounting writes accounting)."""
+    doc = json.loads(Path(path).read_text()) if Path(path).is_file() else {}
+    doc.update(keys)
+    write_text_atomic(path, json.dumps(doc, indent=2) + "\n")
+    print(f"-> {path} ({', '.join(keys)})")
 
 
 if __name__ == "__main__":

@@ -51,6 +51,7 @@ train:
   log_every: 10              # steps between metrics lines
   checkpoint_every: 250      # steps between checkpoints
   deterministic: true        # deterministic cuDNN kernels (reproducible on a GPU; a little slower)
+  compile: auto              # torch.compile of the training step: true, false or auto (= on CUDA only; docs/train.md)
 val:
   every: 1000                # steps between held-out COCO AP validations (0 = none)
   split: ""                  # validation split; empty = the last images of each training scene

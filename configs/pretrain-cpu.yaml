@@ -92,6 +92,7 @@ train:
   log_every: 10                   # steps between lines of metrics.jsonl
   checkpoint_every: 500           # steps between checkpoints (and one at the end)
   deterministic: true             # deterministic cuDNN kernels (reproducible on a GPU; a little slower)
+  compile: auto                   # torch.compile of the training step: true, false or auto (= on CUDA only; docs/train.md)
 
 val:
   every: 2000                     # steps between held-out validations (also at step 0 and the end); 0 = none

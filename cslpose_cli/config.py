@@ -141,6 +141,10 @@ class ScheduleConfig:
     log_every: int = _f(10, lo=1, help="steps between metrics.jsonl lines")
     checkpoint_every: int = _f(500, lo=1, help="steps between checkpoints (also one at the end)")
     deterministic: bool = _f(True, help="deterministic kernels (cuDNN) for reproducible runs")
+    compile: Union[bool, Literal["auto"]] = _f(
+        "auto", help="compile the training step with torch.compile: true, false, or auto (on CUDA only: on a 2-core "
+        "CPU it measured -8 % to +17 % a step after 15-50 s of compiling); falls back to eager with a warning where "
+        "it cannot compile")
 
     def check(self, path: str | None = None) -> None:
         """The rules of the shared keys across fields; raises ConfigError."""

@@ -126,6 +126,9 @@ def _training_bar(main: bool, val_text: Callable[[dict], str]) -> Iterator[Calla
         def progress(ev: dict) -> None:
             name = ev["network"]
             label = name if ev["count"] == 1 else f"{name} ({ev['index'] + 1}/{ev['count']})"
+            if "warning" in ev:
+                warn(f"{label}: {ev['warning']}")
+                return
             if "cache" in ev:
                 done, total = ev["cache"]
                 key = f"{name}/cache"

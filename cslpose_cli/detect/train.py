@@ -22,7 +22,7 @@ from .. import bop
 from ..config import load_yaml
 from ..errors import FormatError
 from ..training.checkpoint import read_checkpoint
-from ..training.dist import Dist, distributed, resolve_precision
+from ..training.dist import Dist, distributed, fused_optimizer, resolve_precision
 from ..training.engine import Engine, Outcome, Progress, Task
 from ..training.loader import make_loader
 from ..training.metrics import Panel, plot_curves
@@ -107,7 +107,8 @@ class DetectorTask(Task):
         self.val_ds = mk(val_items, False) if val_items else None
 
     def new_optimizer(self, params) -> torch.optim.Optimizer:
-        return torch.optim.AdamW(params, lr=self.cfg.train.lr, weight_decay=self.cfg.train.weight_decay)
+        return torch.optim.AdamW(params, lr=self.cfg.train.lr, weight_decay=self.cfg.train.weight_decay,
+                                 **fused_optimizer(self.device))
 
     def epoch_len(self) -> int:
         return len(self.ds)

@@ -24,6 +24,7 @@ from __future__ import annotations
 import math
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from ..config import ModelConfig
@@ -228,25 +229,36 @@ class CslNet(nn.Module):
         B = image.shape[0]
         if obj_index is None:
             obj_index = torch.zeros(B, dtype=torch.long, device=image.device)
+        wanted = [h for h in self.heads if heads is None or h in heads]
+        # Heads that read the same features are one 1 x 1 convolution: oneDNN's backward of a convolution
+        # with a few output channels costs about as much as one with many (docs/train.md).
+        groups = [wanted] if shared is not None else [[h] for h in wanted]
         out = {}
-        for h, c in self.heads.items():
-            if heads is not None and h not in heads:
-                continue
-            feat = shared if shared is not None else decode(h)
+        for names in groups:
+            feat = shared if shared is not None else decode(names[0])
             if self.coords:
                 feat = torch.cat([feat, _coord_grid(feat)], dim=1)
             with torch.autocast(image.device.type, enabled=False):  # outputs in fp32 under bf16 autocast
-                if self.n_slices > 1:  # only each sample's own object's slice (many objects: no (B, n c) maps)
-                    conv = self.outputs[h]
-                    w = conv.weight.view(self.n_slices, c, -1)[obj_index]  # (B, c, C_in)
-                    y = torch.einsum("bkhw,bck->bchw", feat.float(), w) + conv.bias.view(self.n_slices, c)[
-                        obj_index][:, :, None, None]
-                else:
-                    y = self.outputs[h](feat.float())
+                out.update(self._outputs(feat.float(), names, obj_index))
+        for h in wanted:
             if h in COORD_HEADS:
-                y = y * self.coord_scale_mm[obj_index].view(B, 1, 1, 1)
-            out[h] = y
+                out[h] = out[h] * self.coord_scale_mm[obj_index].view(B, 1, 1, 1)
         return out
+
+    def _outputs(self, feat: torch.Tensor, names: list[str], obj_index: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The linear 1 x 1 outputs of the heads ``names`` from one feature map (B, C_in, H, W), computed
+        as one convolution and split: {head: (B, C_head, H, W)} in output units. With several output
+        slices, each sample takes its own object's (no (B, n_objects x C) maps)."""
+        sizes = [self.heads[h] for h in names]
+        convs = [self.outputs[h] for h in names]
+        if self.n_slices == 1:
+            y = F.conv2d(feat, torch.cat([c.weight for c in convs]), torch.cat([c.bias for c in convs]))
+        else:
+            n = self.n_slices
+            w = torch.cat([c.weight.view(n, s, -1) for c, s in zip(convs, sizes)], 1)[obj_index]  # (B, C, C_in)
+            b = torch.cat([c.bias.view(n, s) for c, s in zip(convs, sizes)], 1)[obj_index]  # (B, C)
+            y = torch.einsum("bkhw,bck->bchw", feat, w) + b[:, :, None, None]
+        return dict(zip(names, torch.split(y, sizes, dim=1)))
 
 
 def build_model(cfg: ModelConfig, method: str, n_objects: int = 1, coord_scale_mm: list[float] | None = None) -> CslNet:

@@ -30,7 +30,7 @@ from typing import Callable
 import torch
 
 from ..config import TrainRunConfig, load_yaml, train_config_from_dict
-from ..training.dist import Dist, distributed, resolve_precision
+from ..training.dist import Dist, distributed, fused_optimizer, resolve_precision
 from ..training.engine import Engine, Progress, Task
 from ..training.loader import make_loader
 from ..training.metrics import Panel, plot_curves
@@ -131,7 +131,8 @@ class PoseTask(Task):
 
     def __init__(self, cfg: TrainRunConfig, device: torch.device, name: str, obj_ids: list[int], instances, specs,
                  scales, validate: Validate | None, trunk: Trunk | None = None):
-        self.cfg, self.name, self.obj_ids, self.specs, self.scales = cfg, name, obj_ids, specs, scales
+        self.cfg, self.device, self.name, self.obj_ids = cfg, device, name, obj_ids
+        self.specs, self.scales = specs, scales
         self.validator = validate
         self.method = cfg.train.method
         torch.manual_seed(cfg.train.seed)
@@ -144,7 +145,8 @@ class PoseTask(Task):
         self.coord_heads = ["seg", "star", "dash"] if self.method == "csl" else ["seg", "xyz"]
 
     def new_optimizer(self, params) -> torch.optim.Optimizer:
-        return torch.optim.Adam(params, lr=self.cfg.train.lr, amsgrad=self.cfg.train.amsgrad)
+        return torch.optim.Adam(params, lr=self.cfg.train.lr, amsgrad=self.cfg.train.amsgrad,
+                                **fused_optimizer(self.device))
 
     def epoch_len(self) -> int:
         return len(self.ds)

@@ -1,4 +1,5 @@
-"""Where a training runs: the process group (torchrun), the device, the CPU threads, the precision.
+"""Where a training runs: the process group (torchrun), the device, the CPU threads, the precision,
+the optimizer's kernels and whether the step is compiled.
 
 Launched by ``torchrun --nproc_per_node N`` (WORLD_SIZE > 1 in the environment) a training runs with
 DistributedDataParallel: gloo on the CPU, nccl on CUDA; rank 0 writes the files.
@@ -7,6 +8,7 @@ DistributedDataParallel: gloo on the CPU, nccl on CUDA; rank 0 writes the files.
 from __future__ import annotations
 
 import os
+import shutil
 from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Iterator
@@ -88,3 +90,26 @@ def resolve_precision(precision: str, device: torch.device) -> str:
         return "bf16" if torch.cuda.is_bf16_supported() else "fp32"
     native = any(getattr(torch.cpu, f, lambda: False)() for f in ("_is_avx512_bf16_supported", "_is_amx_tile_supported"))
     return "bf16" if native else "fp32"
+
+
+def fused_optimizer(device: torch.device) -> dict:
+    """Keyword arguments that give torch's Adam / AdamW its fused kernel where it has one (CPU and
+    CUDA, float32 parameters): one pass over all parameters instead of a loop of small ops per tensor."""
+    return {"fused": True} if device.type in ("cpu", "cuda") else {}
+
+
+def resolve_compile(value, device: torch.device, world: int) -> tuple[bool, str]:
+    """(whether the training step is compiled with ``torch.compile``, why not when it is not) for
+    ``train.compile``: true, false or auto. auto compiles on CUDA only: on this project's 2-core
+    CPU the compiled step measured from 8 % slower to 17 % faster than the eager one, by preset and
+    phase, after 15-50 s of compiling that count against ``--minutes`` (docs/results/bench_train.json,
+    "accounting"). true on a CPU needs a C++ compiler (inductor: ``CXX`` or g++); under torchrun
+    the step stays eager."""
+    if value is False or (value == "auto" and device.type != "cuda"):
+        return False, ""
+    if world > 1:
+        return False, "the compiled step is single-process only (torchrun runs it eager)"
+    cxx = os.environ.get("CXX") or "g++"  # inductor's compiler on the CPU
+    if device.type == "cpu" and shutil.which(cxx) is None:
+        return False, f"torch.compile on the CPU needs a C++ compiler ({cxx}), and there is none"
+    return True, ""

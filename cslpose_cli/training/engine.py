@@ -6,7 +6,9 @@ losses, and optionally a validation, its checkpoint keys and its curves (:class:
 The engine owns everything around them, identically for every task:
 
 - the update: batch to the device, the forward under bf16 autocast when the precision says so,
-  the learning rate of the step (``schedule.lr_at``), backward, optimizer step;
+  the learning rate of the step (:func:`lr_at`), backward, optimizer step; forward and losses
+  compiled with ``torch.compile`` where ``train.compile`` says so (:func:`~.dist.resolve_compile`),
+  falling back to eager with a warning where compiling fails;
 - DistributedDataParallel under torchrun (``find_unused`` where a phase leaves parameters out);
 - logging: a metrics.jsonl line every ``train.log_every`` steps (mean losses over the ranks, lr,
   images per second, the loader's share of the time);
@@ -31,17 +33,19 @@ import copy
 import json
 import math
 import time
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
 import torch
+from torch.profiler import record_function
 
 from ..config import to_dict
 from ..errors import ConfigError
 from ..fileio import append_record
 from .checkpoint import read_checkpoint, rng_state, save_checkpoint, set_rng_state
-from .dist import Dist
+from .dist import Dist, resolve_compile
 from .metrics import read_metrics, truncate_metrics
 
 Progress = Callable[[dict], None]
@@ -155,7 +159,8 @@ class Engine:
     dist: the process group; precision "fp32" | "bf16"; index / count: this network's place among
     the run's networks (a budget of minutes is shared by ``count``); progress: called on rank 0
     after every step with {"network", "index", "count", "step", "total", "phase", "loss",
-    "images_per_s", "val"}, and with the task's own events (:meth:`Task.prepare`).
+    "images_per_s", "val"}, with {"warning": one line} (e.g. the step could not be compiled) and
+    with the task's own events (:meth:`Task.prepare`).
     """
 
     def __init__(self, task: Task, dist: Dist, *, precision: str = "fp32", index: int = 0, count: int = 1,
@@ -168,6 +173,16 @@ class Engine:
         self.opt = task.new_optimizer(task.model.parameters())
         self.last_val: dict | None = None
         self.elapsed_before = 0.0
+        compiled, why_not = resolve_compile(self.cfg.train.compile, dist.device, dist.world)
+        if why_not and self.cfg.train.compile is True:
+            self._warn(f"train.compile: {why_not}; training eager")
+        self._compiled_step = torch.compile(self._forward_losses) if compiled else None
+
+    def _forward_losses(self, net: torch.nn.Module, batch: dict, phase: int) -> dict:
+        """The task's forward (under bf16 autocast when the precision says so) and losses."""
+        with torch.autocast(self.dist.device.type, dtype=torch.bfloat16, enabled=self.precision == "bf16"):
+            outputs = self.task.forward(net, batch, phase)
+        return self.task.losses(outputs, batch, phase)
 
     # -- one update ------------------------------------------------------------------------
 
@@ -177,18 +192,37 @@ class Engine:
         dev = self.dist.device
         batch = {k: v.to(dev, non_blocking=True) for k, v in batch.items()}
         phase = 1 if step < pre else 2
-        with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=self.precision == "bf16"):
-            outputs = self.task.forward(net, batch, phase)
-        losses = self.task.losses(outputs, batch, phase)
+        opt.zero_grad(set_to_none=True)
+        try:  # a compiled forward compiles at its first call of a phase, its backward at the first backward
+            with record_function("cslpose.forward"):
+                losses = (self._compiled_step or self._forward_losses)(net, batch, phase)
+            with record_function("cslpose.backward"):
+                losses["loss"].backward()
+        except Exception as err:
+            if self._compiled_step is None:
+                raise
+            self._compiled_step = None  # a machine that cannot compile: say so once, go on eager
+            first = (str(err).strip().splitlines() or [""])[0][:160]
+            self._warn(f"train.compile: torch.compile failed ({type(err).__name__}: {first}); training eager")
+            return self.update(net, opt, batch, step, pre, total)
         lr = lr_at(self.cfg, step, total)
         for group in opt.param_groups:
             group["lr"] = lr
-        opt.zero_grad(set_to_none=True)
-        losses["loss"].backward()
-        opt.step()
+        with record_function("cslpose.optimizer"):
+            opt.step()
         return losses
 
     # -- around the loop -------------------------------------------------------------------
+
+    def _warn(self, message: str) -> None:
+        """A one-line warning of rank 0: a progress event {"warning"} (the CLI prints it), or a
+        Python warning without a callback."""
+        if not self.dist.main:
+            return
+        if self.progress is not None:
+            self._event({"warning": message})
+        else:
+            warnings.warn(message, stacklevel=2)
 
     def _event(self, ev: dict) -> None:
         """Pass ``ev`` to the progress callback with this network's name and place."""
@@ -352,43 +386,45 @@ class Engine:
         t_last = time.perf_counter()
         it = iter(task.loader(step, total, dist))
         while step < total:
-            t0 = time.perf_counter()
-            batch = next(it)
-            t1 = time.perf_counter()
-            phase = 1 if step < pre else 2
-            if phase != net_phase:
-                net, net_phase = self._wrap(phase), phase
-            losses = self.update(net, self.opt, batch, step, pre, total)
-            lr = lr_at(cfg, step, total)
-            step += 1
-            t2 = time.perf_counter()
-            wait_s += t1 - t0
-            busy_s += t2 - t0
-            dt, t_last = t2 - t_last, t2
-            n_img = cfg.train.batch_size * dist.world
-            ips = n_img / dt if ips == 0 else 0.9 * ips + 0.1 * n_img / dt
-            for k, v in losses.items():
-                acc[k] = acc.get(k, 0.0) + float(v.detach() if k == "loss" else v)
-            acc_n += 1
-            if step % cfg.train.log_every == 0 or step == total:
-                means = {k: v / acc_n for k, v in acc.items()}
-                if dist.world > 1:
-                    keys = sorted(means)
-                    vec = torch.tensor([means[k] for k in keys], dtype=torch.float64, device=dist.device)
-                    torch.distributed.all_reduce(vec)
-                    means = dict(zip(keys, (vec / dist.world).tolist()))
-                if dist.main:
-                    self._append_metrics({
-                        "step": step, "epoch": round(step / per_epoch, 4), "phase": phase,
-                        **{k: round(v, 6) for k, v in sorted(means.items())}, "lr": lr, "images_per_s": round(ips, 2),
-                        "loader_frac": round(wait_s / max(busy_s, 1e-9), 4), "world_size": dist.world})
-                acc, acc_n, wait_s, busy_s = {}, 0, 0.0, 0.0
-            if cfg.val.every > 0 and (step % cfg.val.every == 0 or step == total):
-                self._run_validation(step)
-                t_last = time.perf_counter()
-            if step % cfg.train.checkpoint_every == 0 or step == total:
-                self._checkpoint(step, pre, total)
-            if dist.main and self.progress is not None:
-                self._event({"step": step, "total": total, "phase": phase, "loss": float(losses["loss"].detach()),
-                             "images_per_s": ips, "val": self.last_val})
+            with record_function("cslpose.step"):  # the profiler's names (benchmarks/bench_train.py)
+                t0 = time.perf_counter()
+                with record_function("cslpose.loader"):
+                    batch = next(it)
+                t1 = time.perf_counter()
+                phase = 1 if step < pre else 2
+                if phase != net_phase:
+                    net, net_phase = self._wrap(phase), phase
+                losses = self.update(net, self.opt, batch, step, pre, total)
+                lr = lr_at(cfg, step, total)
+                step += 1
+                t2 = time.perf_counter()
+                wait_s += t1 - t0
+                busy_s += t2 - t0
+                dt, t_last = t2 - t_last, t2
+                n_img = cfg.train.batch_size * dist.world
+                ips = n_img / dt if ips == 0 else 0.9 * ips + 0.1 * n_img / dt
+                for k, v in losses.items():
+                    acc[k] = acc.get(k, 0.0) + float(v.detach() if k == "loss" else v)
+                acc_n += 1
+                if step % cfg.train.log_every == 0 or step == total:
+                    means = {k: v / acc_n for k, v in acc.items()}
+                    if dist.world > 1:
+                        keys = sorted(means)
+                        vec = torch.tensor([means[k] for k in keys], dtype=torch.float64, device=dist.device)
+                        torch.distributed.all_reduce(vec)
+                        means = dict(zip(keys, (vec / dist.world).tolist()))
+                    if dist.main:
+                        self._append_metrics({
+                            "step": step, "epoch": round(step / per_epoch, 4), "phase": phase,
+                            **{k: round(v, 6) for k, v in sorted(means.items())}, "lr": lr, "images_per_s": round(ips, 2),
+                            "loader_frac": round(wait_s / max(busy_s, 1e-9), 4), "world_size": dist.world})
+                    acc, acc_n, wait_s, busy_s = {}, 0, 0.0, 0.0
+                if cfg.val.every > 0 and (step % cfg.val.every == 0 or step == total):
+                    self._run_validation(step)
+                    t_last = time.perf_counter()
+                if step % cfg.train.checkpoint_every == 0 or step == total:
+                    self._checkpoint(step, pre, total)
+                if dist.main and self.progress is not None:
+                    self._event({"step": step, "total": total, "phase": phase, "loss": float(losses["loss"].detach()),
+                                 "images_per_s": ips, "val": self.last_val})
         return Outcome(step, total, step >= total, self.last_val)

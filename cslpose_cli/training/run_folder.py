@@ -23,7 +23,7 @@ from .dist import Dist
 #: Keys that may differ between a run's saved config and the config it is resumed with, for every
 #: task (a task adds its own): where it runs and how often it writes, not what it learns.
 RESUMABLE_CHANGES = frozenset({"out", "data.workers", "data.prefetch", "train.device", "train.threads",
-                               "train.log_every", "train.checkpoint_every"})
+                               "train.log_every", "train.checkpoint_every", "train.compile"})
 #: Runs of the other schema, for the error that names them.
 RUN_KINDS = {"cslpose.run/1": "a pose run: pass it as --model", "cslpose.detector-run/1": "a detector run: pass it as --detector"}
 

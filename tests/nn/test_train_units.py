@@ -63,6 +63,32 @@ def test_per_object_outputs_equal_the_full_output_conv_sliced():
             assert torch.allclose(out[h], full, atol=1e-5), h
 
 
+@pytest.mark.parametrize("n_obj", [1, 7])
+def test_heads_computed_as_one_conv_equal_one_conv_per_head(n_obj):
+    """The heads that read the shared decoder are one 1 x 1 convolution: their outputs and the
+    output layers' gradients are those of each head's own convolution; heads not asked for get none."""
+    model = build_model(dataclasses.replace(TINY, decoders="shared", context="add"), "csl", n_obj, [50.0] * n_obj)
+    seen = {}
+    model.decoders["shared"].register_forward_hook(lambda m, i, o: seen.__setitem__("feat", o))
+    x, idx = torch.randn(3, 1, 32, 32), torch.tensor([n_obj - 1, 0, n_obj // 2])
+    out = model(x, idx, ["seg", "star", "dash"])
+    assert set(out) == {"seg", "star", "dash"}
+    sum((v ** 2).mean() for v in out.values()).backward()
+    fused_grads = {h: model.outputs[h].weight.grad.clone() for h in out}
+    assert model.outputs["w"].weight.grad is None and model.outputs["depth_w"].weight.grad is None
+    feat, ref_loss = seen["feat"].detach(), 0.0
+    for h in out:
+        conv, c = model.outputs[h], model.heads[h]
+        ref = torch.nn.functional.conv2d(feat, conv.weight, conv.bias).view(3, n_obj, c, 16, 16)[torch.arange(3), idx]
+        ref = ref * 50.0 if h in ("star", "dash") else ref
+        assert torch.allclose(out[h], ref, atol=1e-5), h
+        ref_loss = ref_loss + (ref ** 2).mean()
+    model.zero_grad()
+    ref_loss.backward()
+    for h, g in fused_grads.items():
+        assert torch.allclose(g, model.outputs[h].weight.grad, rtol=1e-4, atol=1e-7), h
+
+
 def test_shared_outputs_serve_every_object_with_its_own_scale():
     cfg = dataclasses.replace(TINY, decoders="shared", shared_outputs=True)
     model = build_model(cfg, "csl", 500, [10.0 + k for k in range(500)]).eval()

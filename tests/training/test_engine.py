@@ -1,6 +1,8 @@
 """The training engine driven by a toy task (a linear model on a synthetic stream): a killed and
 resumed run ends with the weights and metrics of an uninterrupted one, the metrics after the
-checkpoint are cut back on resume, and a run by minutes fixes its step count once and keeps it."""
+checkpoint are cut back on resume, a run by minutes fixes its step count once and keeps it, and a
+compiled step (``train.compile``) learns as the eager one, resumes across the switch and falls back
+to eager, with a warning, where it cannot compile."""
 
 from __future__ import annotations
 
@@ -145,3 +147,64 @@ def test_a_changed_config_is_refused_unless_only_resumable_keys_differ(tmp_path)
         _train(tmp_path / "r", resume=True, steps=4, lr=0.01)
     _, done = _train(tmp_path / "r", resume=True, steps=4, threads=1)  # where it runs, not what it learns
     assert done.finished and done.step == 4
+
+
+def test_a_compiled_step_follows_the_eager_losses_and_resumes_across_the_switch(tmp_path):
+    eager, _ = _train(tmp_path / "e", steps=8, compile=False)
+    events = []
+
+    def progress(ev):  # compiled through phase 1 into phase 2, killed after the checkpoint at 5
+        events.append(ev)
+        _stop_at(6)(ev)
+
+    with pytest.raises(StopTraining):
+        _train(tmp_path / "c", progress=progress, steps=8, compile=True)
+    assert not [ev for ev in events if "warning" in ev]  # it did compile
+    resumed, done = _train(tmp_path / "c", resume=True, steps=8, compile=False)  # compile may change on resume
+    assert done.finished and done.step == 8
+    le = [m["loss"] for m in _metrics(tmp_path / "e")]
+    lc = [m["loss"] for m in _metrics(tmp_path / "c")]
+    # The forward's noise comes from another generator when compiled: equal up to it (0.01 of ~1).
+    assert len(lc) == 8 and le[0] > 2 * le[-1]  # it learns (phase 2 doubles the loss)
+    assert lc == pytest.approx(le, rel=0.05, abs=1e-3)
+    assert torch.allclose(resumed.model.weight, eager.model.weight, atol=0.02)
+
+
+def test_compile_without_a_compiler_warns_and_trains_eager(tmp_path, monkeypatch):
+    eager, _ = _train(tmp_path / "e", steps=4, compile=False)
+    monkeypatch.setenv("CXX", str(tmp_path / "no-such-c++"))
+    warnings = []
+    task, done = _train(tmp_path / "w", steps=4, compile=True,
+                        progress=lambda ev: warnings.append(ev["warning"]) if "warning" in ev else None)
+    assert done.finished and len(warnings) == 1 and "C++ compiler" in warnings[0] and "eager" in warnings[0]
+    assert torch.equal(task.model.weight, eager.model.weight)  # exactly the eager run
+    with pytest.warns(UserWarning, match="train.compile"):  # no progress callback: a Python warning
+        _train(tmp_path / "p", steps=2, compile=True)
+
+
+def test_a_compile_that_fails_at_run_time_warns_once_and_trains_eager(tmp_path):
+    """A compiler that is there but does not work (CXX=/bin/false): the first step's compile fails,
+    the step is redone eager, and the run ends as an eager one (in a fresh process and inductor
+    cache, so that nothing compiled earlier is reused)."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from conftest import REPO
+
+    code = (
+        "import sys, warnings; from pathlib import Path; import torch\n"
+        f"sys.path[:0] = [{str(REPO / 'tests')!r}, {str(Path(__file__).parent)!r}]\n"
+        "from test_engine import _train\n"
+        "with warnings.catch_warnings(record=True) as w:\n"
+        "    warnings.simplefilter('always')\n"
+        f"    task, done = _train(Path({str(tmp_path)!r}) / 'c', steps=4, compile=True)\n"
+        f"eager, _ = _train(Path({str(tmp_path)!r}) / 'e', steps=4, compile=False)\n"
+        "msgs = [str(x.message) for x in w if 'train.compile' in str(x.message)]\n"
+        "print(len(msgs), msgs[0] if msgs else '', done.finished, torch.equal(task.model.weight, eager.model.weight))\n")
+    env = {**os.environ, "CXX": "/bin/false", "TORCHINDUCTOR_CACHE_DIR": str(tmp_path / "inductor")}
+    proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    count, *rest = proc.stdout.strip().splitlines()[-1].split(" ")
+    assert count == "1" and "torch.compile failed" in " ".join(rest) and rest[-2:] == ["True", "True"]
