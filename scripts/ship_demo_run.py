@@ -10,8 +10,9 @@ the shipped run loads for inference and export but cannot be resumed. Refuses an
 loading casts them back to fp32, see docs/results/demo.md for what that changes).
 
 Several pose runs (one network per object, the same config but for ``data.objects``: e.g. the
-objects split between two trainings side by side, one per core) are shipped as one run: their
-networks side by side, the config's ``data.objects`` their union.
+objects split between two trainings side by side, one per core) are shipped as one run, joined as
+`cslpose merge` joins them (cslpose_cli/nn/merge.py): their networks side by side, the config's
+``data.objects`` their union.
 """
 
 from __future__ import annotations
@@ -26,70 +27,43 @@ import yaml
 
 from cslpose_cli.detect.train import RUN_SCHEMA as DETECTOR_SCHEMA
 from cslpose_cli.detect.train import read_detector_checkpoint
+from cslpose_cli.nn.merge import MergePlan, plan_merge, write_run
 from cslpose_cli.nn.run import read_checkpoint
-from cslpose_cli.training.checkpoint import save_checkpoint
 
 DATA = Path(__file__).resolve().parents[1] / "cslpose_cli" / "data"
 
 
-def merged(runs: list[Path]) -> tuple[dict, dict, dict[str, Path]]:
-    """(config, run.json, {network name: its run folder}) of the runs as one: refuses runs that differ
-    in more than their objects."""
-    configs = [yaml.safe_load((r / "config.yaml").read_text()) for r in runs]
-    infos = [json.loads((r / "run.json").read_text()) for r in runs]
-    folder = {net["name"]: run for run, info in zip(runs, infos) for net in info["networks"]}
-    if len(runs) == 1:
-        return configs[0], infos[0], folder
-
-    def same(d: dict, drop: set[str]) -> dict:
-        return {k: v for k, v in d.items() if k not in drop}
-
-    if any(info.get("schema") == DETECTOR_SCHEMA for info in infos):
-        raise SystemExit("only pose runs can be shipped together")
-    keys = {"networks", "precision"}
-    for r, cfg, info in zip(runs[1:], configs[1:], infos[1:]):
-        if info.get("share_objects") or same(info, keys) != same(infos[0], keys):
-            raise SystemExit(f"{r}/run.json: not the same kind of run as {runs[0]} (one network per object, same "
-                             "method, input size and start weights)")
-        if same(cfg, {"out", "data"}) != same(configs[0], {"out", "data"}) or \
-                same(cfg["data"], {"objects"}) != same(configs[0]["data"], {"objects"}):
-            raise SystemExit(f"{r}/config.yaml: differs from {runs[0]}/config.yaml in more than data.objects")
-    networks = [net for info in infos for net in info["networks"]]
-    names = [net["name"] for net in networks]
-    if len(set(names)) != len(names):
-        raise SystemExit(f"the runs {', '.join(map(str, runs))} train the same network twice")
-    config = dict(configs[0], data=dict(configs[0]["data"], objects=sorted(o for n in networks for o in n["objects"])))
-    return config, dict(infos[0], networks=sorted(networks, key=lambda n: n["name"])), folder
-
-
 def ship(runs: list[Path], fp16: bool = False, target: Path | None = None) -> Path:
     """Write the runs as one run folder without optimizer state to ``target`` (default: the package's
-    demo-run or demo-detector); returns it."""
-    config, info, folder = merged(runs)
+    demo-run or demo-detector); returns it. Several pose runs are joined as `cslpose merge` joins them."""
+    info = json.loads((runs[0] / "run.json").read_text())
     detector = info.get("schema") == DETECTOR_SCHEMA
-    target = target or DATA / ("demo-detector" if detector else "demo-run")
-    read = read_detector_checkpoint if detector else read_checkpoint
-    ckpts = {name: read(run / name / "checkpoint.pt") for name, run in folder.items()}
-    for name, ckpt in ckpts.items():
+    if detector:
+        if len(runs) > 1:
+            raise SystemExit("only pose runs can be shipped together")
+        ckpt = read_detector_checkpoint(runs[0] / "detector" / "checkpoint.pt")
         if not ckpt["finished"]:
-            raise SystemExit(f"{folder[name] / name}: training has not finished (step {ckpt['step']})")
-    tmp = target.with_name(target.name + ".tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    (tmp / "config.yaml").write_text(yaml.safe_dump(config, sort_keys=False))
-    (tmp / "run.json").write_text(json.dumps(info, indent=2) + "\n")
-    for net in info["networks"]:
-        run, ckpt = folder[net["name"]], ckpts[net["name"]]
+            raise SystemExit(f"{runs[0]}: training has not finished (step {ckpt['step']})")
+        plan = MergePlan(yaml.safe_load((runs[0] / "config.yaml").read_text()), info, {"detector": runs[0]})
+    else:
+        plan = plan_merge(runs)
+    read = read_detector_checkpoint if detector else read_checkpoint
+
+    def rewrite(path: Path) -> dict:
+        ckpt = read(path)
         ckpt["optimizer"] = {}
         if fp16 and not detector:
             ckpt["model"] = {k: v.half() if v.is_floating_point() else v for k, v in ckpt["model"].items()}
-        (tmp / net["name"]).mkdir()
-        save_checkpoint(tmp / net["name"] / "checkpoint.pt", ckpt)
-        for name in ("metrics.jsonl", "curves.png"):
-            if (run / net["name"] / name).is_file():
-                shutil.copy2(run / net["name"] / name, tmp / net["name"] / name)
+        return ckpt
+
+    target = target or DATA / ("demo-detector" if detector else "demo-run")
+    fresh = target.with_name(target.name + ".new")
+    shutil.rmtree(fresh, ignore_errors=True)
+    write_run(plan, fresh, rewrite)
+    config = yaml.safe_load((fresh / "config.yaml").read_text())
+    (fresh / "config.yaml").write_text(yaml.safe_dump(dict(config, out=plan.config.get("out")), sort_keys=False))
     shutil.rmtree(target, ignore_errors=True)
-    tmp.rename(target)
+    fresh.rename(target)
     return target
 
 

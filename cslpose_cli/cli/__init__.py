@@ -42,6 +42,7 @@ app.add_typer(models_app, name="models")
 from . import render_gt as _render_gt  # noqa: E402,F401
 from . import encode as _encode  # noqa: E402,F401
 from . import train as _train  # noqa: E402,F401
+from . import merge as _merge  # noqa: E402,F401
 from . import detect as _detect  # noqa: E402,F401
 from . import infer as _infer  # noqa: E402,F401
 from . import eval as _eval  # noqa: E402,F401

@@ -26,6 +26,9 @@ def train_cmd(
                                             "(train.minutes): the step count is fixed from the speed of the first "
                                             "steps and kept on --resume."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in the out folder where it stopped."),
+    objects: Optional[str] = typer.Option(None, "--objects", help="Train only these object ids, e.g. 3,7 "
+                                          "(data.objects): a slice of the objects, for trainings spread over "
+                                          "machines and joined by `cslpose merge`."),
     init: Optional[str] = typer.Option(None, "--init", help="Start weights (train.init): scratch; trunk (the "
                                        "pretrained trunk shipped with cslpose, for configs/cpu.yaml's widths: best "
                                        "for short CPU budgets); or a trunk folder, run folder or checkpoint.pt."),
@@ -41,7 +44,8 @@ def train_cmd(
     random parts; only the per-object output layers start fresh) that reaches a given accuracy in
     fewer minutes; see docs/train.md.
 
-    One network per object by default (train.share_objects: true for one shared network). The run
+    One network per object by default (train.share_objects: true for one shared network); --objects
+    trains a slice of them, and `cslpose merge` joins the slices' run folders into one. The run
     folder gets the resolved config.yaml, run.json, and per network checkpoint.pt, metrics.jsonl
     (JSON lines) and curves.png. With val.every > 0 a held-out validation (segmentation IoU,
     coordinate error against the best constant output, AR_MSSD/AR_MSPD from GT boxes) is scored
@@ -65,6 +69,8 @@ def train_cmd(
         sets.append(f"train.minutes={minutes}")
     if init is not None:
         sets.append(f"train.init={init}")
+    if objects is not None:
+        sets.append(f"data.objects=[{_object_ids(objects)}]")
     from ..config import load_yaml
     from ..detect.config import is_detect_config
 
@@ -111,6 +117,16 @@ def _train_detector(config: Path, sets: list[str], resume: bool) -> None:
     val = f", held-out AP {res.val['AP']:.3f}, AP50 {res.val['AP50']:.3f}" if res.val and "AP" in res.val else ""
     console.print(f"detector: step {res.step}/{res.total_steps} ({'done' if res.finished else 'stopped'}){val} "
                   f"-> {cfg.out}", highlight=False)
+
+
+def _object_ids(text: str) -> str:
+    """``--objects 3,7`` as "3, 7"; ConfigError for anything but positive integers."""
+    from ..errors import ConfigError
+
+    parts = [p.strip() for p in text.split(",") if p.strip()]
+    if not parts or not all(p.isdigit() and int(p) > 0 for p in parts):
+        raise ConfigError(f"--objects takes object ids separated by commas, e.g. 3,7; got {text!r}")
+    return ", ".join(str(int(p)) for p in parts)
 
 
 @contextmanager

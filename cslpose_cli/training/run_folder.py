@@ -45,11 +45,12 @@ def read_run_info(run_dir: Path, schema: str, kind: str) -> dict:
     return info
 
 
-def _flat(d: dict, prefix: str = "") -> dict:
+def flat_keys(d: dict, prefix: str = "") -> dict:
+    """A nested config dict as {"section.key": value}."""
     out = {}
     for k, v in d.items():
         if isinstance(v, dict):
-            out.update(_flat(v, f"{prefix}{k}."))
+            out.update(flat_keys(v, f"{prefix}{k}."))
         else:
             out[f"{prefix}{k}"] = v
     return out
@@ -71,8 +72,8 @@ def check_resume_config(saved: dict, cfg, path: Path, resumable: set[str]) -> No
     """ConfigError unless the config ``cfg`` equals the run's ``saved`` one outside ``resumable`` keys.
     A key the saved config lacks (added by a later cslpose) counts with its default value, the
     behaviour the run was trained with."""
-    a, b = _flat(saved), _flat(to_dict(cfg))
-    a = {**{k: v for k, v in _flat(to_dict(type(cfg)())).items() if k not in a}, **a}
+    a, b = flat_keys(saved), flat_keys(to_dict(cfg))
+    a = {**{k: v for k, v in flat_keys(to_dict(type(cfg)())).items() if k not in a}, **a}
     diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k) and k not in resumable)
     if diff:
         raise ConfigError(f"the config differs from the run's saved config in {', '.join(diff)}; resume with "

@@ -1,5 +1,6 @@
 """scripts/ship_demo_run.py: pose runs of disjoint objects (trainings side by side) ship as one run that
-loads for inference; runs whose configs differ in more than their objects are refused."""
+loads for inference (joined as `cslpose merge` joins them); runs whose configs differ in more than
+their objects are refused."""
 
 from __future__ import annotations
 
@@ -9,6 +10,7 @@ import pytest
 import torch
 
 from cslpose_cli.config import load_train_config
+from cslpose_cli.errors import ConfigError
 from cslpose_cli.nn.run import load_run, read_checkpoint
 from cslpose_cli.nn.train import train
 from conftest import REPO
@@ -38,8 +40,8 @@ def test_runs_of_disjoint_objects_ship_as_one_run(rendered8, tmp_path):
     assert all(torch.allclose(v.float(), original[k].float(), rtol=1e-3, atol=1e-4) for k, v in ckpt["model"].items())
 
     other = _run(rendered8, tmp_path / "c", "data.objects=[4]", "train.lr=0.001")
-    with pytest.raises(SystemExit, match="differs from .* in more than data.objects"):
+    with pytest.raises(ConfigError, match="differs from the first run's config in train.lr"):
         ship_demo_run.ship([a, other], target=tmp_path / "refused")
-    with pytest.raises(SystemExit, match="the same network twice"):
+    with pytest.raises(ConfigError, match="object 1 is trained both here and in"):
         ship_demo_run.ship([a, a], target=tmp_path / "refused")
     assert not (tmp_path / "refused").exists()
