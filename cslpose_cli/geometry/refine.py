@@ -196,15 +196,19 @@ def icp(cloud: SurfaceCloud, R0: np.ndarray, t0: np.ndarray, x_cam: np.ndarray, 
             xo, ro, po, pm = x[ok], r[ok], p_o[ok], cloud.points[idx[ok]]
             n_cam = cloud.normals[idx[ok]] @ R.T
             wt = np.clip(1.0 - (ro / thr) ** 2, 0.0, None) ** 2  # Tukey's biweight
-            # r(xi) = r + [x x n, n] . xi for the left perturbation T <- Exp(xi) T (see module doc)
-            J = np.concatenate([np.cross(xo, n_cam), n_cam], axis=1)  # (M, 6)
+            # r(xi) = r + [(x - c) x n, n] . xi for the perturbation x <- Exp(omega) (x - c) + c + v
+            # about the centroid c of the observed points: rotation and translation then barely
+            # couple, and the damping below does not hold the translation back.
+            c = xo.mean(axis=0)
+            xc = xo - c
+            J = np.concatenate([np.cross(xc, n_cam), n_cam], axis=1)  # (M, 6)
             H = (J * wt[:, None]).T @ J
             g = J.T @ (wt * ro)
             if point_weight > 0:
                 # e = R (p_m - p_o) in the camera frame; de/dxi = [-[x]x, I]
                 e = (pm - po) @ R.T
                 w2 = point_weight ** 2 * wt
-                Jf = point_jacobian(xo).reshape(-1, 6)
+                Jf = point_jacobian(xc).reshape(-1, 6)
                 H += (Jf * np.repeat(w2, 3)[:, None]).T @ Jf
                 g += Jf.T @ (np.repeat(w2, 3) * e.reshape(-1))
             H += 1e-6 * np.trace(H) / 6 * np.eye(6)
@@ -213,7 +217,7 @@ def icp(cloud: SurfaceCloud, R0: np.ndarray, t0: np.ndarray, x_cam: np.ndarray, 
             except np.linalg.LinAlgError:
                 break
             dR = so3_exp(step[:3])
-            R, t = dR @ R, dR @ t + step[3:]
+            R, t = dR @ R, dR @ (t - c) + c + step[3:]
             its += 1
             if np.linalg.norm(step[:3]) < 1e-5 and np.linalg.norm(step[3:]) < 1e-3:
                 break

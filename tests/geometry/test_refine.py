@@ -61,16 +61,19 @@ def test_icp_recovers_a_known_offset(part, noise):
     R0, t0 = _offset()
     rot0, tr0 = _errors(R0, t0)
     assert rot0 > 4.9 and tr0 > 9.0
-    res = icp(cloud, R0, t0, _observed(depth), iterations=8)
+    res = icp(cloud, R0, t0, _observed(depth))  # the iterations infer runs
     rot, tr = _errors(res.R, res.t)
     # The largest displacement of a model point (what MSSD measures for a part without symmetry).
     worst = np.linalg.norm((cloud.points @ res.R.T + res.t) - (cloud.points @ R_GT.T + T_GT), axis=1).max()
+    # (Measured: 0.07 deg / 0.03 mm / 0.09 mm clean, 0.2-1.0 deg / 0.1-0.5 mm / 0.4-1.2 mm over five
+    # noise seeds; a Gauss-Newton step about the camera's origin, damped by the trace of its
+    # normal matrix, left 2.2 deg clean.)
     if noise == "none":
-        assert rot < 2.0 and tr < 1.0 and worst < 3.0, (rot, tr, worst)
+        assert rot < 0.3 and tr < 0.3 and worst < 0.5, (rot, tr, worst)
     else:
-        assert rot < 4.0 and tr < 3.0 and worst < 0.06 * cloud.diameter, (rot, tr, worst)
-    assert res.fit.inlier_fraction > max(0.85, res.fit_before.inlier_fraction + 0.3)
-    assert res.fit.rms_mm < (0.6 if noise == "none" else 1.5)
+        assert rot < 1.5 and tr < 1.0 and worst < 0.02 * cloud.diameter, (rot, tr, worst)
+    assert res.fit.inlier_fraction > max(0.9, res.fit_before.inlier_fraction + 0.3)
+    assert res.fit.rms_mm < (0.2 if noise == "none" else 1.2)
 
 
 def test_icp_refuses_depth_that_misses_the_model(part):
