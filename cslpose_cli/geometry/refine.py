@@ -171,7 +171,8 @@ def icp(cloud: SurfaceCloud, R0: np.ndarray, t0: np.ndarray, x_cam: np.ndarray, 
     the observed points of the instance (depth pixels back-projected) in the camera frame.
     Each stage matches every observed point to its nearest camera-facing model point within
     ``stage x diameter`` (farther ones, e.g. occluders and background, are outliers), and takes
-    Gauss-Newton steps on SE(3) of the Tukey-weighted point-to-plane residuals (plus
+    Gauss-Newton steps on SE(3), about the centroid of the matched points, of the Tukey-weighted
+    point-to-plane residuals (plus
     ``point_weight`` times the point-to-point residuals, which hold the tangential directions of flat
     and round parts). ``tol`` (mm, default 0.02 x diameter) is the inlier distance of the fits.
     At most ``max_points`` observed points are used (a fixed random subset). Raises GeometryError
