@@ -172,9 +172,8 @@ def icp(cloud: SurfaceCloud, R0: np.ndarray, t0: np.ndarray, x_cam: np.ndarray, 
     Each stage matches every observed point to its nearest camera-facing model point within
     ``stage x diameter`` (farther ones, e.g. occluders and background, are outliers), and takes
     Gauss-Newton steps on SE(3), about the centroid of the matched points, of the Tukey-weighted
-    point-to-plane residuals (plus
-    ``point_weight`` times the point-to-point residuals, which hold the tangential directions of flat
-    and round parts). ``tol`` (mm, default 0.02 x diameter) is the inlier distance of the fits.
+    point-to-plane residuals (plus ``point_weight`` times the point-to-point residuals, which hold
+    the tangential directions of flat and round parts). ``tol`` (mm, default 0.02 x diameter) is the inlier distance of the fits.
     At most ``max_points`` observed points are used (a fixed random subset). Raises GeometryError
     when fewer than ``min_points`` observed points match the start pose.
     """
@@ -206,7 +205,7 @@ def icp(cloud: SurfaceCloud, R0: np.ndarray, t0: np.ndarray, x_cam: np.ndarray, 
             H = (J * wt[:, None]).T @ J
             g = J.T @ (wt * ro)
             if point_weight > 0:
-                # e = R (p_m - p_o) in the camera frame; de/dxi = [-[x]x, I]
+                # e = R (p_m - p_o) in the camera frame; de/dxi = [-[x - c]x, I]
                 e = (pm - po) @ R.T
                 w2 = point_weight ** 2 * wt
                 Jf = point_jacobian(xc).reshape(-1, 6)
