@@ -18,6 +18,9 @@ Runnable in parts and resumable (every step is a kept `cslpose` command; trainin
         --work /tmp/many --out /tmp/many.md                               # a quick look that it runs
     .venv/bin/python benchmarks/many.py --report-only
 
+The report keeps the rows it already holds that a run does not measure again, so the grid can be
+filled over several machines (each with its own work folder).
+
 Two trainings run side by side (`--parallel 2`, one torch thread each) so that both modes of a
 budget get the same share of the machine.
 """
@@ -84,6 +87,17 @@ def collect(work: Path, grid) -> list[dict]:
     return rows
 
 
+def with_earlier_rows(report_json: Path, rows: list[dict]) -> list[dict]:
+    """``rows`` plus the rows of the report already written (cells measured on an earlier machine,
+    whose work folder is gone) that this run did not measure again: the grid fills up over sessions."""
+    def key(r):
+        return r["set"], r["mode"], float(r["total_minutes"]), r["input"]
+
+    new = {key(r) for r in rows}
+    old = json.loads(report_json.read_text()) if report_json.is_file() else []
+    return [r for r in old if key(r) not in new] + rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", type=Path, default=ROOT / "bench-many")
@@ -125,7 +139,7 @@ def main() -> None:
             for inp in inputs:
                 infer_and_score(run_dir(work, s, m, b), work / s / "data", work / s / "results" / f"{m}-{b:g}min-{inp}",
                                 f"{m.replace('-', '')}{b:g}min{inp}", inp, log)
-    rows = collect(work, grid)
+    rows = with_earlier_rows(args.out.with_suffix(".json"), collect(work, grid))
     head = ["parts", "set", "mode", "total minutes", "steps", "input", "AR", "AR discrete", "AR continuous",
             "held-out star / const"]
     table = [table_row(head), table_row(["---"] * len(head))]
