@@ -32,7 +32,7 @@ import json
 from pathlib import Path
 
 from sixdof import INPUTS, finished, infer_and_score, last_validation, prepare_data
-from toolbox import ROOT, cslpose_parallel, machine, report_commands, save_report, table_row
+from toolbox import ROOT, cslpose_parallel, machine, report_commands, save_report, table_row, with_earlier_rows
 
 MODES = {"shared": ["train.share_objects=true"], "per-object": ["train.share_objects=false"]}
 #: The seed of the random parts: the shipped trunk was pretrained on seed 100's parts.
@@ -87,17 +87,6 @@ def collect(work: Path, grid) -> list[dict]:
     return rows
 
 
-def with_earlier_rows(report_json: Path, rows: list[dict]) -> list[dict]:
-    """``rows`` plus the rows of the report already written (cells measured on an earlier machine,
-    whose work folder is gone) that this run did not measure again: the grid fills up over sessions."""
-    def key(r):
-        return r["set"], r["mode"], float(r["total_minutes"]), r["input"]
-
-    new = {key(r) for r in rows}
-    old = json.loads(report_json.read_text()) if report_json.is_file() else []
-    return [r for r in old if key(r) not in new] + rows
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--work", type=Path, default=ROOT / "bench-many")
@@ -139,7 +128,8 @@ def main() -> None:
             for inp in inputs:
                 infer_and_score(run_dir(work, s, m, b), work / s / "data", work / s / "results" / f"{m}-{b:g}min-{inp}",
                                 f"{m.replace('-', '')}{b:g}min{inp}", inp, log)
-    rows = with_earlier_rows(args.out.with_suffix(".json"), collect(work, grid))
+    rows = with_earlier_rows(args.out.with_suffix(".json"), collect(work, grid),
+                             ("set", "mode", "total_minutes", "input"))
     head = ["parts", "set", "mode", "total minutes", "steps", "input", "AR", "AR discrete", "AR continuous",
             "held-out star / const"]
     table = [table_row(head), table_row(["---"] * len(head))]

@@ -30,7 +30,8 @@ import json
 import os
 from pathlib import Path
 
-from toolbox import ROOT, cslpose, cslpose_parallel, machine, report_commands, save_report, table_row
+from toolbox import (ROOT, cslpose, cslpose_parallel, machine, report_commands, save_report, table_row,
+                     with_earlier_rows)
 
 METHODS = ("csl", "plain", "pmos", "imos")
 #: input -> (label, `cslpose infer` options). rgb and rgbd are the comparison as first measured (no
@@ -199,8 +200,8 @@ def collect(work: Path, runs) -> list[dict]:
 
 
 def write_report(args, work: Path, log: Path, runs) -> None:
-    rows = collect(work, runs)
     json_path = args.out.with_suffix(".json")
+    rows = with_earlier_rows(json_path, collect(work, runs), ("method", "input", "minutes"))
     head = ["method", "input", "minutes", "steps", "AR", "AR_VSD", "AR_MSSD", "AR_MSPD", "AR discrete",
             "AR continuous", "held-out coord / const", "held-out seg IoU"]
     table = [table_row(head), table_row(["---"] * len(head))]

@@ -138,6 +138,20 @@ def save_report(md: Path, lines: list[str], rows) -> None:
     write_text_atomic(md, "\n".join([*lines, ANALYSIS_MARK, kept_analysis(md)]))
 
 
+def with_earlier_rows(report_json: Path, rows: list[dict], key: tuple[str, ...]) -> list[dict]:
+    """``rows`` plus the rows of the report already written (cells measured on an earlier machine,
+    whose work folder is gone) whose ``key`` fields this run did not measure again, so that a grid
+    can be filled over several sessions and a ``--report-only`` without the work folder loses
+    nothing. (Rows of other settings written to the same report stay too: give other settings
+    another report.)"""
+    def k(r):
+        return tuple(float(r[f]) if isinstance(r.get(f), (int, float)) else r.get(f) for f in key)
+
+    new = {k(r) for r in rows}
+    old = json.loads(report_json.read_text(encoding="utf-8")) if report_json.is_file() else []
+    return [r for r in old if k(r) not in new] + rows
+
+
 def report_commands(report: Path, log: Path) -> list[str]:
     """The command lines of the previous report (runs made before this work folder) and then the
     logged ones that it does not list yet."""
