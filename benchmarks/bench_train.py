@@ -261,7 +261,7 @@ def peak_gflops(repeats: int = 20) -> dict:
 def child(config: str, sets: list[str], args, *, baseline: Path | None = None, extra: list[str] = ()) -> dict:
     """One measurement in a fresh process (``baseline``: with the package of that worktree)."""
     cmd = [sys.executable, __file__, "--json", "--config", config, "--data", args.data, "--images", str(args.images),
-           "--steps", str(args.steps), "--warmup", str(args.warmup), "--objects", args.objects, *extra,
+           "--steps", str(args.steps), "--warmup", str(args.warmup), *extra,
            *(x for kv in sets for x in ("--set", kv))]
     env = {**os.environ, "PYTHONPATH": str(baseline)} if baseline else None
     out = subprocess.run(cmd, check=True, capture_output=True, text=True, env=env).stdout.strip().splitlines()[-1]
@@ -336,9 +336,8 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=2, help="with --accounting: measurements per variant")
     ap.add_argument("--json", action="store_true", help=argparse.SUPPRESS)  # one measurement as JSON on stdout
     ap.add_argument("--account", action="store_true", help=argparse.SUPPRESS)  # with --json: FLOPs and breakdown
-    ap.add_argument("--out", default=None)
+    ap.add_argument("--out", default=str(RESULTS / "bench_train.json"))
     args = ap.parse_args()
-    args.out = args.out or str(RESULTS / "bench_train.json")
     if args.json:
         if args.account:
             print(json.dumps({**step_flops(args.config, args.overrides, args),

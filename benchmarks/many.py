@@ -28,10 +28,9 @@ budget get the same share of the machine.
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
-from sixdof import INPUTS, finished, infer_and_score, last_validation, prepare_data
+from sixdof import INPUTS, finished, infer_and_score, last_validation, prepare_data, score_fields
 from toolbox import ROOT, cslpose_parallel, machine, report_commands, save_report, table_row, with_earlier_rows
 
 MODES = {"shared": ["train.share_objects=true"], "per-object": ["train.share_objects=false"]}
@@ -73,16 +72,12 @@ def collect(work: Path, grid) -> list[dict]:
             continue
         val = last_validation(run) or {}
         for inp in INPUTS:
-            res = work / part_set / "results" / f"{mode}-{minutes:g}min-{inp}"
-            files = sorted(res.glob("*_scores_bop19.json")) if res.is_dir() else []
-            if not files:
+            scores = score_fields(work / part_set / "results" / f"{mode}-{minutes:g}min-{inp}")
+            if scores is None:
                 continue
-            s = json.loads(files[0].read_text())
-            cls = s.get("recall_per_symmetry_class", {})
             rows.append({"objects": n_objects, "set": part_set, "mode": mode, "total_minutes": minutes,
-                         "steps": val.get("steps"), "input": inp, "AR": round(s["bop19_average_recall"], 4),
-                         "AR_discrete": round(cls.get("discrete", {}).get("ar", float("nan")), 4),
-                         "AR_continuous": round(cls.get("continuous", {}).get("ar", float("nan")), 4),
+                         "steps": val.get("steps"), "input": inp,
+                         **{k: scores[k] for k in ("AR", "AR_discrete", "AR_continuous")},
                          "held_out_star_over_const": val.get("star_ratio")})
     return rows
 

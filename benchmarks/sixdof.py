@@ -172,6 +172,20 @@ def last_validation(run: Path) -> dict | None:
             **{k: round(sum(v[k] * v["instances"] for v in last) / n, 4) for k in sorted(keys)}}
 
 
+def score_fields(res: Path) -> dict | None:
+    """AR, its VSD / MSSD / MSPD parts and AR per symmetry class of the `cslpose eval` scores in
+    the folder ``res`` (None when it holds none)."""
+    files = sorted(res.glob("*_scores_bop19.json")) if res.is_dir() else []
+    if not files:
+        return None
+    s = json.loads(files[0].read_text())
+    cls = s.get("recall_per_symmetry_class", {})
+    return {"AR": round(s["bop19_average_recall"], 4), "AR_VSD": round(s["bop19_average_recall_vsd"], 4),
+            "AR_MSSD": round(s["bop19_average_recall_mssd"], 4), "AR_MSPD": round(s["bop19_average_recall_mspd"], 4),
+            "AR_discrete": round(cls.get("discrete", {}).get("ar", float("nan")), 4),
+            "AR_continuous": round(cls.get("continuous", {}).get("ar", float("nan")), 4)}
+
+
 def collect(work: Path, runs) -> list[dict]:
     """One record per (method, budget, input) that has scores."""
     out = []
@@ -181,19 +195,11 @@ def collect(work: Path, runs) -> list[dict]:
             continue
         val = last_validation(run) or {}
         for inp in INPUTS:
-            res = work / "results" / f"{m}-{b:g}min-{inp}"
-            files = list(res.glob("*_scores_bop19.json")) if res.is_dir() else []
-            if not files:
+            scores = score_fields(work / "results" / f"{m}-{b:g}min-{inp}")
+            if scores is None:
                 continue
-            s = json.loads(files[0].read_text())
-            cls = s.get("recall_per_symmetry_class", {})
             out.append({"method": m, "input": inp, "minutes": b, "steps": val.get("steps"),
-                        "train_minutes_measured": val.get("minutes"),
-                        "AR": round(s["bop19_average_recall"], 4), "AR_VSD": round(s["bop19_average_recall_vsd"], 4),
-                        "AR_MSSD": round(s["bop19_average_recall_mssd"], 4),
-                        "AR_MSPD": round(s["bop19_average_recall_mspd"], 4),
-                        "AR_discrete": round(cls.get("discrete", {}).get("ar", float("nan")), 4),
-                        "AR_continuous": round(cls.get("continuous", {}).get("ar", float("nan")), 4),
+                        "train_minutes_measured": val.get("minutes"), **scores,
                         "val_star_or_xyz_ratio": val.get("star_ratio", val.get("xyz_ratio")),
                         "val_seg_iou": val.get("seg_iou")})
     return out

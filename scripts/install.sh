@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Installs whatever is missing for cslpose on a fresh Debian machine, idempotently:
-#   1. Debian packages for headless OpenGL (EGL over Mesa llvmpipe, and OSMesa as a fallback);
+#   1. Debian packages for headless OpenGL (EGL over Mesa llvmpipe, and OSMesa as a fallback), and
+#      g++ (inductor's compiler for `train.compile: true` on a CPU);
 #   2. a virtual environment in $VENV (default .venv);
 #   3. torch: an already-installed torch is kept (a GPU user's build); otherwise torch==2.13.0
 #      (a CPU wheel on these machines; an unpinned torch would pull a multi-GB CUDA build);
@@ -11,13 +12,13 @@ cd "$(dirname "$0")/.."
 VENV="${VENV:-.venv}"
 PYTHON="${PYTHON:-python3}"
 
-debs="libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6"
+debs="libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6 g++"
 missing=""
 for d in $debs; do
   dpkg-query -W -f='${Status}' "$d" 2>/dev/null | grep -q "install ok installed" || missing="$missing $d"
 done
 if [ -n "$missing" ]; then
-  echo "[install] Debian packages for headless OpenGL:$missing"
+  echo "[install] Debian packages (headless OpenGL, C++ compiler):$missing"
   if [ "$(id -u)" = "0" ]; then
     apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $missing >/dev/null
   elif command -v sudo >/dev/null; then

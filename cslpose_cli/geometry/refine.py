@@ -173,9 +173,10 @@ def icp(cloud: SurfaceCloud, R0: np.ndarray, t0: np.ndarray, x_cam: np.ndarray, 
     ``stage x diameter`` (farther ones, e.g. occluders and background, are outliers), and takes
     Gauss-Newton steps on SE(3), about the centroid of the matched points, of the Tukey-weighted
     point-to-plane residuals (plus ``point_weight`` times the point-to-point residuals, which hold
-    the tangential directions of flat and round parts). ``tol`` (mm, default 0.02 x diameter) is the inlier distance of the fits.
-    At most ``max_points`` observed points are used (a fixed random subset). Raises GeometryError
-    when fewer than ``min_points`` observed points match the start pose.
+    the tangential directions of flat and round parts). ``tol`` (mm, default 0.02 x diameter) is
+    the inlier distance of the fits. At most ``max_points`` observed points are used (a fixed
+    random subset). Raises GeometryError when fewer than ``min_points`` observed points match the
+    start pose.
     """
     x = np.asarray(x_cam, dtype=np.float64).reshape(-1, 3)
     if len(x) > max_points:  # an even subset: the fit needs a few hundred points, not thousands

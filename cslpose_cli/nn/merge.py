@@ -139,7 +139,3 @@ def write_run(plan: MergePlan, out: str | Path, rewrite: Callable[[Path], dict] 
         raise
     return out
 
-
-def merge_runs(runs: list[str | Path], out: str | Path) -> Path:
-    """Join the finished pose runs ``runs`` (disjoint objects) into the new run folder ``out``."""
-    return write_run(plan_merge([Path(r) for r in runs]), out)
