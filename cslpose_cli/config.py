@@ -46,6 +46,9 @@ class DataConfig:
     models_info: str = _f("", help="models_info.json for the symmetries; empty = from the encoded maps' headers")
     image: Literal["auto", "rgb", "gray"] = _f("auto", help="image folder; auto = rgb/ if present else gray/")
     min_visib_fract: float = _f(0.1, lo=0.0, hi=1.0, help="instances with visib_fract above this are used")
+    negatives: float = _f(0.0, lo=0.0, hi=0.9, help="per-object networks: this fraction of the training crops are centred on "
+                          "other objects' instances, with an empty segmentation target (the network learns to leave a "
+                          "part that is not its own unsegmented); 0 = none")
     crops_per_instance: int = _f(1, lo=1, help="crops per instance per epoch (paper: 10)")
     crop_variants: int = _f(0, lo=0, help="fixed crops per instance, used in turn (0 = a fresh crop every time)")
     cache: bool = _f(False, help="cut the crop variants once into a memory-mapped cache on disk (needs crop_variants > 0)")
@@ -224,6 +227,9 @@ class TrainRunConfig:
         if self.data.cache and self.data.crop_variants == 0:
             raise ConfigError("data.cache needs data.crop_variants > 0 (the cache holds that many crops per instance)",
                               path=path)
+        if self.data.negatives > 0 and self.train.share_objects:
+            raise ConfigError("data.negatives is for one network per object (with train.share_objects every "
+                              "object's crops are already another slice's positives)", path=path)
         return self
 
 

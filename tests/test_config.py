@@ -39,6 +39,7 @@ def _write(tmp_path: Path, text: str) -> Path:
     ("train: 5\n", "train must be a mapping of keys to values, got int"),
     ("train:\n  lr: [1\n", "not valid YAML at line"),
     ("train:\n  unit: steps\n  pretrain: 1.5\n", "whole numbers of steps"),
+    ("data:\n  negatives: 0.2\ntrain:\n  share_objects: true\n", "data.negatives is for one network per object"),
 ])
 def test_bad_configs_name_the_key(tmp_path, text, message):
     path = _write(tmp_path, "data:\n  dataset: somewhere\n" + text if not text.startswith("data:") else text

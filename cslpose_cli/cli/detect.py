@@ -44,6 +44,14 @@ def detect_cmd(
     device: Optional[str] = typer.Option(None, "--device", help="torch device (default: cuda when present, else cpu)."),
     threads: int = typer.Option(0, "--threads", min=0, help="torch CPU threads (0 = torch's default)."),
     strict: bool = typer.Option(False, "--strict", help="Split mode: fail (exit 1) if any image is skipped."),
+    pose_model: Optional[Path] = typer.Option(None, "--pose-model", help="A pose run: merge the boxes across "
+                                              "categories and let its networks choose each box's category and "
+                                              "score (infer --categories pose; one image needs --K or --camera, and --models)."),
+    K_text: Optional[str] = typer.Option(None, "--K", help="With --pose-model: intrinsics fx,fy,cx,cy of the image."),
+    camera: Optional[Path] = typer.Option(None, "--camera", help="With --pose-model: camera.json of the image."),
+    use_depth: bool = typer.Option(False, "--use-depth", help="With --pose-model and --dataset: verify with depth."),
+    models: Optional[Path] = typer.Option(None, "--models", help="With --pose-model: the models folder for the "
+                                          "verification (default DATASET/models; needed for one image)."),
 ) -> None:
     """Detect the trained objects: boxes, scores and visible masks, as `infer --detections` reads them.
 
@@ -67,6 +75,13 @@ def detect_cmd(
     dets, skipped = run_detector(detector, image=image, dataset=dataset, split=split, threshold=threshold,
                                  top_k=top_k, objects=wanted, track=track)
     record_skipped(out, skipped, strict, warn)
+    if pose_model is not None:
+        from ..infer.categories import categorise_by_pose
+        from ..infer.run import RunHooks
+
+        dets = categorise_by_pose(dets, pose_model, image=image, K_text=K_text, camera=camera, dataset=dataset,
+                                  split=split, use_depth=use_depth, models=models, device=device, threads=threads or 1,
+                                  hooks=RunHooks(warn=warn, track=track))
     bop.write_detections(out, dets)
     images = len({(d.scene_id, d.im_id) for d in dets})
     console.print(f"{len(dets)} detections in {images} images -> {out}", highlight=False)

@@ -73,6 +73,12 @@ def infer_cmd(
     threads: int = typer.Option(1, "--threads", min=0, help="torch CPU threads (0 = torch's default)."),
     strict: bool = typer.Option(False, "--strict", help="Split mode: fail (exit 1, nothing written) when an image "
                                 "or depth cannot be used, instead of skipping it."),
+    categories: str = typer.Option("detector", "--categories", help="detector: each detection keeps its category. "
+                                   "pose: the boxes are merged across categories, and each takes the category (of "
+                                   "the --candidates the detector gave it) whose pose network's verified pose agrees "
+                                   "best with the image (for networks trained with data.negatives; docs/infer.md)."),
+    candidates: int = typer.Option(3, "--candidates", min=1, help="With --categories pose: the detector's best "
+                                   "categories of a box that are tried."),
 ) -> None:
     """Estimate 6-DoF poses from detections: crop, network, destar, RANSAC + weighted PnP, verified
     hypotheses; with depth also placement along the ray and ICP (docs/infer.md).
@@ -103,7 +109,7 @@ def infer_cmd(
                        targets=targets, use_depth=use_depth, from_maps=from_maps, shard=shard, save_maps=save_maps,
                        vis=vis, models=models, refine=refine, hypotheses=hypotheses, seg_threshold=seg_threshold,
                        score_mode=score_mode, use_uncertainty=not no_uncertainty, det_masks=det_masks, device=device,
-                       threads=threads, strict=strict)
+                       threads=threads, strict=strict, categories=categories, candidates=candidates)
     say = functools.partial(console.print, highlight=False)
     res = run_infer(opt, RunHooks(warn=warn, say=say, lock=hold_lock, track=track, image_bars=_image_bars))
     warn_skips([f"skipped scene {scene_id} image {im_id}: {reason}" for (scene_id, im_id), reason in res.bad_images],

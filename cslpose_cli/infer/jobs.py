@@ -60,6 +60,8 @@ class ImageJob:
     depth_scale: float
     detections: list[tuple[int, bop.Detection]]
     size: tuple[int, int] | None = None  # (W, H) the image must have (the dataset's camera.json), if known
+    #: --categories pose: per detection index, its candidate categories (obj_id, score), best first
+    candidates: dict[int, list[tuple[int, float]]] | None = None
 
 
 def read_job_images(job: ImageJob) -> tuple[np.ndarray, np.ndarray | None]:

@@ -5,6 +5,7 @@
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Callable, Iterator
 
@@ -17,6 +18,7 @@ from ..geometry.refine import SurfaceCloud
 from .decode import InferConfig, decode_instance, sample_depth, sample_mask
 from .jobs import ImageJob, SplitCameras, check_detection, detector_time, find_map_files, read_job_images, shard_keys
 from .predictor import NetworkPredictor, crop_detection
+from .categories import candidate_detections, choose
 from .results import Estimate, Skip, make_estimate
 
 
@@ -39,9 +41,10 @@ def infer_image(job: ImageJob, predictor: NetworkPredictor, cfg: InferConfig, *,
     H, W = gray.shape
     estimates, skips = [], []
     usable = []
+    candidates = job.candidates or {}
     for k, det in job.detections:
         reason = check_detection(det, W, H)
-        if reason is None and det.obj_id not in predictor.obj_ids:
+        if reason is None and det.obj_id not in predictor.obj_ids and not candidates.get(k):
             reason = f"object {det.obj_id} has no network (objects: {predictor.obj_ids})"
         if reason:
             skips.append(Skip(job.scene_id, job.im_id, det.obj_id, k, reason))
@@ -51,35 +54,63 @@ def infer_image(job: ImageJob, predictor: NetworkPredictor, cfg: InferConfig, *,
         batch = usable[b:b + cfg.batch_size]
         t0 = time.perf_counter()
         crops = [crop_detection(gray, det, predictor.input_size, predictor.output_size) for _, det in batch]
+        # Every candidate category of a box (one without candidates: its own) on the box's crop.
+        pairs = [(j, cand) for j, (k, det) in enumerate(batch) for cand in candidate_detections(det, candidates.get(k))]
         t1 = time.perf_counter()
-        outs = predictor.predict(np.stack([c[0] for c in crops]), [det.obj_id for _, det in batch])
+        outs = predictor.predict(np.stack([crops[j][0] for j, _ in pairs]), [cand.obj_id for _, cand in pairs])
         t2 = time.perf_counter()
-        for (k, det), (_, uv, a), out in zip(batch, crops, outs):
-            spec = predictor.symmetry(det.obj_id)
-            mask = out["seg"][0] > cfg.seg_threshold
-            coords = np.moveaxis(out["star" if "star" in out else "xyz"], 0, -1)
-            dash = np.moveaxis(out["dash"], 0, -1) if "dash" in out else None
-            Wm = np.moveaxis(out["w"], 0, -1).reshape(*mask.shape, 2, 2)
-            info = np.einsum("...ki,...kj->...ij", Wm, Wm) + 1e-6 * np.eye(2)
-            d = sample_depth(depth, uv) if depth is not None else None
-            dinfo = out["depth_w"][0] ** 2 + 1e-6 if "depth_w" in out else None
-            if save_maps is not None:
-                save_maps(k, det, out, uv)
+        decoded: dict[int, list] = {}
+        for (j, cand), out in zip(pairs, outs):
+            k, det = batch[j]
+            _, uv, a = crops[j]
             try:
-                if det.segmentation is not None and cfg.use_det_masks:
-                    mask &= sample_mask(bop.decode_rle(det.segmentation, (H, W)), uv)
-                dec = decode_instance(coords, dash, mask, uv, job.K, spec, cfg, info=info, depth=d,
-                                      depth_info=dinfo, pixel_size=a, cloud=(clouds or {}).get(det.obj_id))
+                dec = _decode(out, det, uv, a, job, predictor.symmetry(cand.obj_id), cfg, depth, H, W,
+                              (clouds or {}).get(cand.obj_id))
             except GeometryError as err:
-                skips.append(Skip(job.scene_id, job.im_id, det.obj_id, k, str(err)))
+                dec = str(err)
+            decoded.setdefault(j, []).append((cand, dec, out))
+        for j, options in decoded.items():
+            k, det = batch[j]
+            n = len(options)
+            tm = {"crop": (t1 - t0) / len(batch), "network": n * (t2 - t1) / len(pairs)}
+            for _, dec, _ in options:
+                if not isinstance(dec, str):
+                    for stage, v in dec.timings.items():
+                        tm[stage] = tm.get(stage, 0.0) + v
+            best = choose([(c, None if isinstance(dec, str) else dec) for c, dec, _ in options])
+            cand, dec, out = options[max(best, 0)]
+            if save_maps is not None:  # the chosen candidate's maps (the first's when none has a pose)
+                save_maps(k, replace(det, obj_id=cand.obj_id), out, crops[j][1])
+            if best < 0:
+                skips.append(Skip(job.scene_id, job.im_id, det.obj_id, k, options[0][1]))
                 continue
-            tm = {"crop": (t1 - t0) / len(batch), "network": (t2 - t1) / len(batch), **dec.timings}
-            estimates.append(make_estimate(job.scene_id, job.im_id, det.obj_id, k, det.score, dec, cfg, tm))
+            est = make_estimate(job.scene_id, job.im_id, cand.obj_id, k, cand.score, dec, cfg, tm)
+            if k in candidates:
+                est.category = {"detector": det.obj_id, "candidates": [
+                    [c.obj_id, round(c.score, 4), None if isinstance(d, str) or d.agreement is None else
+                     round(d.agreement, 4)] for c, d, _ in options]}
+            estimates.append(est)
     elapsed = time.perf_counter() - t_start
     total = elapsed + detector_time(job.detections)
     for e in estimates:
         e.time = total
     return estimates, skips
+
+
+def _decode(out: dict, det: bop.Detection, uv: np.ndarray, a: float, job: ImageJob, spec, cfg: InferConfig,
+            depth: np.ndarray | None, H: int, W: int, cloud: SurfaceCloud | None):
+    """One network output on a detection's crop -> :class:`Decoded` (GeometryError when no pose)."""
+    mask = out["seg"][0] > cfg.seg_threshold
+    coords = np.moveaxis(out["star" if "star" in out else "xyz"], 0, -1)
+    dash = np.moveaxis(out["dash"], 0, -1) if "dash" in out else None
+    Wm = np.moveaxis(out["w"], 0, -1).reshape(*mask.shape, 2, 2)
+    info = np.einsum("...ki,...kj->...ij", Wm, Wm) + 1e-6 * np.eye(2)
+    d = sample_depth(depth, uv) if depth is not None else None
+    dinfo = out["depth_w"][0] ** 2 + 1e-6 if "depth_w" in out else None
+    if det.segmentation is not None and cfg.use_det_masks:
+        mask &= sample_mask(bop.decode_rle(det.segmentation, (H, W)), uv)
+    return decode_instance(coords, dash, mask, uv, job.K, spec, cfg, info=info, depth=d, depth_info=dinfo,
+                           pixel_size=a, cloud=cloud)
 
 
 def infer_from_maps(maps_dir: Path, dataset: Path, split: str, cfg: InferConfig, *, use_depth: bool = False,

@@ -52,7 +52,7 @@ def estimate_from_dict(d: dict) -> Estimate:
     return Estimate(int(d["scene_id"]), int(d["im_id"]), int(d["obj_id"]), int(d["det_index"]), float(d["score"]),
                     np.asarray(d["R"], dtype=np.float64).reshape(3, 3), np.asarray(d["t"], dtype=np.float64),
                     np.asarray(d["cov"], dtype=np.float64), int(d["n_points"]), int(d["n_inliers"]), float(d["time"]),
-                    {k: v / 1e3 for k, v in d.get("timings_ms", {}).items()}, d.get("refine", {}))
+                    {k: v / 1e3 for k, v in d.get("timings_ms", {}).items()}, d.get("refine", {}), d.get("category"))
 
 
 def skip_from_dict(d: dict) -> Skip:

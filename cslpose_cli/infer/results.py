@@ -35,6 +35,7 @@ class Estimate:
     time: float = -1.0
     timings: dict = field(default_factory=dict)
     refine: dict = field(default_factory=dict)
+    category: dict | None = None  # --categories pose: {"detector": obj_id, "candidates": [[obj_id, score, agreement]]}
 
     def as_dict(self) -> dict:
         return {"scene_id": self.scene_id, "im_id": self.im_id, "obj_id": self.obj_id, "det_index": self.det_index,
@@ -42,7 +43,8 @@ class Estimate:
                 "t": [float(x) for x in self.t], "cov": [[float(x) for x in row] for row in self.cov],
                 "n_points": self.n_points, "n_inliers": self.n_inliers, "time": float(self.time),
                 "timings_ms": {k: round(1e3 * v, 3) for k, v in self.timings.items()},
-                **({"refine": self.refine} if self.refine else {})}
+                **({"refine": self.refine} if self.refine else {}),
+                **({"category": self.category} if self.category else {})}
 
 
 @dataclass

@@ -22,7 +22,8 @@ from typing import Callable, ContextManager, Iterable, Iterator, Optional, Proto
 import numpy as np
 
 from .. import bop
-from ..errors import FormatError
+from ..errors import ConfigError, FormatError
+from .categories import CATEGORY_MODES, merge_categories
 from .decode import InferConfig, refinement_plan
 from .jobs import CROWDED_IMAGE, ImageJob, SplitCameras, check_camera, split_jobs, top_detections
 from .pipeline import infer_from_maps, infer_image
@@ -36,7 +37,9 @@ class InferOptions:
 
     image, detections, detector, model, onnx, camera, depth, dataset, targets, from_maps, models:
     paths; K_text: "fx,fy,cx,cy"; shard: "K/N"; det_threshold, seg_threshold in [0, 1];
-    depth_scale: mm per depth PNG unit; refine, hypotheses: see ``decode.refinement_plan``.
+    depth_scale: mm per depth PNG unit; refine, hypotheses: see ``decode.refinement_plan``;
+    categories: one of ``categories.CATEGORY_MODES`` ("pose": each box's category is chosen by the
+    pose networks among its ``candidates`` best, :mod:`.categories`).
     """
 
     out: Path = Path("cslpose-out")
@@ -70,6 +73,8 @@ class InferOptions:
     device: Optional[str] = None
     threads: int = 1
     strict: bool = False
+    categories: str = "detector"
+    candidates: int = 3
 
 
 class ImageBars(Protocol):
@@ -144,6 +149,11 @@ def run_infer(opt: InferOptions, hooks: RunHooks | None = None) -> InferResult:
                                                 models_dir)
     if why:
         hooks.warn(why)
+    if opt.categories not in CATEGORY_MODES:
+        raise ConfigError(f"--categories must be one of {', '.join(CATEGORY_MODES)}, got {opt.categories!r}")
+    if opt.categories == "pose" and (k == 1 or clouds is None or opt.from_maps is not None):
+        raise ConfigError("--categories pose verifies each candidate's pose against the image: it needs the "
+                          "network (not --from-maps), the objects' models (--models DIR) and --hypotheses > 1")
     cfg = InferConfig(seg_threshold=opt.seg_threshold, score_mode=opt.score_mode,
                            use_uncertainty=opt.use_uncertainty, use_det_masks=opt.det_masks, refine=mode, hypotheses=k)
     shard = parse_shard(opt.shard) if opt.shard else None
@@ -166,6 +176,10 @@ def run_infer(opt: InferOptions, hooks: RunHooks | None = None) -> InferResult:
         hooks.lock(outputs.lock, "these results")  # before the network loads: a second process stops at once
         if predictor is None:  # after the cheap checks
             predictor = _predictor(opt)
+        if opt.categories == "pose":
+            for job in jobs:
+                job.detections, job.candidates = merge_categories(job.detections, set(predictor.obj_ids),
+                                                                  top=opt.candidates)
         maps = maps_writer(outputs.maps, predictor) if opt.save_maps else None
         if opt.dataset is not None:  # a split: finished images go to a progress file, a rerun continues
             progress, results = _split_results(opt, cfg, shard, outputs, jobs, predictor, maps, clouds, hooks)
@@ -257,7 +271,7 @@ def _split_results(opt: InferOptions, cfg: InferConfig, shard, outputs: InferOut
 
     key = fingerprint(opt.detections, opt.detector, opt.det_threshold, opt.model, opt.onnx,
                       str(opt.dataset.resolve()), opt.split, opt.targets, opt.use_depth, shard, cfg, opt.save_maps,
-                      opt.max_detections)
+                      opt.max_detections, *((opt.categories, opt.candidates) if opt.categories != "detector" else ()))
     progress = ProgressLog(outputs.progress, key)
     if progress.restarted:
         hooks.warn(f"{progress.path}: from a run with other inputs; starting afresh")

@@ -49,6 +49,8 @@ NORM_MEAN, NORM_STD = 127.5, 64.0
 GRAY_WEIGHTS = np.array([0.299, 0.587, 0.114], dtype=np.float32)
 #: Stream key of the crop-geometry generator of fixed variants (see the module docstring).
 GEOMETRY = 104729
+#: Stream key of the choice of negative instances (:func:`choose_negatives`).
+NEGATIVES = 130363
 
 
 @dataclass(frozen=True)
@@ -295,6 +297,18 @@ def coord_scales(instances: list[Instance], specs: dict[int, SymmetrySpec], meth
     return {o: float(math.ceil(v)) for o, v in out.items()}
 
 
+def choose_negatives(own: list[Instance], others: list[Instance], fraction: float, seed: int) -> list[Instance]:
+    """Instances of other objects for a per-object network's crops (``data.negatives``): about
+    ``fraction`` of the positives + negatives, drawn without replacement (all of ``others`` when
+    there are fewer), seeded by ``seed`` and the network's object so that a resumed run draws the
+    same, returned in index order."""
+    if fraction <= 0 or not own or not others:
+        return []
+    k = min(len(others), int(round(len(own) * fraction / (1.0 - fraction))))
+    rng = np.random.default_rng([int(seed), NEGATIVES, own[0].obj_id])
+    return [others[i] for i in sorted(rng.choice(len(others), size=k, replace=False))]
+
+
 # ------------------------------------------------------------------------------------------------
 # The dataset
 
@@ -360,11 +374,22 @@ class CropDataset(torch.utils.data.Dataset):
     K (3, 3), R_m2c (3, 3), t_m2c (3,) float32; obj_index int64 (position in ``obj_ids``).
 
     cache: a :class:`.cache.CropCache` of these instances' crop variants (then no image is read).
+    negatives: instances of other objects (:func:`choose_negatives`; ``obj_ids`` is then one object),
+    sampled as the others: the crop is centred on the negative's box, its targets (mask, maps, pose)
+    are those of the network's own object's instance in the same image where one is among
+    ``instances`` (its pixels in that crop, often none), else empty (mask and maps 0); obj_index 0.
     """
 
     def __init__(self, instances: list[Instance], obj_ids: list[int], specs: dict[int, SymmetrySpec], method: str,
                  data: DataConfig, crop: CropConfig, aug: AugmentConfig, seed: int, train: bool = True,
-                 cache=None):
+                 cache=None, negatives: list[Instance] = ()):
+        if negatives and len(obj_ids) != 1:
+            raise ValueError("negatives are for a network of one object")
+        self.positives = len(instances)
+        own = {(i.scene_id, i.im_id): i for i in instances}
+        #: Per instance, the one whose maps its crops show (None: an empty target).
+        self.shown: list[Instance | None] = list(instances) + [own.get((n.scene_id, n.im_id)) for n in negatives]
+        instances = list(instances) + list(negatives)
         self.instances = instances
         self.obj_index = {o: k for k, o in enumerate(obj_ids)}
         self.specs = specs
@@ -404,9 +429,15 @@ class CropDataset(torch.utils.data.Dataset):
 
     def raw_variants(self, idx: int) -> list[dict[str, np.ndarray]]:
         """All V raw crops of instance ``idx`` (what the cache stores)."""
-        inst = self.instances[idx]
-        geometry = [self.variant_geometry(idx, v) for v in range(max(self.variants, 1))]
-        return cut_crops(inst, geometry, self.method, self.specs[inst.obj_id], self.crop.input_size, self.gray)
+        return self._cut(idx, [self.variant_geometry(idx, v) for v in range(max(self.variants, 1))])
+
+    def _cut(self, idx: int, geometry: list[tuple[np.ndarray, float]]) -> list[dict[str, np.ndarray]]:
+        """Raw crops of instance ``idx`` at ``geometry``, with the targets of ``shown[idx]``."""
+        shown = self.shown[idx] or self.instances[idx]
+        raws = cut_crops(shown, geometry, self.method, self.specs[shown.obj_id], self.crop.input_size, self.gray)
+        if self.shown[idx] is None:  # no pixel of the network's object in this image
+            raws = [{**r, **{k: np.zeros_like(r[k]) for k in ("mask", "xyz", "star", "dash") if k in r}} for r in raws]
+        return raws
 
     def __getitem__(self, pos: int) -> dict[str, torch.Tensor]:
         return {k: v[0] for k, v in self.batch([pos]).items()}
@@ -426,7 +457,7 @@ class CropDataset(torch.utils.data.Dataset):
             geometry = crop_box(inst, self.crop)
             if self.train:
                 geometry = jitter_crop(*geometry, self.crop, rng)
-        return cut_crops(inst, [geometry], self.method, self.specs[inst.obj_id], self.crop.input_size, self.gray)[0]
+        return self._cut(idx, [geometry])[0]
 
     def batch(self, positions: list[int]) -> dict[str, torch.Tensor]:
         """The samples of stream positions ``positions``, stacked: every entry of the class
@@ -435,7 +466,7 @@ class CropDataset(torch.utils.data.Dataset):
         rngs = [np.random.default_rng([self.seed, int(p)]) for p in positions]
         draws = [self.draw_at(p) for p in positions]
         raws = [self._raw(idx, d, rng) for (idx, d), rng in zip(draws, rngs)]
-        insts = [self.instances[idx] for idx, _ in draws]
+        insts = [self.shown[idx] or self.instances[idx] for idx, _ in draws]  # whose pose the targets are
         stack = lambda key: np.stack([r[key] for r in raws])  # noqa: E731
         x = stack("image").astype(np.float32)
         color = x.ndim == 4
@@ -451,7 +482,7 @@ class CropDataset(torch.utils.data.Dataset):
             "K": f32(np.stack([i.K for i in insts])),
             "R_m2c": f32(np.stack([i.R_m2c for i in insts])),
             "t_m2c": f32(np.stack([i.t_m2c for i in insts])),
-            "obj_index": torch.tensor([self.obj_index[i.obj_id] for i in insts], dtype=torch.long),
+            "obj_index": torch.tensor([self.obj_index.get(i.obj_id, 0) for i in insts], dtype=torch.long),
         }
         if self.method == "csl":
             out["star"] = _chw(stack("star"))

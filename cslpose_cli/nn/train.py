@@ -37,7 +37,7 @@ from ..training.metrics import Panel, plot_curves
 from ..training.run_folder import RESUMABLE_CHANGES as ENGINE_RESUMABLE
 from ..training.run_folder import RunFolder
 from .cache import open_or_build
-from .data import CropDataset, coord_scales, index_instances, object_symmetries
+from .data import CropDataset, choose_negatives, coord_scales, index_instances, object_symmetries
 from .losses import SymmetryTable, compute_losses
 from .model import CslNet, build_model
 from .run import CHECKPOINT_KEYS, CHECKPOINT_SCHEMA, RUN_SCHEMA, network_name, spec_to_dict
@@ -116,7 +116,9 @@ def _train_all(cfg: TrainRunConfig, dist: Dist, resume: bool, progress: Progress
     results = []
     for index, (name, group) in enumerate(zip(names, groups)):
         insts = [i for i in instances if i.obj_id in set(group)]
-        task = PoseTask(cfg, dist.device, name, group, insts, specs, scales, validate, trunk)
+        negatives = choose_negatives(insts, [i for i in instances if i.obj_id not in set(group)],
+                                     cfg.data.negatives, cfg.train.seed)
+        task = PoseTask(cfg, dist.device, name, group, insts, specs, scales, validate, trunk, negatives)
         engine = Engine(task, dist, precision=precision, index=index, count=len(groups), progress=progress)
         done = engine.run(resume, folder.budget(name), lambda b, n=name: folder.record_budget(n, b))
         results.append(TrainedNetwork(name, group, task.model, done.step, done.total_steps, done.finished, done.val))
@@ -130,7 +132,7 @@ class PoseTask(Task):
     checkpoint_required = CHECKPOINT_KEYS
 
     def __init__(self, cfg: TrainRunConfig, device: torch.device, name: str, obj_ids: list[int], instances, specs,
-                 scales, validate: Validate | None, trunk: Trunk | None = None):
+                 scales, validate: Validate | None, trunk: Trunk | None = None, negatives=()):
         self.cfg, self.device, self.name, self.obj_ids = cfg, device, name, obj_ids
         self.specs, self.scales = specs, scales
         self.validator = validate
@@ -140,7 +142,8 @@ class PoseTask(Task):
         if trunk is not None:
             trunk.apply(model)  # encoder, decoder(s), context; the output layers stay fresh
         self.model = model.to(device).to(memory_format=torch.channels_last)
-        self.ds = CropDataset(instances, obj_ids, specs, self.method, cfg.data, cfg.crop, cfg.augment, cfg.train.seed)
+        self.ds = CropDataset(instances, obj_ids, specs, self.method, cfg.data, cfg.crop, cfg.augment, cfg.train.seed,
+                              negatives=negatives)
         self.table = SymmetryTable.build([specs[o] for o in obj_ids], cfg.train.continuous_samples).to(device)
         self.coord_heads = ["seg", "star", "dash"] if self.method == "csl" else ["seg", "xyz"]
 

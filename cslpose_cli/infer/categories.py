@@ -1,0 +1,113 @@
+"""Category by the pose networks (``infer --categories pose``).
+
+A detector of grey, textureless parts finds the boxes well but often names the wrong part
+(docs/results/detect.md). Here its boxes are merged across categories (:func:`merge_categories`:
+class-agnostic, the best-scoring box of each group of boxes that overlap by IoU >= ``iou``), and
+each merged box keeps the few categories the detector gave its group, best first. ``infer`` runs
+every candidate's pose network on the box's crop and verifies each pose against the image
+(:func:`geometry.refine.agreement`); :func:`choose` keeps the candidate whose verified pose agrees
+best, and that candidate's category, pose and score become the box's estimate. A network trained
+with ``data.negatives`` leaves another part unsegmented, so its pose of a wrong part fails or
+agrees poorly.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+from .. import bop
+
+#: ``--categories`` modes: the detector's category per box, or the pose networks' choice.
+CATEGORY_MODES = ("detector", "pose")
+
+
+def box_iou(a: tuple[float, float, float, float], b: tuple[float, float, float, float]) -> float:
+    """IoU of two boxes [x, y, w, h] (pixels)."""
+    iw = min(a[0] + a[2], b[0] + b[2]) - max(a[0], b[0])
+    ih = min(a[1] + a[3], b[1] + b[3]) - max(a[1], b[1])
+    inter = max(iw, 0.0) * max(ih, 0.0)
+    union = a[2] * a[3] + b[2] * b[3] - inter
+    return inter / union if union > 0 else 0.0
+
+
+def merge_categories(detections: list[tuple[int, bop.Detection]], served: set[int], *, iou: float = 0.5,
+                     top: int = 3) -> tuple[list[tuple[int, bop.Detection]], dict[int, list[tuple[int, float]]]]:
+    """Class-agnostic merging of one image's detections (index in the file, detection).
+
+    Best score first, a detection joins the first kept box of its image that it overlaps by IoU >=
+    ``iou``, else it is kept as a new box. Returns the kept boxes (in file order) and, per kept
+    box's index, its candidates: (obj_id, the best score of that category in its group) for at most
+    ``top`` categories among ``served``, best first. A kept box none of whose categories is served
+    keeps no candidates (``infer`` then skips it as before)."""
+    order = sorted(range(len(detections)), key=lambda i: -detections[i][1].score)
+    kept: list[int] = []
+    groups: dict[int, dict[int, float]] = {}
+    for i in order:
+        det = detections[i][1]
+        home = next((j for j in kept if detections[j][1].scene_id == det.scene_id and detections[j][1].im_id ==
+                     det.im_id and box_iou(detections[j][1].bbox, det.bbox) >= iou), None)
+        if home is None:
+            kept.append(i)
+            home = i
+        if det.obj_id in served:
+            groups.setdefault(home, {}).setdefault(det.obj_id, det.score)  # best first: the first is the best
+    boxes = [detections[i] for i in sorted(kept)]
+    candidates = {detections[i][0]: sorted(groups[i].items(), key=lambda c: -c[1])[:top] for i in kept if i in groups}
+    return boxes, candidates
+
+
+def candidate_detections(det: bop.Detection, candidates: list[tuple[int, float]] | None) -> list[bop.Detection]:
+    """The detection once per candidate category (its box, the candidate's category and score);
+    the detection itself when it has none."""
+    if not candidates:
+        return [det]
+    return [replace(det, obj_id=obj_id, score=score) for obj_id, score in candidates]
+
+
+def choose(options: list[tuple[bop.Detection, object]]) -> int:
+    """Index of the candidate to keep among (detection, :class:`decode.Decoded` or None): the
+    highest detection score times the verified pose's agreement (1 when unverified), the
+    detector's order on ties; -1 when no candidate has a pose."""
+    best, best_key = -1, float("-inf")
+    for i, (det, dec) in enumerate(options):
+        if dec is None:
+            continue
+        key = det.score * (dec.agreement if dec.agreement is not None else 1.0)
+        if key > best_key:
+            best, best_key = i, key
+    return best
+
+
+def detections_by_pose(detections: list[bop.Detection], estimates: list[dict]) -> list[bop.Detection]:
+    """``cslpose detect --pose-model``: the merged boxes as detections, from the estimates of an
+    ``infer --categories pose`` run on ``detections`` (poses.json dicts): each estimate's box (its
+    ``det_index``), with the chosen category, the estimate's score (detection score x agreement) and
+    time. A box for which no candidate gave a pose is left out."""
+    out = []
+    for e in estimates:
+        det = detections[e["det_index"]]
+        out.append(replace(det, obj_id=int(e["obj_id"]), score=float(e["score"]), time=float(e["time"])))
+    return sorted(out, key=lambda d: (d.scene_id, d.im_id, -d.score))
+
+
+def categorise_by_pose(detections: list[bop.Detection], pose_model, *, image=None, K_text: str | None = None,
+                       camera=None, dataset=None, split: str = "test", use_depth: bool = False, models=None,
+                       candidates: int = 3, device: str | None = None, threads: int = 1,
+                       hooks=None) -> list[bop.Detection]:
+    """Run ``infer --categories pose`` with the pose run ``pose_model`` on ``detections`` (of one
+    image with its camera, or of a split) in a temporary folder; returns :func:`detections_by_pose`."""
+    import json
+    import tempfile
+    from pathlib import Path
+
+    from .run import InferOptions, run_infer
+
+    with tempfile.TemporaryDirectory(prefix="cslpose-categories-") as tmp:
+        raw = Path(tmp) / "detections.json"
+        bop.write_detections(raw, detections)
+        opt = InferOptions(out=Path(tmp), name="categories", image=image, detections=raw, model=pose_model,
+                           camera=camera, K_text=K_text, dataset=dataset, split=split, use_depth=use_depth,
+                           models=models, categories="pose", candidates=candidates, device=device, threads=threads)
+        res = run_infer(opt, hooks)
+        estimates = json.loads(res.outputs.poses.read_text())["estimates"]
+    return detections_by_pose(detections, estimates)

@@ -1,0 +1,108 @@
+"""Category by the pose networks (``infer --categories pose``): boxes merged across categories, each
+box taking the candidate whose pose network's verified pose agrees best with the image."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from cslpose_cli import bop
+from cslpose_cli.infer.categories import box_iou, merge_categories
+from conftest import REPO, run_cli
+
+SHIPPED = REPO / "cslpose_cli" / "data" / "demo-run"
+
+
+def _det(im_id, obj_id, score, box):
+    return bop.Detection(0, im_id, obj_id, score, box)
+
+
+def test_boxes_merge_across_categories_with_their_best_candidates():
+    dets = list(enumerate([
+        _det(0, 1, 0.4, (10, 10, 50, 50)),
+        _det(0, 2, 0.9, (12, 11, 50, 48)),    # the same part, another category: leads the group
+        _det(0, 2, 0.3, (10, 10, 52, 50)),    # category 2 again, lower: the group keeps 0.9
+        _det(0, 3, 0.6, (200, 10, 40, 40)),   # elsewhere: its own box
+        _det(1, 1, 0.5, (11, 10, 50, 50)),    # another image: its own box
+        _det(0, 7, 0.8, (11, 10, 50, 50)),    # a category no network serves: not a candidate
+        _det(0, 4, 0.2, (10, 10, 50, 50)),
+    ]))
+    assert box_iou((0, 0, 10, 10), (5, 0, 10, 10)) == 50 / 150
+    boxes, cands = merge_categories(dets, {1, 2, 3, 4}, top=2)
+    assert [k for k, _ in boxes] == [1, 3, 4]
+    assert cands == {1: [(2, 0.9), (1, 0.4)], 3: [(3, 0.6)], 4: [(1, 0.5)]}
+    boxes, cands = merge_categories(dets, {1, 2, 3, 4}, top=3)
+    assert cands[1] == [(2, 0.9), (1, 0.4), (4, 0.2)]
+    # Boxes overlapping less than the threshold stay apart; a box of no served category keeps none.
+    boxes, cands = merge_categories(list(enumerate([_det(0, 7, 0.9, (0, 0, 10, 10)), _det(0, 1, 0.5, (6, 0, 10, 10))])),
+                                    {1})
+    assert [k for k, _ in boxes] == [0, 1] and cands == {1: [(1, 0.5)]}
+
+
+@pytest.fixture(scope="module")
+def uncluttered(tmp_path_factory):
+    """7 images of 400 x 300, one built-in part each, rendered by the real commands."""
+    data = tmp_path_factory.mktemp("categories") / "data"
+    run_cli("models", "builtin", data, check=True)
+    run_cli("render-gt", data / "models", "--out", data, "--split", "test", "-n", "7", "--size", "400x300",
+            "--distance", "450-650", "--objects-per-image", "1", "--seed", "11", "-j", "1", check=True)
+    return data
+
+
+def test_pose_networks_correct_a_wrong_category(uncluttered, tmp_path, cli):
+    """The shipped networks on two uncluttered parts whose detector named them wrongly with a higher
+    score: with --categories pose each box gets its right category and one pose; by the detector's
+    categories both candidates are estimated."""
+    data = uncluttered
+    cli("gt-detections", data, "--split", "test", "--out", tmp_path / "gt.json", check=True)
+    gt = [d for d in json.loads((tmp_path / "gt.json").read_text()) if d["image_id"] in (0, 6)]
+    assert [d["category_id"] for d in gt] == [1, 2]
+    dets = [e for d in gt for e in ({**d, "category_id": d["category_id"] % 6 + 1, "score": 0.55}, {**d, "score": 0.5})]
+    (tmp_path / "dets.json").write_text(json.dumps(dets))
+    common = ("infer", "--dataset", data, "--split", "test", "--detections", tmp_path / "dets.json",
+              "--model", SHIPPED, "--name", "t")
+    cli(*common, "--categories", "pose", "--out", tmp_path / "pose", check=True)
+    poses = json.loads((tmp_path / "pose" / "t_data-test.poses.json").read_text())["estimates"]
+    assert [(e["im_id"], e["obj_id"]) for e in poses] == [(0, 1), (6, 2)]
+    for e in poses:
+        (wrong, s_wrong, a_wrong), (right, s_right, a_right) = e["category"]["candidates"]
+        assert e["category"]["detector"] == wrong != right == e["obj_id"] and s_wrong > s_right
+        assert a_right > a_wrong and abs(e["score"] - s_right * a_right) < 1e-3
+    rows = (tmp_path / "pose" / "t_data-test.csv").read_text().splitlines()
+    assert len(rows) == 3
+    cli(*common, "--out", tmp_path / "det", check=True)
+    by_det = json.loads((tmp_path / "det" / "t_data-test.poses.json").read_text())["estimates"]
+    assert len(by_det) == 4 and all("category" not in e for e in by_det)
+    # The verification it rests on needs the models: without them the mode refuses, naming why.
+    res = cli(*common, "--categories", "pose", "--hypotheses", "1", "--out", tmp_path / "x")
+    assert res.returncode != 0 and "--categories pose verifies" in res.stderr and "Traceback" not in res.stderr
+
+
+def test_detect_with_pose_model_writes_one_box_per_part(uncluttered, tmp_path, cli):
+    """`cslpose detect --pose-model`: the shipped detector's boxes merged across categories, each with
+    the category and score the pose networks chose; `cslpose eval --detections` scores the file."""
+    det = REPO / "cslpose_cli" / "data" / "demo-detector"
+    common = ("detect", "--dataset", uncluttered, "--split", "test", "--model", det, "--score-threshold", "0.2",
+              "--threads", "1")
+    cli(*common, "--out", tmp_path / "plain.json", check=True)
+    cli(*common, "--pose-model", SHIPPED, "--out", tmp_path / "pose.json", check=True)
+    plain = bop.read_detections(tmp_path / "plain.json")
+    pose = bop.read_detections(tmp_path / "pose.json")
+    assert 0 < len(pose) < len(plain)
+    for d in pose:  # a chosen box is one of the detector's boxes, and no two chosen boxes overlap much
+        assert any(p.bbox == d.bbox and p.im_id == d.im_id for p in plain) and 0 < d.score <= 1
+        assert all(box_iou(d.bbox, e.bbox) < 0.5 for e in pose if e is not d and e.im_id == d.im_id)
+    res = cli("eval", "--detections", tmp_path / "pose.json", "--dataset", uncluttered, "--split", "test",
+              "--out", tmp_path / "ev", check=True)
+    assert res.returncode == 0
+    # One image: with its camera and the models it gives that image's boxes; without a camera, an error.
+    img = bop.image_path(uncluttered, "test", 0, 0, "rgb")
+    K = bop.read_scene_camera(bop.scene_dir(uncluttered, "test", 0) / "scene_camera.json")[0].K
+    one = ("detect", img, "--model", det, "--pose-model", SHIPPED, "--models", uncluttered / "models",
+           "--score-threshold", "0.2")
+    cli(*one, "--K", f"{K[0, 0]},{K[1, 1]},{K[0, 2]},{K[1, 2]}", "--out", tmp_path / "one.json", check=True)
+    assert [(d.obj_id, d.bbox) for d in bop.read_detections(tmp_path / "one.json")] == \
+        [(d.obj_id, d.bbox) for d in pose if d.im_id == 0]
+    res = cli(*one, "--out", tmp_path / "none.json")
+    assert res.returncode != 0 and "--camera" in res.stderr and "Traceback" not in res.stderr
