@@ -2,13 +2,16 @@
 with its detections next to AR with the GT boxes (same pose network).
 
     .venv/bin/python benchmarks/detect.py --detector RUN [--data DIR] [--pose-run RUN] [--images 100] [--det-masks]
+        [--categories pose]
 
 --data holds (or gets) a test split of the built-in objects rendered with a seed the detector's
 training never used (render-gt --seed 2000, 400 x 300 as the demo). Every figure is computed by the
 suite's own commands (detect, eval --detections, gt-detections, infer, eval), run here as a user
 would; the timing loop calls the detector in-process on 2 threads. Prints the figures and writes them to
 docs/results/detect.json (one row per --label, default the run folder's name; a row of the same label
-is replaced). The tables of docs/results/detect.md are written by hand from it.
+is replaced). The tables of docs/results/detect.md are written by hand from it. With ``--categories
+pose`` the pose networks choose each box's category (``detect --pose-model`` for the AP, ``infer
+--categories pose`` for the AR with our detections).
 
 Besides COCO AP it rescores the same detections to say where the AP is lost (``diagnose``): the
 boxes alone (class-agnostic: every detection one category, overlaps of IoU > 0.6 across categories
@@ -110,6 +113,9 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=2000)
     ap.add_argument("--label", default="")
     ap.add_argument("--det-threshold", type=float, default=None, help="infer --det-threshold (default: infer's)")
+    ap.add_argument("--categories", choices=("detector", "pose"), default="detector",
+                    help="pose: the pose run's networks choose each box's category (detect --pose-model, infer "
+                    "--categories pose)")
     ap.add_argument("--det-masks", action="store_true", help="infer --det-masks: the poses use only the pixels "
                     "inside the detections' masks (off, infer's default since 2026-12-21)")
     a = ap.parse_args()
@@ -120,7 +126,8 @@ def main() -> None:
                 "--distance", DISTANCE, "--seed", a.seed)
     dets = out / "detector.json"
     out.mkdir(parents=True, exist_ok=True)
-    cslpose("detect", "--dataset", data, "--split", "test", "--model", a.detector, "--out", dets)
+    by_pose = ["--pose-model", a.pose_run] if a.categories == "pose" else []
+    cslpose("detect", "--dataset", data, "--split", "test", "--model", a.detector, "--out", dets, *by_pose)
     cslpose("eval", "--detections", dets, "--dataset", data, "--split", "test", "--out", out)
     coco = json.loads((out / "detector_coco.json").read_text())
     gt = out / "gt.json"
@@ -129,6 +136,8 @@ def main() -> None:
     ar = {}
     det_flags = [] if a.det_threshold is None else ["--det-threshold", a.det_threshold]
     det_flags += ["--det-masks"] if a.det_masks else []
+    det_flags += ["--categories", a.categories]
+    ms_per_detection = {}
     for name, src in (("gt", ["--detections", gt]), ("det", ["--detector", a.detector, *det_flags])):
         for inp, extra in (("RGB", []), ("RGB-D", ["--use-depth"])):
             tag = f"csl-{name}-{inp.lower().replace('-', '')}"
@@ -138,6 +147,8 @@ def main() -> None:
             sc = json.loads((out / f"{csv.stem}_scores_bop19.json").read_text())
             ar[(name, inp)] = sc["bop19_average_recall"]
             ar[(name, inp, "time")] = sc["bop19_average_time_per_image"]
+            ests = json.loads((out / tag / f"{csv.stem}.poses.json").read_text())["estimates"]
+            ms_per_detection[(name, inp)] = sum(sum(e["timings_ms"].values()) for e in ests) / max(len(ests), 1)
     # time per 640 x 480 image, 2 threads, in-process (the detector alone: resize, network, decoding, masks)
     import cv2
     import torch
@@ -161,7 +172,7 @@ def main() -> None:
     diag = diagnose(gt_coco(data, "test"), bop.read_detections(dets))
     b = coco["bbox"]
     row = {"detector": str(a.detector), "label": a.label or a.detector.name, "test_images": a.images,
-           "det_threshold": a.det_threshold, "det_masks": a.det_masks,
+           "det_threshold": a.det_threshold, "det_masks": a.det_masks, "categories": a.categories,
            "AP": round(b["AP"], 4), "AP50": round(b["AP50"], 4), "AP75": round(b["AP75"], 4),
            "mask_AP": round(coco["segm"]["AP"], 4) if "segm" in coco else None,
            "ms_per_640x480": round(1e3 * statistics.median(times), 1),
@@ -169,6 +180,8 @@ def main() -> None:
            "AR_det_rgb": round(ar[("det", "RGB")], 4), "AR_det_rgbd": round(ar[("det", "RGB-D")], 4),
            "s_per_image_gt_rgb": round(ar[("gt", "RGB", "time")], 3),
            "s_per_image_det_rgb": round(ar[("det", "RGB", "time")], 3),
+           "ms_per_box_det_rgb": round(ms_per_detection[("det", "RGB")], 1),
+           "ms_per_box_det_rgbd": round(ms_per_detection[("det", "RGB-D")], 1),
            "per_object_AP50": {o: round(v["AP50"], 4) for o, v in b["per_object"].items()}}
     row.update(diag)
     row["AR_ratio_rgb"] = round(row["AR_det_rgb"] / row["AR_gt_rgb"], 3) if row["AR_gt_rgb"] else None
