@@ -3,6 +3,14 @@ with its detections next to AR with the GT boxes (same pose network).
 
     .venv/bin/python benchmarks/detect.py --detector RUN [--data DIR] [--pose-run RUN] [--images 100] [--det-masks]
         [--categories pose]
+    .venv/bin/python benchmarks/detect.py --random-parts 6:4242 [--categories pose]
+
+``--random-parts N:SEED`` runs docs/guide.md's workflow on ``cslpose models random N --seed SEED``
+(a seed pretraining never used) in --data (default ``bench-detect-randomN-SEED``) first: the
+6-DoF benchmark's data (2,000 training images, 400 x 300; test split seed 1000, 3-5 parts per
+image), then `configs/cpu.yaml` for ``--pose-minutes`` (60, with ``--negatives``: data.negatives)
+and `configs/detect-cpu.yaml` for ``--detector-minutes`` (30) side by side, one thread each
+(resumed when interrupted, skipped when finished), and measures that detector and pose run.
 
 --data holds (or gets) a test split of the built-in objects rendered with a seed the detector's
 training never used (render-gt --seed 2000, 400 x 300 as the demo). Every figure is computed by the
@@ -31,7 +39,8 @@ import statistics
 import time
 from pathlib import Path
 
-from toolbox import ROOT, RESULTS, cslpose
+from sixdof import finished, prepare_data
+from toolbox import ROOT, RESULTS, cslpose, cslpose_parallel
 
 
 def _ious(anns: list, dets: list):
@@ -100,14 +109,37 @@ def diagnose(gt: dict, dets: list) -> dict:
             "confusion": {str(c): {str(g): n for g, n in sorted(confusion[c].items())} for c in sorted(confusion)}}
 
 
+def guide_workflow(data: Path, n: int, seed: int, a) -> tuple[Path, Path]:
+    """The parts, data, pose run and detector of ``--random-parts`` (see the module docstring);
+    returns (detector run, pose run)."""
+    log = data / "commands.jsonl"
+    data.mkdir(parents=True, exist_ok=True)
+    prepare_data(data, log, train_images=a.train_images, test_images=a.images, objects="", random_parts=(n, seed))
+    pose, det = data / "runs" / "pose", data / "runs" / "detector"
+    todo = []
+    for run, preset, minutes, sets in ((pose, "cpu.yaml", a.pose_minutes, [f"data.negatives={a.negatives}"]),
+                                       (det, "detect-cpu.yaml", a.detector_minutes, [])):
+        if not finished(run):
+            todo.append(["train", ROOT / "configs" / preset, "--dataset", data, "--out", run, "--minutes", minutes,
+                         *(x for kv in ["train.threads=1", *sets] for x in ("--set", kv)),
+                         *(["--resume"] if (run / "run.json").exists() else [])])
+    cslpose_parallel(todo, log, 2)
+    return det, pose
+
+
 def main() -> None:
     from cslpose_cli.demo import DISTANCE, IMAGE_SIZE, SHIPPED_RUN
     from cslpose_cli.fileio import write_text_atomic
     from cslpose_cli.infer.results import results_name
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--detector", type=Path, required=True)
-    ap.add_argument("--data", type=Path, default=ROOT / "bench-detect")
+    ap.add_argument("--detector", type=Path, help="a detector run (made here with --random-parts)")
+    ap.add_argument("--data", type=Path, default=None, help="default: bench-detect (bench-detect-randomN-SEED)")
+    ap.add_argument("--random-parts", default="", metavar="N:SEED", help="the guide's workflow on N random parts first")
+    ap.add_argument("--train-images", type=int, default=2000, help="training images (--random-parts)")
+    ap.add_argument("--pose-minutes", type=float, default=60.0)
+    ap.add_argument("--detector-minutes", type=float, default=30.0)
+    ap.add_argument("--negatives", type=float, default=0.15, help="data.negatives of the pose run (--random-parts)")
     ap.add_argument("--pose-run", type=Path, default=SHIPPED_RUN)
     ap.add_argument("--images", type=int, default=100)
     ap.add_argument("--seed", type=int, default=2000)
@@ -119,6 +151,14 @@ def main() -> None:
     ap.add_argument("--det-masks", action="store_true", help="infer --det-masks: the poses use only the pixels "
                     "inside the detections' masks (off, infer's default since 2026-12-21)")
     a = ap.parse_args()
+    if a.random_parts:
+        n, seed = (int(v) for v in a.random_parts.split(":"))
+        a.data = a.data or ROOT / f"bench-detect-random{n}-{seed}"
+        a.detector, a.pose_run = guide_workflow(a.data, n, seed, a)
+        a.label = a.label or f"random{n}-{seed}-{a.categories}"
+    elif a.detector is None:
+        ap.error("give --detector RUN (or --random-parts N:SEED)")
+    a.data = a.data or ROOT / "bench-detect"
     data, out = a.data, a.data / "out"
     if not (data / "test" / "000000" / "scene_gt_info.json").is_file():
         cslpose("models", "builtin", data)
@@ -158,7 +198,8 @@ def main() -> None:
 
     torch.set_num_threads(2)
     det = load_detector(a.detector)
-    imgs = [cv2.resize(bop.read_image(bop.image_path(data, "test", 0, i, "rgb")), (640, 480)) for i in range(10)]
+    imgs = [cv2.resize(bop.read_image(bop.image_path(data, "test", 0, i, "rgb")), (640, 480))
+            for i in range(min(10, a.images))]
     for img in imgs[:3]:
         detect_image(det, img)
     times = []
@@ -171,7 +212,8 @@ def main() -> None:
 
     diag = diagnose(gt_coco(data, "test"), bop.read_detections(dets))
     b = coco["bbox"]
-    row = {"detector": str(a.detector), "label": a.label or a.detector.name, "test_images": a.images,
+    row = {"detector": str(a.detector), "label": a.label or a.detector.name, "parts": a.random_parts or "builtin",
+           "pose_run": str(a.pose_run), "test_images": a.images,
            "det_threshold": a.det_threshold, "det_masks": a.det_masks, "categories": a.categories,
            "AP": round(b["AP"], 4), "AP50": round(b["AP50"], 4), "AP75": round(b["AP75"], 4),
            "mask_AP": round(coco["segm"]["AP"], 4) if "segm" in coco else None,

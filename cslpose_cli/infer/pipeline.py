@@ -15,10 +15,10 @@ from .. import bop, maps
 from ..errors import FormatError, GeometryError
 from ..geometry.camera import pixel_grid
 from ..geometry.refine import SurfaceCloud
+from .categories import candidate_detections, choose
 from .decode import InferConfig, decode_instance, sample_depth, sample_mask
 from .jobs import ImageJob, SplitCameras, check_detection, detector_time, find_map_files, read_job_images, shard_keys
 from .predictor import NetworkPredictor, crop_detection
-from .categories import candidate_detections, choose
 from .results import Estimate, Skip, make_estimate
 
 
