@@ -46,7 +46,8 @@ def detect_cmd(
     strict: bool = typer.Option(False, "--strict", help="Split mode: fail (exit 1) if any image is skipped."),
     pose_model: Optional[Path] = typer.Option(None, "--pose-model", help="A pose run: merge the boxes across "
                                               "categories and let its networks choose each box's category and "
-                                              "score (infer --categories pose; one image needs --K or --camera, and --models)."),
+                                              "score (infer --categories pose; one image needs --K or --camera, "
+                                              "and --models)."),
     K_text: Optional[str] = typer.Option(None, "--K", help="With --pose-model: intrinsics fx,fy,cx,cy of the image."),
     camera: Optional[Path] = typer.Option(None, "--camera", help="With --pose-model: camera.json of the image."),
     use_depth: bool = typer.Option(False, "--use-depth", help="With --pose-model and --dataset: verify with depth."),
