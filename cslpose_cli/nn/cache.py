@@ -18,7 +18,8 @@ row = instance index x V + variant; S = input size, n = S / 2)::
 
 KEY is the first 16 hex digits of the SHA-256 of ``fields``: the schema, dataset, split, method,
 image kind, crop settings, variants, seed, and the instances with the size and modification time
-of their image and map files (with ``data.negatives`` also whose maps each negative shows) (re-rendering or re-encoding makes a new cache). A cache is built in
+of their image and map files (re-rendering or re-encoding makes a new cache; with ``data.negatives``
+also whose maps each negative shows). A cache is built in
 ``SPLIT-KEY.tmp-PID`` and renamed when complete, so a killed build leaves no cache that looks
 finished (and is removed by the next build); two runs building the same cache do not collide.
 """
@@ -55,7 +56,7 @@ def cache_fields(ds, dataset: str, split: str, models_info: str = "") -> dict:
             "instances": [[i.scene_id, i.im_id, i.gt_id, i.obj_id, *stat(i.image_path), *stat(i.map_path)]
                           for i in ds.instances],
             # data.negatives: whose maps each negative's crops show (an instance above, or none)
-            **({"shown": [s and [s.scene_id, s.im_id, s.gt_id] for s in ds.shown[ds.positives:]]}
+            **({"shown": [s and [s.scene_id, s.im_id, s.gt_id, *stat(s.map_path)] for s in ds.shown[ds.positives:]]}
                if len(ds.instances) > ds.positives else {}),
             **({"models_info": [str(Path(models_info).resolve()), *stat(models_info)]} if models_info else {})}
 

@@ -376,17 +376,19 @@ class CropDataset(torch.utils.data.Dataset):
     cache: a :class:`.cache.CropCache` of these instances' crop variants (then no image is read).
     negatives: instances of other objects (:func:`choose_negatives`; ``obj_ids`` is then one object),
     sampled as the others: the crop is centred on the negative's box, its targets (mask, maps, pose)
-    are those of the network's own object's instance in the same image where one is among
-    ``instances`` (its pixels in that crop, often none), else empty (mask and maps 0); obj_index 0.
+    are those of the network's own object's instance in the same image where ``companions`` (default
+    ``instances``; better all of the object's instances however little visible, since a negative
+    often hides it) has one: its pixels in that crop, often none; else empty (mask and maps 0).
+    obj_index 0.
     """
 
     def __init__(self, instances: list[Instance], obj_ids: list[int], specs: dict[int, SymmetrySpec], method: str,
                  data: DataConfig, crop: CropConfig, aug: AugmentConfig, seed: int, train: bool = True,
-                 cache=None, negatives: list[Instance] = ()):
+                 cache=None, negatives: list[Instance] = (), companions: list[Instance] | None = None):
         if negatives and len(obj_ids) != 1:
             raise ValueError("negatives are for a network of one object")
         self.positives = len(instances)
-        own = {(i.scene_id, i.im_id): i for i in instances}
+        own = {(i.scene_id, i.im_id): i for i in (instances if companions is None else companions)}
         #: Per instance, the one whose maps its crops show (None: an empty target).
         self.shown: list[Instance | None] = list(instances) + [own.get((n.scene_id, n.im_id)) for n in negatives]
         instances = list(instances) + list(negatives)

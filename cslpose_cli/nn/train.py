@@ -23,7 +23,7 @@ metrics.jsonl as lines ``{"step", "val": {...}}`` and to the progress callback.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable
 
@@ -113,16 +113,31 @@ def _train_all(cfg: TrainRunConfig, dist: Dist, resume: bool, progress: Progress
             "networks": [{"name": n, "objects": g, "symmetries": {str(o): spec_to_dict(specs[o]) for o in g},
                           "coord_scale_mm": [scales[o] for o in g]} for n, g in zip(names, groups)]}
     folder = RunFolder(cfg, dist, info, resume=resume, resumable=RESUMABLE_CHANGES)
+    others, companions, crop_specs = negative_pools(cfg, instances, specs, holdout)
     results = []
     for index, (name, group) in enumerate(zip(names, groups)):
         insts = [i for i in instances if i.obj_id in set(group)]
-        negatives = choose_negatives(insts, [i for i in instances if i.obj_id not in set(group)],
-                                     cfg.data.negatives, cfg.train.seed)
-        task = PoseTask(cfg, dist.device, name, group, insts, specs, scales, validate, trunk, negatives)
+        negatives = choose_negatives(insts, [i for i in others if i.obj_id not in set(group)], cfg.data.negatives,
+                                     cfg.train.seed)
+        task = PoseTask(cfg, dist.device, name, group, insts, crop_specs, scales, validate, trunk, negatives,
+                        [i for i in companions if i.obj_id in set(group)])
         engine = Engine(task, dist, precision=precision, index=index, count=len(groups), progress=progress)
         done = engine.run(resume, folder.budget(name), lambda b, n=name: folder.record_budget(n, b))
         results.append(TrainedNetwork(name, group, task.model, done.step, done.total_steps, done.finished, done.val))
     return results
+
+
+def negative_pools(cfg: TrainRunConfig, instances, specs, holdout: float):
+    """For ``data.negatives``: (the instances negatives are drawn from: every object of the split,
+    whatever ``data.objects`` trains; the instances of the trained objects however little visible,
+    whose pixels the negatives' crops show; the symmetries of every object in either). Without
+    negatives: (``instances``, ``instances``, ``specs``)."""
+    if cfg.data.negatives <= 0:
+        return instances, instances, specs
+    method = cfg.train.method
+    others = index_instances(replace(cfg.data, objects=None), method, holdout=holdout, part="train")
+    companions = index_instances(replace(cfg.data, min_visib_fract=0.0), method, holdout=holdout, part="train")
+    return others, companions, {**object_symmetries(replace(cfg.data, objects=None), others), **specs}
 
 
 class PoseTask(Task):
@@ -132,7 +147,7 @@ class PoseTask(Task):
     checkpoint_required = CHECKPOINT_KEYS
 
     def __init__(self, cfg: TrainRunConfig, device: torch.device, name: str, obj_ids: list[int], instances, specs,
-                 scales, validate: Validate | None, trunk: Trunk | None = None, negatives=()):
+                 scales, validate: Validate | None, trunk: Trunk | None = None, negatives=(), companions=None):
         self.cfg, self.device, self.name, self.obj_ids = cfg, device, name, obj_ids
         self.specs, self.scales = specs, scales
         self.validator = validate
@@ -143,7 +158,7 @@ class PoseTask(Task):
             trunk.apply(model)  # encoder, decoder(s), context; the output layers stay fresh
         self.model = model.to(device).to(memory_format=torch.channels_last)
         self.ds = CropDataset(instances, obj_ids, specs, self.method, cfg.data, cfg.crop, cfg.augment, cfg.train.seed,
-                              negatives=negatives)
+                              negatives=negatives, companions=companions)
         self.table = SymmetryTable.build([specs[o] for o in obj_ids], cfg.train.continuous_samples).to(device)
         self.coord_heads = ["seg", "star", "dash"] if self.method == "csl" else ["seg", "xyz"]
 

@@ -80,6 +80,33 @@ def test_one_network_per_object(dataset, tmp_path):
     assert load_run(tmp_path / "run").obj_ids == [1, 5]
 
 
+def test_negatives_train_per_object_networks_with_other_objects_crops(dataset, tmp_path, monkeypatch):
+    """data.negatives through train(): each network's crops (and its crop cache) hold about that
+    fraction of the other objects' instances, and the run trains."""
+    from cslpose_cli.nn import train as train_module
+
+    cfg = _cfg("cpu.yaml", dataset, tmp_path / "run", "data.objects=[1, 5]", "data.negatives=0.25",
+               "train.finetune=0")
+    captured = []
+    original = train_module.PoseTask.__init__
+
+    def keep(self, *args, **kwargs):  # the real constructor; the test only looks at the dataset it built
+        original(self, *args, **kwargs)
+        captured.append(self.ds)
+
+    monkeypatch.setattr(train_module.PoseTask, "__init__", keep)
+    nets = train(cfg)
+    assert [n.name for n in nets] == ["obj_000001", "obj_000005"] and all(n.finished for n in nets)
+    drawn = set()
+    for ds, obj in zip(captured, (1, 5)):
+        negatives = ds.instances[ds.positives:]
+        assert negatives and all(i.obj_id != obj for i in negatives)
+        assert abs(len(negatives) / len(ds.instances) - 0.25) < 0.1
+        assert ds.cache is not None and ds.cache.meta["instances"] == len(ds.instances)
+        drawn |= {i.obj_id for i in negatives}
+    assert drawn - {1, 5}  # from every object of the split, not only the trained ones
+
+
 def test_one_network_shared_by_all_objects(dataset, tmp_path):
     cfg = _cfg("cpu-pmos.yaml", dataset, tmp_path / "run", "train.share_objects=true")
     (net,) = train(cfg)

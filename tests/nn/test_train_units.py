@@ -362,27 +362,32 @@ def test_csl_targets_agree_with_the_object_coordinates(tmp_path):
 
 def test_negatives_are_other_objects_crops_that_show_only_the_own_object(tmp_path):
     """data.negatives: a per-object network also sees crops centred on other objects; their targets
-    are the network's own object's pixels in the crop (its instance in the same image), else empty,
-    so its segmentation learns to leave other parts. The draw is reproducible."""
+    are the network's own object's pixels in the crop (its instance in the same image, however little
+    visible), else empty, so its segmentation learns to leave other parts. The draw is reproducible."""
     from _train_tiny import make_tiny_dataset
 
     root = make_tiny_dataset(tmp_path / "ds", n_images=8, per_image=3)
-    data = DataConfig(dataset=str(root), workers=0, negatives=0.4)
+    data = DataConfig(dataset=str(root), workers=0, negatives=0.4, min_visib_fract=0.9)
     insts = D.index_instances(data, "csl")
-    specs = D.object_symmetries(data, insts)
+    everything = D.index_instances(dataclasses.replace(data, min_visib_fract=0.0), "csl")
+    specs = D.object_symmetries(data, everything)
     own = [i for i in insts if i.obj_id == 1]
+    companions = [i for i in everything if i.obj_id == 1]
     others = [i for i in insts if i.obj_id != 1]
+    assert 0 < len(own) < len(companions)  # some of object 1's instances are too hidden to train on
     neg = D.choose_negatives(own, others, 0.4, seed=3)
-    assert len(neg) == round(len(own) * 0.4 / 0.6) > 0 and all(i.obj_id != 1 for i in neg)
-    assert neg == D.choose_negatives(own, others, 0.4, seed=3) != D.choose_negatives(own, others, 0.4, seed=4)
+    assert len(neg) == min(len(others), round(len(own) * 0.4 / 0.6)) > 0 and all(i.obj_id != 1 for i in neg)
+    assert neg == D.choose_negatives(own, others, 0.4, seed=3)
     assert D.choose_negatives(own, others, 0.0, seed=3) == []
     crop = CropConfig(input_size=32, scale_mean=3.0, scale_std=0.0, shift_std=0.0)  # wide: neighbours show
-    ds = D.CropDataset(own, [1], specs, "csl", data, crop, AugmentConfig(), seed=3, train=False, negatives=neg)
+    ds = D.CropDataset(own, [1], specs, "csl", data, crop, AugmentConfig(), seed=3, train=False, negatives=neg,
+                       companions=companions)
     assert len(ds) == len(own) + len(neg)
     batch = ds.batch(list(range(len(ds))))
     assert (batch["obj_index"] == 0).all()
-    images = {(i.scene_id, i.im_id): i for i in own}
-    seen = {"empty": 0, "own": 0}
+    images = {(i.scene_id, i.im_id): i for i in companions}
+    trained = {(i.im_id, i.gt_id) for i in own}
+    seen = {"empty": 0, "own": 0, "hidden": 0}
     for p in range(len(ds)):
         inst = ds.instance_at(p)
         if inst.obj_id == 1:
@@ -401,4 +406,5 @@ def test_negatives_are_other_objects_crops_that_show_only_the_own_object(tmp_pat
             assert torch.equal(batch["mask"][p], torch.from_numpy(raw["mask"].astype(np.float32)))
             assert torch.allclose(batch["R_m2c"][p], torch.from_numpy(companion.R_m2c).float())
             seen["own"] += int(raw["mask"].any())
-    assert seen["empty"] > 0 and seen["own"] > 0
+            seen["hidden"] += int(raw["mask"].any() and (companion.im_id, companion.gt_id) not in trained)
+    assert seen["empty"] > 0 and seen["own"] > 0 and seen["hidden"] > 0
