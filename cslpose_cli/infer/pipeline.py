@@ -71,8 +71,7 @@ def infer_image(job: ImageJob, predictor: NetworkPredictor, cfg: InferConfig, *,
             decoded.setdefault(j, []).append((cand, dec, out))
         for j, options in decoded.items():
             k, det = batch[j]
-            n = len(options)
-            tm = {"crop": (t1 - t0) / len(batch), "network": n * (t2 - t1) / len(pairs)}
+            tm = {"crop": (t1 - t0) / len(batch), "network": len(options) * (t2 - t1) / len(pairs)}
             for _, dec, _ in options:
                 if not isinstance(dec, str):
                     for stage, v in dec.timings.items():
