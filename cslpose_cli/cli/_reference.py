@@ -25,7 +25,7 @@ def _commands(group, ctx: typer.Context, prefix: str):
 def _clean(text: str | None) -> str:
     import re
 
-    return re.sub(r"\[/?(bold|dim|red|yellow|green)\]", "", (text or "").strip())
+    return re.sub(r"\[/?(bold|dim|red|yellow|green)\]", "", (text or "").strip()).replace("\\[", "[")
 
 
 def _param_row(p, ctx: typer.Context) -> str:

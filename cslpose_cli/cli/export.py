@@ -21,7 +21,7 @@ def export_cmd(
 
     Inputs image (B, 1, S, S) float32 and obj_index (B,) int64; one output per head. Each file
     carries what inference needs (method, sizes, objects, symmetries) as metadata. Needs the extra
-    `pip install 'cslpose[onnx]'`.
+    `pip install 'cslpose\\[onnx]'`.
     """
     from ..export import export_onnx
 

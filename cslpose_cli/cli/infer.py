@@ -31,7 +31,7 @@ def infer_cmd(
                                                  "warning."),
     model: Optional[Path] = typer.Option(None, "--model", help="A `cslpose train` run folder."),
     onnx: Optional[Path] = typer.Option(None, "--onnx", help="An `cslpose export` ONNX model instead of --model "
-                                        "(needs onnxruntime: pip install 'cslpose[onnx]')."),
+                                        "(needs onnxruntime: pip install 'cslpose\\[onnx]')."),
     camera: Optional[Path] = typer.Option(None, "--camera", help="camera.json (BOP form) of the single image."),
     K_text: Optional[str] = typer.Option(None, "--K", help="Intrinsics fx,fy,cx,cy of the single image."),
     depth: Optional[Path] = typer.Option(None, "--depth", help="Depth PNG of the single image (enables depth fusion)."),

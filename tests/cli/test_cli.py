@@ -31,6 +31,29 @@ def test_help_and_version(cli):
     assert cli("--version", check=True).stdout.strip() == f"cslpose {__version__}"
 
 
+def test_help_keeps_bracketed_text():
+    """--help goes through rich markup, which would swallow an unescaped [text] (as it once did
+    with pip install 'cslpose[onnx]'): every help text escapes its brackets but the style tags."""
+    import re
+
+    import typer
+
+    from cslpose_cli.cli import app
+
+    tag = re.compile(r"(\\*)\[([a-z#/@][^\[]*?)\]")  # rich's markup tag
+    styles = {"bold", "dim", "red", "yellow", "green", "/"}
+
+    def texts(cmd):
+        yield cmd.help or ""
+        yield from (getattr(p, "help", None) or "" for p in cmd.params)
+        for sub in getattr(cmd, "commands", {}).values():
+            yield from texts(sub)
+
+    swallowed = [m.group(0) for t in texts(typer.main.get_command(app)) for m in tag.finditer(t)
+                 if not m.group(1) and m.group(2) not in styles]
+    assert swallowed == []
+
+
 def test_symmetry_table_and_json(cli, tmp_path):
     d = _models_dir(tmp_path)
     table = cli("symmetry", d, check=True).stdout
