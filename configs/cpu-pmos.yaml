@@ -14,7 +14,7 @@ data:
   models_info: ""                 # models_info.json for the symmetries; "" = read them from the csl/ maps' headers
   image: auto                     # auto (rgb/ if present, else gray/), rgb or gray
   min_visib_fract: 0.3            # use instances whose visible fraction is above this
-  negatives: 0                    # per-object networks: fraction of crops centred on other objects, with empty targets
+  negatives: 0                    # per-object networks: fraction of crops centred on other objects (targets: own part only)
   crops_per_instance: 1           # crops per instance per epoch (the paper used 10)
   crop_variants: 8                # fixed random crops per instance, used in turn (0 = a fresh crop every time)
   cache: true                     # cut the variants once into DATASET/cslpose-cache (memory-mapped; reused by later runs)
