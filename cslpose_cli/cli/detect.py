@@ -45,9 +45,9 @@ def detect_cmd(
     threads: int = typer.Option(0, "--threads", min=0, help="torch CPU threads (0 = torch's default)."),
     strict: bool = typer.Option(False, "--strict", help="Split mode: fail (exit 1) if any image is skipped."),
     pose_model: Optional[Path] = typer.Option(None, "--pose-model", help="A pose run: merge the boxes across "
-                                              "categories and let its networks choose each box's category and "
-                                              "score (infer --categories pose; one image needs --K or --camera, "
-                                              "and --models)."),
+                                              "categories and let its networks score each box's candidate "
+                                              "categories by their verified poses, the best first (infer "
+                                              "--categories pose; one image needs --K or --camera, and --models)."),
     K_text: Optional[str] = typer.Option(None, "--K", help="With --pose-model: intrinsics fx,fy,cx,cy of the image."),
     camera: Optional[Path] = typer.Option(None, "--camera", help="With --pose-model: camera.json of the image."),
     use_depth: bool = typer.Option(False, "--use-depth", help="With --pose-model and --dataset: verify with depth."),
@@ -60,7 +60,7 @@ def detect_cmd(
 
     [bold]A split:[/] cslpose detect --dataset DATA --split test --model DET_RUN --out dets.json
 
-    Writes a JSON list of {scene_id, image_id, category_id, score, bbox [x, y, w, h] px,
+    Writes a JSON list of {scene_id, image_id, category_id, score, bbox \\[x, y, w, h] px,
     segmentation (COCO RLE, when the detector predicts masks), time (s per image)}: the BOP
     default-detection form (scene_id and image_id 0 for a single image). In split mode an image
     that cannot be read, or whose size is not camera.json's, is skipped and listed in

@@ -80,13 +80,22 @@ def choose(options: list[tuple[bop.Detection, object]]) -> int:
 
 def detections_by_pose(detections: list[bop.Detection], estimates: list[dict]) -> list[bop.Detection]:
     """``cslpose detect --pose-model``: the merged boxes as detections, from the estimates of an
-    ``infer --categories pose`` run on ``detections`` (poses.json dicts): each estimate's box (its
-    ``det_index``), with the chosen category, the estimate's score (detection score x agreement) and
-    time. A box for which no candidate gave a pose is left out."""
+    ``infer --categories pose`` run on ``detections`` (poses.json dicts). Each estimate's box (its
+    ``det_index``) is written once per candidate category with a verified pose, scored by that
+    category's detection score x its agreement / the best agreement of the box: the chosen
+    category leads, and the others stay behind it (COCO AP counts a box in every category it is
+    written with, so a second candidate keeps a box whose first choice was wrong). A box without
+    candidates keeps its estimate's category and score; a box for which no candidate gave a pose
+    is left out."""
     out = []
     for e in estimates:
-        det = detections[e["det_index"]]
-        out.append(replace(det, obj_id=int(e["obj_id"]), score=float(e["score"]), time=float(e["time"])))
+        det = replace(detections[e["det_index"]], time=float(e["time"]))
+        cands = [(o, s, a) for o, s, a in e["category"]["candidates"] if a is not None] if "category" in e else []
+        best = max((a for _, _, a in cands), default=0.0)
+        if not cands or best <= 0:
+            out.append(replace(det, obj_id=int(e["obj_id"]), score=float(e["score"])))
+            continue
+        out.extend(replace(det, obj_id=int(o), score=float(s) * a / best) for o, s, a in cands)
     return sorted(out, key=lambda d: (d.scene_id, d.im_id, -d.score))
 
 

@@ -79,9 +79,10 @@ def test_pose_networks_correct_a_wrong_category(uncluttered, tmp_path, cli):
     assert res.returncode != 0 and "--categories pose verifies" in res.stderr and "Traceback" not in res.stderr
 
 
-def test_detect_with_pose_model_writes_one_box_per_part(uncluttered, tmp_path, cli):
-    """`cslpose detect --pose-model`: the shipped detector's boxes merged across categories, each with
-    the category and score the pose networks chose; `cslpose eval --detections` scores the file."""
+def test_detect_with_pose_model_scores_the_candidates(uncluttered, tmp_path, cli):
+    """`cslpose detect --pose-model`: the shipped detector's boxes merged across categories, each
+    written once per candidate category with a pose, the pose networks' choice at the box's top;
+    `cslpose eval --detections` scores the file."""
     det = REPO / "cslpose_cli" / "data" / "demo-detector"
     common = ("detect", "--dataset", uncluttered, "--split", "test", "--model", det, "--score-threshold", "0.2",
               "--threads", "1")
@@ -89,10 +90,25 @@ def test_detect_with_pose_model_writes_one_box_per_part(uncluttered, tmp_path, c
     cli(*common, "--pose-model", SHIPPED, "--out", tmp_path / "pose.json", check=True)
     plain = bop.read_detections(tmp_path / "plain.json")
     pose = bop.read_detections(tmp_path / "pose.json")
-    assert 0 < len(pose) < len(plain)
-    for d in pose:  # a chosen box is one of the detector's boxes, and no two chosen boxes overlap much
-        assert any(p.bbox == d.bbox and p.im_id == d.im_id for p in plain) and 0 < d.score <= 1
-        assert all(box_iou(d.bbox, e.bbox) < 0.5 for e in pose if e is not d and e.im_id == d.im_id)
+    boxes = {}
+    for d in pose:  # every box is one of the detector's boxes, once per category
+        assert any(p.bbox == d.bbox and p.im_id == d.im_id for p in plain) and 0 <= d.score <= 1
+        boxes.setdefault((d.im_id, d.bbox), []).append(d)
+    assert 0 < len(boxes) < len(plain) and any(len(v) > 1 for v in boxes.values())
+    for (im_id, box), ds in boxes.items():  # distinct categories; merged boxes overlap little
+        assert len({d.obj_id for d in ds}) == len(ds)
+        assert all(box_iou(box, b) < 0.5 for i, b in boxes if i == im_id and b != box)
+    # The box's first candidate is the pose run's choice: the estimate infer gives that box.
+    cli("infer", "--dataset", uncluttered, "--split", "test", "--detections", tmp_path / "plain.json", "--model",
+        SHIPPED, "--categories", "pose", "--name", "t", "--out", tmp_path / "inf", check=True)
+    chosen = json.loads((tmp_path / "inf" / "t_data-test.poses.json").read_text())["estimates"]
+    assert len(chosen) == len(boxes)
+    for e in chosen:
+        b = plain[e["det_index"]]
+        top = max(boxes[(b.im_id, b.bbox)], key=lambda d: d.score)
+        cands = [(o, s, a) for o, s, a in e["category"]["candidates"] if a is not None]
+        s_c, a_c = next((s, a) for o, s, a in cands if o == e["obj_id"])
+        assert top.obj_id == e["obj_id"] and abs(top.score - s_c * a_c / max(a for _, _, a in cands)) < 1e-3
     res = cli("eval", "--detections", tmp_path / "pose.json", "--dataset", uncluttered, "--split", "test",
               "--out", tmp_path / "ev", check=True)
     assert res.returncode == 0
