@@ -3,6 +3,7 @@ box taking the candidate whose pose network's verified pose agrees best with the
 
 from __future__ import annotations
 
+import importlib.util
 import json
 
 import pytest
@@ -71,6 +72,13 @@ def test_pose_networks_correct_a_wrong_category(uncluttered, tmp_path, cli):
         assert a_right > a_wrong and abs(e["score"] - s_right * a_right) < 1e-3
     rows = (tmp_path / "pose" / "t_data-test.csv").read_text().splitlines()
     assert len(rows) == 3
+    if importlib.util.find_spec("onnxruntime") is not None:  # the exported networks choose alike
+        cli("export", SHIPPED, "--onnx", tmp_path / "onnx", check=True)
+        assert common[-4:-2] == ("--model", SHIPPED)
+        cli(*common[:-4], "--onnx", tmp_path / "onnx", "--name", "t", "--categories", "pose", "--out",
+            tmp_path / "onnx-pose", check=True)
+        by_onnx = json.loads((tmp_path / "onnx-pose" / "t_data-test.poses.json").read_text())["estimates"]
+        assert [(e["im_id"], e["obj_id"]) for e in by_onnx] == [(0, 1), (6, 2)]
     cli(*common, "--out", tmp_path / "det", check=True)
     by_det = json.loads((tmp_path / "det" / "t_data-test.poses.json").read_text())["estimates"]
     assert len(by_det) == 4 and all("category" not in e for e in by_det)
