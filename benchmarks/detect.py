@@ -148,6 +148,7 @@ def main() -> None:
     ap.add_argument("--categories", choices=("detector", "pose"), default="detector",
                     help="pose: the pose run's networks choose each box's category (detect --pose-model, infer "
                     "--categories pose)")
+    ap.add_argument("--candidates", type=int, default=3, help="with --categories pose: categories tried per box")
     ap.add_argument("--det-masks", action="store_true", help="infer --det-masks: the poses use only the pixels "
                     "inside the detections' masks (off, infer's default since 2026-12-21)")
     a = ap.parse_args()
@@ -166,7 +167,8 @@ def main() -> None:
                 "--distance", DISTANCE, "--seed", a.seed)
     dets = out / "detector.json"
     out.mkdir(parents=True, exist_ok=True)
-    by_pose = ["--pose-model", a.pose_run] if a.categories == "pose" else []
+    tried = ["--candidates", a.candidates] if a.categories == "pose" else []
+    by_pose = ["--pose-model", a.pose_run, *tried] if tried else []
     cslpose("detect", "--dataset", data, "--split", "test", "--model", a.detector, "--out", dets, *by_pose)
     cslpose("eval", "--detections", dets, "--dataset", data, "--split", "test", "--out", out)
     coco = json.loads((out / "detector_coco.json").read_text())
@@ -176,7 +178,7 @@ def main() -> None:
     ar = {}
     det_flags = [] if a.det_threshold is None else ["--det-threshold", a.det_threshold]
     det_flags += ["--det-masks"] if a.det_masks else []
-    det_flags += ["--categories", a.categories]
+    det_flags += ["--categories", a.categories, *tried]
     ms_per_detection = {}
     for name, src in (("gt", ["--detections", gt]), ("det", ["--detector", a.detector, *det_flags])):
         for inp, extra in (("RGB", []), ("RGB-D", ["--use-depth"])):
@@ -215,6 +217,7 @@ def main() -> None:
     row = {"detector": str(a.detector), "label": a.label or a.detector.name, "parts": a.random_parts or "builtin",
            "pose_run": str(a.pose_run), "test_images": a.images,
            "det_threshold": a.det_threshold, "det_masks": a.det_masks, "categories": a.categories,
+           "candidates": a.candidates if a.categories == "pose" else None,
            "AP": round(b["AP"], 4), "AP50": round(b["AP50"], 4), "AP75": round(b["AP75"], 4),
            "mask_AP": round(coco["segm"]["AP"], 4) if "segm" in coco else None,
            "ms_per_640x480": round(1e3 * statistics.median(times), 1),

@@ -53,6 +53,8 @@ def detect_cmd(
     use_depth: bool = typer.Option(False, "--use-depth", help="With --pose-model and --dataset: verify with depth."),
     models: Optional[Path] = typer.Option(None, "--models", help="With --pose-model: the models folder for the "
                                           "verification (default DATASET/models; needed for one image)."),
+    candidates: int = typer.Option(3, "--candidates", min=1, help="With --pose-model: the detector's best "
+                                   "categories of a box that are tried."),
 ) -> None:
     """Detect the trained objects: boxes, scores and visible masks, as `infer --detections` reads them.
 
@@ -81,8 +83,8 @@ def detect_cmd(
         from ..infer.run import RunHooks
 
         dets = categorise_by_pose(dets, pose_model, image=image, K_text=K_text, camera=camera, dataset=dataset,
-                                  split=split, use_depth=use_depth, models=models, device=device, threads=threads or 1,
-                                  hooks=RunHooks(warn=warn, track=track))
+                                  split=split, use_depth=use_depth, models=models, candidates=candidates, device=device,
+                                  threads=threads or 1, hooks=RunHooks(warn=warn, track=track))
     bop.write_detections(out, dets)
     images = len({(d.scene_id, d.im_id) for d in dets})
     console.print(f"{len(dets)} detections in {images} images -> {out}", highlight=False)
