@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from cslpose_cli import bop
+from cslpose_cli.crops import NORM_MEAN, NORM_STD
 from cslpose_cli.nn import data as D
 from cslpose_cli.nn.run import load_run
 from cslpose_cli.nn.train import saved_config
@@ -92,7 +93,7 @@ def _tile(sample: dict, seg: np.ndarray, pred: np.ndarray, key: str, mask: np.nd
     import cv2
 
     n = mask.shape[0]
-    img = cv2.resize((sample["image"][0].numpy() * D.NORM_STD + D.NORM_MEAN).clip(0, 255).astype(np.uint8),
+    img = cv2.resize((sample["image"][0].numpy() * NORM_STD + NORM_MEAN).clip(0, 255).astype(np.uint8),
                      (n, n), interpolation=cv2.INTER_AREA)
     gt = sample[key].numpy()
     lo, hi = gt[:, mask].min(axis=1), gt[:, mask].max(axis=1)

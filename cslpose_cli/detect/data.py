@@ -9,7 +9,7 @@ cut-off object gets the box of what is left).
 A sample (``DetectDataset.batch``) is a dict of stacked tensors, dense per cell as in FCOS
 (Tian et al. 2019), with the visible mask deciding which object a cell belongs to:
 
-* ``image`` (B, 1, Hi, Wi) float32: the normalised grey image (``nn.data.normalise``);
+* ``image`` (B, 1, Hi, Wi) float32: the normalised grey image (``crops.normalise``);
 * ``cls`` (B, C, Ho, Wo): 1 where the cell centre shows an object of category c (its visible mask);
 * ``ltrb`` (B, 4, Ho, Wo): input-pixel distances from the cell centre to the left, top, right and
   bottom edge of that object's visible box (0 elsewhere);
@@ -32,8 +32,9 @@ import numpy as np
 import torch
 
 from .. import bop
+from ..crops import normalise
 from ..errors import FormatError
-from ..nn.data import heldout_images, normalise
+from ..nn.data import heldout_images
 from ..batch import skipped_images
 from .config import DetectAugmentConfig, DetectDataConfig
 

@@ -234,7 +234,7 @@ def render_points(cloud: SurfaceCloud, R: np.ndarray, t: np.ndarray, K: np.ndarr
     """Depth of the model at a pose on a regular grid of the original image, from its surface points.
 
     grid (a, u0, v0): grid pixel (i, j) lies at image pixel (u0 + a j, v0 + a i)
-    (``nn.data.crop_grid``); shape (h, w) of the grid; returns (h, w) float64 z-depth mm (0 = no
+    (``crops.crop_grid``); shape (h, w) of the grid; returns (h, w) float64 z-depth mm (0 = no
     model). Each point lands on its nearest grid pixel, the nearest point wins; ``close`` grid
     pixels of grey closing fill the gaps between points.
     """

@@ -100,7 +100,7 @@ def crop_detection(gray: np.ndarray, det: bop.Detection, input_size: int, output
 
     gray (H, W) uint8 -> (input (1, S, S) float32, uv (S/2, S/2, 2) px, pixel size of an output pixel).
     """
-    from ..nn.data import box_center_side, crop_image, crop_uv, normalise
+    from ..crops import box_center_side, crop_image, crop_uv, normalise
 
     center, side = box_center_side(tuple(det.bbox))  # type: ignore[arg-type]
     crop = normalise(crop_image(gray, center, side, input_size))

@@ -5,7 +5,7 @@ Every convolution is followed by ``model.norm`` (none, batch or group normalisat
 The 1 x 1 output convolutions start at ``model.output_init`` times that scale (0.01: near-constant
 outputs at step 0 instead of per-pixel noise of about one object radius).
 
-Input: ``image (B, 1, S, S)`` float32, a normalised grayscale crop (see ``data.normalise``), S a
+Input: ``image (B, 1, S, S)`` float32, a normalised grayscale crop (see ``crops.normalise``), S a
 multiple of 16. Outputs at half resolution ``(B, C, S/2, S/2)``, one tensor per head:
 
 * ``seg`` (1): segmentation logit of the instance (sigmoid -> probability);

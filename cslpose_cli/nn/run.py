@@ -119,7 +119,7 @@ def load_run(run_dir: str | Path, device: str | torch.device = "cpu", *, require
     without a checkpoint yet are skipped; with ``require_finished`` an unfinished one is an error.
     Use :meth:`LoadedRun.network_for` to get an object's network, then
     ``net.model(image (B, 1, S, S), obj_index (B,))`` -> heads at S / 2 (see ``nn/model.py``);
-    the input crop is made with ``nn.data.crop_image`` + ``to_gray`` + ``normalise`` around the
+    the input crop is made with ``crops.crop_image`` + ``to_gray`` + ``normalise`` around the
     detection box (``box_center_side``, scale 1, no jitter).
     """
     run_dir = Path(run_dir)

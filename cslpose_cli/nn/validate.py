@@ -33,12 +33,13 @@ import torch
 from .. import bop
 from ..config import TrainRunConfig
 from ..detections import jitter_box
+from ..crops import box_center_side, crop_uv, normalise
 from ..errors import FormatError, GeometryError
 from ..evaluation.errors import ObjectGeometry, mspd, mssd, object_geometry
 from ..evaluation.score import MSPD_THRESHOLDS, MSSD_THRESHOLDS
 from ..geometry.symmetry import SymmetrySpec
 from ..infer.decode import InferConfig, decode_instance
-from .data import box_center_side, crop_uv, cut_crops, index_instances, normalise, object_symmetries
+from .data import cut_crops, index_instances, object_symmetries
 
 #: Seed of the validation subset and of its box jitter.
 VAL_SEED = 20211

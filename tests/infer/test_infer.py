@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -254,6 +255,15 @@ def test_onnx_export_gives_the_same_outputs(data, run_dir, tmp_path, cli):
         for head in ("star", "dash"):
             assert np.abs(x[head] - y[head]).max() < 1e-2
     assert onnx_net.symmetry(dets[0].obj_id).order == torch_net.symmetry(dets[0].obj_id).order
+    # The ONNX path (crops, network, decoding) runs without importing torch.
+    script = ("import sys; import numpy as np; from cslpose_cli import bop; "
+              "from cslpose_cli.infer.predictor import NetworkPredictor, crop_detection; "
+              f"net = NetworkPredictor(onnx={str(tmp_path / 'net.onnx')!r}); "
+              f"c = crop_detection(np.zeros((100, 100), np.uint8), bop.Detection(0, 0, {dets[0].obj_id}, 1.0, "
+              "(10, 10, 30, 30)), net.input_size, net.output_size)[0]; "
+              f"net.predict(c[None], [{dets[0].obj_id}]); print('torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "False"
 
 
 def test_single_image_mode_and_fatal_errors(data, run_dir, tmp_path, cli):
