@@ -145,10 +145,10 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=2000)
     ap.add_argument("--label", default="")
     ap.add_argument("--det-threshold", type=float, default=None, help="infer --det-threshold (default: infer's)")
-    ap.add_argument("--categories", choices=("detector", "pose"), default="detector",
+    ap.add_argument("--categories", choices=("detector", "pose", "pose-all"), default="detector",
                     help="pose: the pose run's networks choose each box's category (detect --pose-model, infer "
-                    "--categories pose)")
-    ap.add_argument("--candidates", type=int, default=3, help="with --categories pose: categories tried per box")
+                    "--categories pose); pose-all: infer also writes each box's other candidates")
+    ap.add_argument("--candidates", type=int, default=3, help="with --categories pose(-all): categories tried per box")
     ap.add_argument("--det-masks", action="store_true", help="infer --det-masks: the poses use only the pixels "
                     "inside the detections' masks (off, infer's default since 2026-12-21)")
     a = ap.parse_args()
@@ -167,7 +167,7 @@ def main() -> None:
                 "--distance", DISTANCE, "--seed", a.seed)
     dets = out / "detector.json"
     out.mkdir(parents=True, exist_ok=True)
-    tried = ["--candidates", a.candidates] if a.categories == "pose" else []
+    tried = ["--candidates", a.candidates] if a.categories != "detector" else []
     by_pose = ["--pose-model", a.pose_run, *tried] if tried else []
     cslpose("detect", "--dataset", data, "--split", "test", "--model", a.detector, "--out", dets, *by_pose)
     cslpose("eval", "--detections", dets, "--dataset", data, "--split", "test", "--out", out)
@@ -190,7 +190,8 @@ def main() -> None:
             ar[(name, inp)] = sc["bop19_average_recall"]
             ar[(name, inp, "time")] = sc["bop19_average_time_per_image"]
             ests = json.loads((out / tag / f"{csv.stem}.poses.json").read_text())["estimates"]
-            ms_per_detection[(name, inp)] = sum(sum(e["timings_ms"].values()) for e in ests) / max(len(ests), 1)
+            boxes = {(e["scene_id"], e["im_id"], e["det_index"]) for e in ests}  # pose-all: several per box
+            ms_per_detection[(name, inp)] = sum(sum(e["timings_ms"].values()) for e in ests) / max(len(boxes), 1)
     # time per 640 x 480 image, 2 threads, in-process (the detector alone: resize, network, decoding, masks)
     import cv2
     import torch
@@ -217,7 +218,7 @@ def main() -> None:
     row = {"detector": str(a.detector), "label": a.label or a.detector.name, "parts": a.random_parts or "builtin",
            "pose_run": str(a.pose_run), "test_images": a.images,
            "det_threshold": a.det_threshold, "det_masks": a.det_masks, "categories": a.categories,
-           "candidates": a.candidates if a.categories == "pose" else None,
+           "candidates": a.candidates if tried else None,
            "AP": round(b["AP"], 4), "AP50": round(b["AP50"], 4), "AP75": round(b["AP75"], 4),
            "mask_AP": round(coco["segm"]["AP"], 4) if "segm" in coco else None,
            "ms_per_640x480": round(1e3 * statistics.median(times), 1),

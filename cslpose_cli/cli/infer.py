@@ -76,8 +76,11 @@ def infer_cmd(
     categories: str = typer.Option("detector", "--categories", help="detector: each detection keeps its category. "
                                    "pose: the boxes are merged across categories, and each takes the category (of "
                                    "the --candidates the detector gave it) whose pose network's verified pose agrees "
-                                   "best with the image (for networks trained with data.negatives; docs/infer.md)."),
-    candidates: int = typer.Option(3, "--candidates", min=1, help="With --categories pose: the detector's best "
+                                   "best with the image (for networks trained with data.negatives; docs/infer.md): "
+                                   "one estimate per box. pose-all: as pose, and each box's other candidates with a "
+                                   "pose follow its choice at their lower scores (for BOP scoring, which takes the "
+                                   "best-scored estimates of each object in an image)."),
+    candidates: int = typer.Option(3, "--candidates", min=1, help="With --categories pose(-all): the detector's best "
                                    "categories of a box that are tried."),
 ) -> None:
     """Estimate 6-DoF poses from detections: crop, network, destar, RANSAC + weighted PnP, verified

@@ -17,8 +17,9 @@ from dataclasses import replace
 
 from .. import bop
 
-#: ``--categories`` modes: the detector's category per box, or the pose networks' choice.
-CATEGORY_MODES = ("detector", "pose")
+#: ``--categories`` modes: the detector's category per box; the pose networks' choice (one estimate
+#: per box); their choice followed by the box's other candidates with a pose (for BOP scoring).
+CATEGORY_MODES = ("detector", "pose", "pose-all")
 
 
 def box_iou(a: tuple[float, float, float, float], b: tuple[float, float, float, float]) -> float:

@@ -46,7 +46,9 @@ class InferConfig:
     alone). hypotheses: PnP poses per detection, verified against the image when > 1 (needs the
     model's cloud); rigid_hypotheses: 3D-3D poses added to them when depth is given; icp_top: how
     many of the best-verified are refined (LM, ICP) and verified again; verify_tol: the depth
-    tolerance of the verification, times the diameter. The defaults (refine "none", one hypothesis)
+    tolerance of the verification, times the diameter. all_candidates (``--categories pose-all``):
+    a merged box gives an estimate for every candidate category with a pose, not only the chosen
+    one. The defaults (refine "none", one hypothesis)
     are the decoding before refinement existed; ``cslpose infer`` picks its own (``refinement_plan``).
     """
 
@@ -63,6 +65,7 @@ class InferConfig:
     verify_tol: float = 0.05
     icp_top: int = 2
     rigid_hypotheses: int = 3
+    all_candidates: bool = False
 
 
 @dataclass

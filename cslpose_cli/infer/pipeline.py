@@ -84,11 +84,17 @@ def infer_image(job: ImageJob, predictor: NetworkPredictor, cfg: InferConfig, *,
                 skips.append(Skip(job.scene_id, job.im_id, det.obj_id, k, options[0][1]))
                 continue
             est = make_estimate(job.scene_id, job.im_id, cand.obj_id, k, cand.score, dec, cfg, tm)
+            estimates.append(est)
             if k in candidates:
                 est.category = {"detector": det.obj_id, "candidates": [
                     [c.obj_id, round(c.score, 4), None if isinstance(d, str) or d.agreement is None else
                      round(d.agreement, 4)] for c, d, _ in options]}
-            estimates.append(est)
+                if cfg.all_candidates:  # the others behind the choice (their score x agreement is lower)
+                    for c, d, _ in options:
+                        if c is not cand and not isinstance(d, str):
+                            other = make_estimate(job.scene_id, job.im_id, c.obj_id, k, c.score, d, cfg, {})
+                            other.category = est.category
+                            estimates.append(other)
     elapsed = time.perf_counter() - t_start
     total = elapsed + detector_time(job.detections)
     for e in estimates:

@@ -39,7 +39,8 @@ class InferOptions:
     paths; K_text: "fx,fy,cx,cy"; shard: "K/N"; det_threshold, seg_threshold in [0, 1];
     depth_scale: mm per depth PNG unit; refine, hypotheses: see ``decode.refinement_plan``;
     categories: one of ``categories.CATEGORY_MODES`` ("pose": each box's category is chosen by the
-    pose networks among its ``candidates`` best, :mod:`.categories`).
+    pose networks among its ``candidates`` best, :mod:`.categories`; "pose-all": the other
+    candidates' estimates follow).
     """
 
     out: Path = Path("cslpose-out")
@@ -151,11 +152,12 @@ def run_infer(opt: InferOptions, hooks: RunHooks | None = None) -> InferResult:
         hooks.warn(why)
     if opt.categories not in CATEGORY_MODES:
         raise ConfigError(f"--categories must be one of {', '.join(CATEGORY_MODES)}, got {opt.categories!r}")
-    if opt.categories == "pose" and (k == 1 or clouds is None or opt.from_maps is not None):
-        raise ConfigError("--categories pose verifies each candidate's pose against the image: it needs the "
+    if opt.categories != "detector" and (k == 1 or clouds is None or opt.from_maps is not None):
+        raise ConfigError(f"--categories {opt.categories} verifies each candidate's pose against the image: it needs the "
                           "network (not --from-maps), the objects' models (--models DIR) and --hypotheses > 1")
     cfg = InferConfig(seg_threshold=opt.seg_threshold, score_mode=opt.score_mode,
-                           use_uncertainty=opt.use_uncertainty, use_det_masks=opt.det_masks, refine=mode, hypotheses=k)
+                           use_uncertainty=opt.use_uncertainty, use_det_masks=opt.det_masks, refine=mode, hypotheses=k,
+                           all_candidates=opt.categories == "pose-all")
     shard = parse_shard(opt.shard) if opt.shard else None
     outputs = InferOutputs.of(opt.out, opt.name, dataset=opt.dataset, split=opt.split, image=opt.image,
                                    shard=shard)
@@ -176,7 +178,7 @@ def run_infer(opt: InferOptions, hooks: RunHooks | None = None) -> InferResult:
         hooks.lock(outputs.lock, "these results")  # before the network loads: a second process stops at once
         if predictor is None:  # after the cheap checks
             predictor = _predictor(opt)
-        if opt.categories == "pose":
+        if opt.categories != "detector":
             for job in jobs:
                 job.detections, job.candidates = merge_categories(job.detections, set(predictor.obj_ids),
                                                                   top=opt.candidates)

@@ -72,6 +72,14 @@ def test_pose_networks_correct_a_wrong_category(uncluttered, tmp_path, cli):
         assert a_right > a_wrong and abs(e["score"] - s_right * a_right) < 1e-3
     rows = (tmp_path / "pose" / "t_data-test.csv").read_text().splitlines()
     assert len(rows) == 3
+    # pose-all: each box's other candidate follows its choice, at its own lower score x agreement.
+    cli(*common, "--categories", "pose-all", "--out", tmp_path / "all", check=True)
+    every = json.loads((tmp_path / "all" / "t_data-test.poses.json").read_text())["estimates"]
+    assert [(e["im_id"], e["obj_id"]) for e in every[::2]] == [(e["im_id"], e["obj_id"]) for e in poses]
+    for chosen, other in zip(every[::2], every[1::2]):
+        (wrong, s_wrong, a_wrong), _ = chosen["category"]["candidates"]
+        assert other["det_index"] == chosen["det_index"] and other["obj_id"] == wrong
+        assert abs(other["score"] - s_wrong * a_wrong) < 1e-3 and other["score"] < chosen["score"]
     if importlib.util.find_spec("onnxruntime") is not None:  # the exported networks choose alike
         cli("export", SHIPPED, "--onnx", tmp_path / "onnx", check=True)
         assert common[-4:-2] == ("--model", SHIPPED)
