@@ -48,8 +48,8 @@ class InferConfig:
     many of the best-verified are refined (LM, ICP) and verified again; verify_tol: the depth
     tolerance of the verification, times the diameter. all_candidates (``--categories pose-all``):
     a merged box gives an estimate for every candidate category with a pose, not only the chosen
-    one. The defaults (refine "none", one hypothesis)
-    are the decoding before refinement existed; ``cslpose infer`` picks its own (``refinement_plan``).
+    one. The defaults (refine "none", one hypothesis) are the decoding before refinement existed;
+    ``cslpose infer`` picks its own (``refinement_plan``).
     """
 
     seg_threshold: float = 0.75

@@ -153,8 +153,9 @@ def run_infer(opt: InferOptions, hooks: RunHooks | None = None) -> InferResult:
     if opt.categories not in CATEGORY_MODES:
         raise ConfigError(f"--categories must be one of {', '.join(CATEGORY_MODES)}, got {opt.categories!r}")
     if opt.categories != "detector" and (k == 1 or clouds is None or opt.from_maps is not None):
-        raise ConfigError(f"--categories {opt.categories} verifies each candidate's pose against the image: it needs the "
-                          "network (not --from-maps), the objects' models (--models DIR) and --hypotheses > 1")
+        raise ConfigError(f"--categories {opt.categories} verifies each candidate's pose against the image: it "
+                          "needs the network (not --from-maps), the objects' models (--models DIR) and "
+                          "--hypotheses > 1")
     cfg = InferConfig(seg_threshold=opt.seg_threshold, score_mode=opt.score_mode,
                            use_uncertainty=opt.use_uncertainty, use_det_masks=opt.det_masks, refine=mode, hypotheses=k,
                            all_candidates=opt.categories == "pose-all")

@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from cslpose_cli.crops import crop_grid, crop_uv
 from cslpose_cli.errors import ConfigError, GeometryError
 from cslpose_cli.geometry.camera import backproject
 from cslpose_cli.geometry.refine import agreement, icp, place_by_depth, render_points, surface_cloud
 from cslpose_cli.infer.decode import InferConfig, decode_instance
-from cslpose_cli.crops import crop_grid, crop_uv
 from cslpose_cli.models.builtin import builtin_model_info, builtin_object
 from cslpose_cli.render.depth_noise import add_depth_noise, axial_sigma, quantisation_step
 
