@@ -19,9 +19,9 @@ row = instance index x V + variant; S = input size, n = S / 2)::
 KEY is the first 16 hex digits of the SHA-256 of ``fields``: the schema, dataset, split, method,
 image kind, crop settings, variants, seed, and the instances with the size and modification time
 of their image and map files (re-rendering or re-encoding makes a new cache; with ``data.negatives``
-also whose maps each negative shows). A cache is built in
-``SPLIT-KEY.tmp-PID`` and renamed when complete, so a killed build leaves no cache that looks
-finished (and is removed by the next build); two runs building the same cache do not collide.
+also whose maps each negative shows). A cache is built in ``SPLIT-KEY.tmp-PID`` and renamed when
+complete, so a killed build leaves no cache that looks finished (and is removed by the next build);
+two runs building the same cache do not collide.
 """
 
 from __future__ import annotations

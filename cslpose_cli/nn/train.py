@@ -116,11 +116,12 @@ def _train_all(cfg: TrainRunConfig, dist: Dist, resume: bool, progress: Progress
     others, companions, crop_specs = negative_pools(cfg, instances, specs, holdout)
     results = []
     for index, (name, group) in enumerate(zip(names, groups)):
-        insts = [i for i in instances if i.obj_id in set(group)]
-        negatives = choose_negatives(insts, [i for i in others if i.obj_id not in set(group)], cfg.data.negatives,
+        mine = set(group)
+        insts = [i for i in instances if i.obj_id in mine]
+        negatives = choose_negatives(insts, [i for i in others if i.obj_id not in mine], cfg.data.negatives,
                                      cfg.train.seed)
         task = PoseTask(cfg, dist.device, name, group, insts, crop_specs, scales, validate, trunk, negatives,
-                        [i for i in companions if i.obj_id in set(group)])
+                        [i for i in companions if i.obj_id in mine])
         engine = Engine(task, dist, precision=precision, index=index, count=len(groups), progress=progress)
         done = engine.run(resume, folder.budget(name), lambda b, n=name: folder.record_budget(n, b))
         results.append(TrainedNetwork(name, group, task.model, done.step, done.total_steps, done.finished, done.val))
