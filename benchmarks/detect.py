@@ -15,11 +15,15 @@ and `configs/detect-cpu.yaml` for ``--detector-minutes`` (30) side by side, one 
 --data holds (or gets) a test split of the built-in objects rendered with a seed the detector's
 training never used (render-gt --seed 2000, 400 x 300 as the demo). Every figure is computed by the
 suite's own commands (detect, eval --detections, gt-detections, infer, eval), run here as a user
-would; the timing loop calls the detector in-process on 2 threads. Prints the figures and writes them to
-docs/results/detect.json (one row per --label, default the run folder's name; a row of the same label
-is replaced). The tables of docs/results/detect.md are written by hand from it. With ``--categories
-pose`` the pose networks choose each box's category (``detect --pose-model`` for the AP, ``infer
---categories pose`` for the AR with our detections).
+would; the timing loop calls the detector in-process on ``--threads`` (2). Prints the figures and
+writes them to docs/results/detect.json (one row per --label, default the run folder's name; a row
+of the same label is replaced). The tables of docs/results/detect.md are written by hand from it. With ``--categories
+pose`` the pose networks choose each box's category (``detect --pose-model`` for the AP, verified
+with the image alone and, for AP*_rgbd, with depth too; ``infer --categories pose`` for the AR with
+our detections). ms_per_box_det_*: infer's per-detection stages
+summed per box that got an estimate (a merged box with its every candidate under --categories pose,
+one detection otherwise), boxes_per_image_det: those boxes per test image; s_per_image_*: BOP's time
+per image (the detector's included).
 
 Besides COCO AP it rescores the same detections to say where the AP is lost (``diagnose``): the
 boxes alone (class-agnostic: every detection one category, overlaps of IoU > 0.6 across categories
@@ -149,6 +153,8 @@ def main() -> None:
                     help="pose: the pose run's networks choose each box's category (detect --pose-model, infer "
                     "--categories pose); pose-all: infer also writes each box's other candidates")
     ap.add_argument("--candidates", type=int, default=3, help="with --categories pose(-all): categories tried per box")
+    ap.add_argument("--threads", type=int, default=2, help="torch threads of detect and of the timing loop (infer "
+                    "runs on its default, 1)")
     ap.add_argument("--det-masks", action="store_true", help="infer --det-masks: the poses use only the pixels "
                     "inside the detections' masks (off, infer's default since 2026-12-21)")
     a = ap.parse_args()
@@ -169,9 +175,13 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     tried = ["--candidates", a.candidates] if a.categories != "detector" else []
     by_pose = ["--pose-model", a.pose_run, *tried] if tried else []
-    cslpose("detect", "--dataset", data, "--split", "test", "--model", a.detector, "--out", dets, *by_pose)
-    cslpose("eval", "--detections", dets, "--dataset", data, "--split", "test", "--out", out)
-    coco = json.loads((out / "detector_coco.json").read_text())
+    coco = {}
+    for inp, extra in (("RGB", []), ("RGB-D", ["--use-depth"])) if tried else (("RGB", []),):
+        path = dets if inp == "RGB" else out / "detector_rgbd.json"  # the pose networks verify with depth
+        cslpose("detect", "--dataset", data, "--split", "test", "--model", a.detector, "--out", path, *by_pose,
+                *extra, "--threads", a.threads)
+        cslpose("eval", "--detections", path, "--dataset", data, "--split", "test", "--out", out)
+        coco[inp] = json.loads((out / f"{path.stem}_coco.json").read_text())
     gt = out / "gt.json"
     cslpose("gt-detections", data, "--split", "test", "--out", gt)
     common = ["infer", "--dataset", data, "--split", "test", "--model", a.pose_run]
@@ -179,7 +189,7 @@ def main() -> None:
     det_flags = [] if a.det_threshold is None else ["--det-threshold", a.det_threshold]
     det_flags += ["--det-masks"] if a.det_masks else []
     det_flags += ["--categories", a.categories, *tried]
-    ms_per_detection = {}
+    ms_per_detection, boxes_per_image = {}, {}
     for name, src in (("gt", ["--detections", gt]), ("det", ["--detector", a.detector, *det_flags])):
         for inp, extra in (("RGB", []), ("RGB-D", ["--use-depth"])):
             tag = f"csl-{name}-{inp.lower().replace('-', '')}"
@@ -192,14 +202,15 @@ def main() -> None:
             ests = json.loads((out / tag / f"{csv.stem}.poses.json").read_text())["estimates"]
             boxes = {(e["scene_id"], e["im_id"], e["det_index"]) for e in ests}  # pose-all: several per box
             ms_per_detection[(name, inp)] = sum(sum(e["timings_ms"].values()) for e in ests) / max(len(boxes), 1)
-    # time per 640 x 480 image, 2 threads, in-process (the detector alone: resize, network, decoding, masks)
+            boxes_per_image[(name, inp)] = len(boxes) / a.images
+    # time per 640 x 480 image, --threads, in-process (the detector alone: resize, network, decoding, masks)
     import cv2
     import torch
 
     from cslpose_cli import bop
     from cslpose_cli.detect.run import detect_image, load_detector
 
-    torch.set_num_threads(2)
+    torch.set_num_threads(a.threads)
     det = load_detector(a.detector)
     imgs = [cv2.resize(bop.read_image(bop.image_path(data, "test", 0, i, "rgb")), (640, 480))
             for i in range(min(10, a.images))]
@@ -214,13 +225,14 @@ def main() -> None:
     from cslpose_cli.evaluation.detection import gt_coco
 
     diag = diagnose(gt_coco(data, "test"), bop.read_detections(dets))
-    b = coco["bbox"]
+    b, bd = coco["RGB"]["bbox"], coco["RGB-D"]["bbox"] if "RGB-D" in coco else None
     row = {"detector": str(a.detector), "label": a.label or a.detector.name, "parts": a.random_parts or "builtin",
            "pose_run": str(a.pose_run), "test_images": a.images,
            "det_threshold": a.det_threshold, "det_masks": a.det_masks, "categories": a.categories,
-           "candidates": a.candidates if tried else None,
+           "candidates": a.candidates if tried else None, "threads": a.threads,
            "AP": round(b["AP"], 4), "AP50": round(b["AP50"], 4), "AP75": round(b["AP75"], 4),
-           "mask_AP": round(coco["segm"]["AP"], 4) if "segm" in coco else None,
+           **{f"{k}_rgbd": round(bd[k], 4) if bd else None for k in ("AP", "AP50", "AP75")},
+           "mask_AP": round(coco["RGB"]["segm"]["AP"], 4) if "segm" in coco["RGB"] else None,
            "ms_per_640x480": round(1e3 * statistics.median(times), 1),
            "AR_gt_rgb": round(ar[("gt", "RGB")], 4), "AR_gt_rgbd": round(ar[("gt", "RGB-D")], 4),
            "AR_det_rgb": round(ar[("det", "RGB")], 4), "AR_det_rgbd": round(ar[("det", "RGB-D")], 4),
@@ -228,6 +240,7 @@ def main() -> None:
            "s_per_image_det_rgb": round(ar[("det", "RGB", "time")], 3),
            "ms_per_box_det_rgb": round(ms_per_detection[("det", "RGB")], 1),
            "ms_per_box_det_rgbd": round(ms_per_detection[("det", "RGB-D")], 1),
+           "boxes_per_image_det": round(boxes_per_image[("det", "RGB")], 2),
            "per_object_AP50": {o: round(v["AP50"], 4) for o, v in b["per_object"].items()}}
     row.update(diag)
     row["AR_ratio_rgb"] = round(row["AR_det_rgb"] / row["AR_gt_rgb"], 3) if row["AR_gt_rgb"] else None
