@@ -134,6 +134,7 @@ def guide_workflow(data: Path, n: int, seed: int, a) -> tuple[Path, Path]:
 def main() -> None:
     from cslpose_cli.demo import DISTANCE, IMAGE_SIZE, SHIPPED_RUN
     from cslpose_cli.fileio import write_text_atomic
+    from cslpose_cli.infer.categories import DEFAULT_CANDIDATES
     from cslpose_cli.infer.results import results_name
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -152,7 +153,7 @@ def main() -> None:
     ap.add_argument("--categories", choices=("detector", "pose", "pose-all"), default="detector",
                     help="pose: the pose run's networks choose each box's category (detect --pose-model, infer "
                     "--categories pose); pose-all: infer also writes each box's other candidates")
-    ap.add_argument("--candidates", type=int, default=3, help="with --categories pose(-all): categories tried per box")
+    ap.add_argument("--candidates", type=int, default=DEFAULT_CANDIDATES, help="with --categories pose(-all): categories tried per box")
     ap.add_argument("--threads", type=int, default=2, help="torch threads of detect and of the timing loop (infer "
                     "runs on its default, 1)")
     ap.add_argument("--det-masks", action="store_true", help="infer --det-masks: the poses use only the pixels "

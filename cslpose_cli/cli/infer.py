@@ -10,6 +10,7 @@ from typing import Optional
 import typer
 
 from ..errors import FormatError
+from ..infer.categories import DEFAULT_CANDIDATES
 from . import app
 from ._common import console, handle_errors, hold_lock, progress_bars, track, warn, warn_skips
 
@@ -80,7 +81,7 @@ def infer_cmd(
                                    "one estimate per box. pose-all: as pose, and each box's other candidates with a "
                                    "pose follow its choice at their lower scores (for BOP scoring, which takes the "
                                    "best-scored estimates of each object in an image)."),
-    candidates: int = typer.Option(3, "--candidates", min=1, help="With --categories pose(-all): the detector's best "
+    candidates: int = typer.Option(DEFAULT_CANDIDATES, "--candidates", min=1, help="With --categories pose(-all): the detector's best "
                                    "categories of a box that are tried."),
 ) -> None:
     """Estimate 6-DoF poses from detections: crop, network, destar, RANSAC + weighted PnP, verified

@@ -21,6 +21,11 @@ from .. import bop
 #: per box); their choice followed by the box's other candidates with a pose (for BOP scoring).
 CATEGORY_MODES = ("detector", "pose", "pose-all")
 
+#: Candidate categories tried per merged box when ``--candidates`` is not given: six measured better
+#: than three in AP50 and AR on the built-in and on six random parts, at no more time per image than
+#: the detector's own categories (docs/results/detect.md, 2026-12-24).
+DEFAULT_CANDIDATES = 6
+
 
 def box_iou(a: tuple[float, float, float, float], b: tuple[float, float, float, float]) -> float:
     """IoU of two boxes [x, y, w, h] (pixels)."""
@@ -32,7 +37,7 @@ def box_iou(a: tuple[float, float, float, float], b: tuple[float, float, float, 
 
 
 def merge_categories(detections: list[tuple[int, bop.Detection]], served: set[int], *, iou: float = 0.5,
-                     top: int = 3) -> tuple[list[tuple[int, bop.Detection]], dict[int, list[tuple[int, float]]]]:
+                     top: int = DEFAULT_CANDIDATES) -> tuple[list[tuple[int, bop.Detection]], dict[int, list[tuple[int, float]]]]:
     """Class-agnostic merging of one image's detections (index in the file, detection).
 
     Best score first, a detection joins the first kept box of its image that it overlaps by IoU >=
@@ -102,7 +107,7 @@ def detections_by_pose(detections: list[bop.Detection], estimates: list[dict]) -
 
 def categorise_by_pose(detections: list[bop.Detection], pose_model, *, image=None, K_text: str | None = None,
                        camera=None, dataset=None, split: str = "test", use_depth: bool = False, models=None,
-                       candidates: int = 3, device: str | None = None, threads: int = 1,
+                       candidates: int = DEFAULT_CANDIDATES, device: str | None = None, threads: int = 1,
                        hooks=None) -> list[bop.Detection]:
     """Run ``infer --categories pose`` with the pose run ``pose_model`` on ``detections`` (of one
     image with its camera, or of a split) in a temporary folder; returns :func:`detections_by_pose`."""

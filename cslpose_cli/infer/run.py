@@ -23,7 +23,7 @@ import numpy as np
 
 from .. import bop
 from ..errors import ConfigError, FormatError
-from .categories import CATEGORY_MODES, merge_categories
+from .categories import CATEGORY_MODES, DEFAULT_CANDIDATES, merge_categories
 from .decode import InferConfig, refinement_plan
 from .jobs import CROWDED_IMAGE, ImageJob, SplitCameras, check_camera, split_jobs, top_detections
 from .pipeline import infer_from_maps, infer_image
@@ -75,7 +75,7 @@ class InferOptions:
     threads: int = 1
     strict: bool = False
     categories: str = "detector"
-    candidates: int = 3
+    candidates: int = DEFAULT_CANDIDATES
 
 
 class ImageBars(Protocol):
