@@ -2,8 +2,8 @@
 with its detections next to AR with the GT boxes (same pose network).
 
     .venv/bin/python benchmarks/detect.py --detector RUN [--data DIR] [--pose-run RUN] [--images 100] [--det-masks]
-        [--categories pose]
-    .venv/bin/python benchmarks/detect.py --random-parts 6:4242 [--categories pose]
+        [--categories detector|pose|pose-all] [--candidates 6] [--threads 2] [--label NAME]
+    .venv/bin/python benchmarks/detect.py --random-parts 6:4242 [--categories pose-all] [--threads 1]
 
 ``--random-parts N:SEED`` runs docs/guide.md's workflow on ``cslpose models random N --seed SEED``
 (a seed pretraining never used) in --data (default ``bench-detect-randomN-SEED``) first: the
@@ -17,13 +17,13 @@ training never used (render-gt --seed 2000, 400 x 300 as the demo). Every figure
 suite's own commands (detect, eval --detections, gt-detections, infer, eval), run here as a user
 would; the timing loop calls the detector in-process on ``--threads`` (2). Prints the figures and
 writes them to docs/results/detect.json (one row per --label, default the run folder's name; a row
-of the same label is replaced). The tables of docs/results/detect.md are written by hand from it. With ``--categories
-pose`` the pose networks choose each box's category (``detect --pose-model`` for the AP, verified
-with the image alone and, for AP*_rgbd, with depth too; ``infer --categories pose`` for the AR with
-our detections). ms_per_box_det_*: infer's per-detection stages
-summed per box that got an estimate (a merged box with its every candidate under --categories pose,
-one detection otherwise), boxes_per_image_det: those boxes per test image; s_per_image_*: BOP's time
-per image (the detector's included).
+of the same label is replaced). The tables of docs/results/detect.md are written by hand from it.
+With ``--categories pose`` the pose networks choose each box's category (``detect --pose-model`` for
+the AP, verified with the image alone and, for AP*_rgbd, with depth too; ``infer --categories pose``
+for the AR with our detections). ms_per_box_det_*: infer's per-detection stages summed per box that
+got an estimate (a merged box with its every candidate under --categories pose, one detection
+otherwise), boxes_per_image_det: those boxes per test image; s_per_image_*: BOP's time per image
+(the detector's included).
 
 Besides COCO AP it rescores the same detections to say where the AP is lost (``diagnose``): the
 boxes alone (class-agnostic: every detection one category, overlaps of IoU > 0.6 across categories
@@ -153,7 +153,8 @@ def main() -> None:
     ap.add_argument("--categories", choices=("detector", "pose", "pose-all"), default="detector",
                     help="pose: the pose run's networks choose each box's category (detect --pose-model, infer "
                     "--categories pose); pose-all: infer also writes each box's other candidates")
-    ap.add_argument("--candidates", type=int, default=DEFAULT_CANDIDATES, help="with --categories pose(-all): categories tried per box")
+    ap.add_argument("--candidates", type=int, default=DEFAULT_CANDIDATES,
+                    help="with --categories pose(-all): categories tried per box")
     ap.add_argument("--threads", type=int, default=2, help="torch threads of detect and of the timing loop (infer "
                     "runs on its default, 1)")
     ap.add_argument("--det-masks", action="store_true", help="infer --det-masks: the poses use only the pixels "

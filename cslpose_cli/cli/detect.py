@@ -54,8 +54,8 @@ def detect_cmd(
     use_depth: bool = typer.Option(False, "--use-depth", help="With --pose-model and --dataset: verify with depth."),
     models: Optional[Path] = typer.Option(None, "--models", help="With --pose-model: the models folder for the "
                                           "verification (default DATASET/models; needed for one image)."),
-    candidates: int = typer.Option(DEFAULT_CANDIDATES, "--candidates", min=1, help="With --pose-model: the detector's best "
-                                   "categories of a box that are tried."),
+    candidates: int = typer.Option(DEFAULT_CANDIDATES, "--candidates", min=1, help="With --pose-model: the "
+                                   "detector's best categories of a box that are tried."),
 ) -> None:
     """Detect the trained objects: boxes, scores and visible masks, as `infer --detections` reads them.
 

@@ -81,8 +81,8 @@ def infer_cmd(
                                    "one estimate per box. pose-all: as pose, and each box's other candidates with a "
                                    "pose follow its choice at their lower scores (for BOP scoring, which takes the "
                                    "best-scored estimates of each object in an image)."),
-    candidates: int = typer.Option(DEFAULT_CANDIDATES, "--candidates", min=1, help="With --categories pose(-all): the detector's best "
-                                   "categories of a box that are tried."),
+    candidates: int = typer.Option(DEFAULT_CANDIDATES, "--candidates", min=1, help="With --categories "
+                                   "pose(-all): the detector's best categories of a box that are tried."),
 ) -> None:
     """Estimate 6-DoF poses from detections: crop, network, destar, RANSAC + weighted PnP, verified
     hypotheses; with depth also placement along the ray and ICP (docs/infer.md).
