@@ -140,6 +140,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--detector", type=Path, help="a detector run (made here with --random-parts)")
     ap.add_argument("--data", type=Path, default=None, help="default: bench-detect (bench-detect-randomN-SEED)")
+    ap.add_argument("--out", type=Path, default=None, help="the row's files (default DATA/out; two rows on one "
+                    "--data at once need two)")
     ap.add_argument("--random-parts", default="", metavar="N:SEED", help="the guide's workflow on N random parts first")
     ap.add_argument("--train-images", type=int, default=2000, help="training images (--random-parts)")
     ap.add_argument("--pose-minutes", type=float, default=60.0)
@@ -168,7 +170,7 @@ def main() -> None:
     elif a.detector is None:
         ap.error("give --detector RUN (or --random-parts N:SEED)")
     a.data = a.data or ROOT / "bench-detect"
-    data, out = a.data, a.data / "out"
+    data, out = a.data, a.out or a.data / "out"
     if not (data / "test" / "000000" / "scene_gt_info.json").is_file():
         cslpose("models", "builtin", data)
         cslpose("render-gt", data / "models", "--out", data, "--split", "test", "-n", a.images, "--size", IMAGE_SIZE,
