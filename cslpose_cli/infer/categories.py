@@ -37,7 +37,8 @@ def box_iou(a: tuple[float, float, float, float], b: tuple[float, float, float, 
 
 
 def merge_categories(detections: list[tuple[int, bop.Detection]], served: set[int], *, iou: float = 0.5,
-                     top: int = DEFAULT_CANDIDATES) -> tuple[list[tuple[int, bop.Detection]], dict[int, list[tuple[int, float]]]]:
+                     top: int = DEFAULT_CANDIDATES
+                     ) -> tuple[list[tuple[int, bop.Detection]], dict[int, list[tuple[int, float]]]]:
     """Class-agnostic merging of one image's detections (index in the file, detection).
 
     Best score first, a detection joins the first kept box of its image that it overlaps by IoU >=
