@@ -219,7 +219,11 @@ def write_report(args, work: Path, log: Path, runs) -> None:
     preset = os.path.relpath(args.preset.resolve(), ROOT)
     from cslpose_cli.config import load_train_config
 
-    shared = load_train_config(args.preset, args.overrides).train.share_objects
+    from cslpose_cli.nn.share import resolve_share_objects
+
+    cfg = load_train_config(args.preset, args.overrides)
+    parts = len(args.objects.split(",")) if args.objects else 6
+    shared = any(resolve_share_objects(cfg.train.share_objects, parts, b, cfg.data.negatives) for _, b in runs)
     lines = ["# 6-DoF benchmark: csl against the usual symmetry handling, at equal training budgets", "",
              "Built-in T-LESS-like objects (`cslpose models builtin`), objects "
              f"{args.objects or 'all'} (continuous, 2-fold, 4-fold), {args.train_images} synthetic training images "

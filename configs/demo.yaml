@@ -68,8 +68,11 @@ loss:
 
 train:
   method: csl                     # csl, or a baseline on plain object points: plain, pmos, imos
-  share_objects: false            # one network per object, as the paper (true = one for all objects); with
-                                  # --minutes the objects share the time
+  share_objects: auto             # auto: one network per object (as the paper) or one shared by all, whichever
+                                  # measured better for the objects and --minutes (docs/train.md); false = per
+                                  # object (with --minutes the objects share the time), true = shared
+  parallel_networks: auto         # one network per object: how many train at once, each in a process with its
+                                  # share of the threads (auto: one per thread on a CPU; 1 = one after another)
   init: trunk                     # start weights: trunk (the pretrained trunk shipped with cslpose: fits these
                                   # widths), scratch (random) or a PATH (trunk folder, run folder, checkpoint.pt); docs/train.md
   batch_size: 16                  # images per step and per process (torchrun: x the number of processes)

@@ -66,6 +66,8 @@ loss:
 train:
   method: csl                     # csl, or a baseline on plain object points: plain, pmos, imos
   share_objects: false            # false = one network per object (as the paper); true = one for all objects
+  parallel_networks: 1            # one network per object: how many train at once, each in a process with its
+                                  # share of the threads (auto: one per thread on a CPU; 1 = one after another)
   init: scratch                   # start weights: scratch, trunk (the shipped pretrained trunk: its widths are
                                   # configs/cpu.yaml's, not these) or a trunk/run folder or checkpoint.pt
   batch_size: 16                  # images per step and per process (torchrun: x the number of processes)

@@ -73,6 +73,8 @@ loss:
 train:
   method: csl                     # csl, or a baseline on plain object points: plain, pmos, imos
   share_objects: true             # one network for all parts: the trunk is what they share
+  parallel_networks: auto         # one network per object: how many train at once, each in a process with its
+                                  # share of the threads (auto: one per thread on a CPU; 1 = one after another)
   init: scratch                   # start weights: scratch (random), trunk or a PATH; a trunk starts from scratch
   batch_size: 16                  # images per step and per process (torchrun: x the number of processes)
   lr: 0.003                       # Adam learning rate (after the warm-up)

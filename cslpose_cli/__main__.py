@@ -2,4 +2,5 @@
 
 from .cli import main
 
-main()
+if __name__ == "__main__":  # not in a process that multiprocessing spawns (it imports this as __mp_main__)
+    main()

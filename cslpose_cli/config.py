@@ -178,7 +178,13 @@ class TrainConfig(ScheduleConfig):
     """The pose networks' ``train`` section: the shared schedule and what the networks learn."""
 
     method: Literal["csl", "plain", "pmos", "imos"] = _f("csl", help="csl or an object-coordinate baseline")
-    share_objects: bool = _f(False, help="one network for all objects (default: one per object, as the paper)")
+    share_objects: Union[bool, Literal["auto"]] = _f(
+        False, help="one network for all objects (true), one per object (false, as the paper), or auto: the mode "
+        "that measured better for the number of objects and --minutes (docs/train.md)")
+    parallel_networks: Union[int, Literal["auto"]] = _f(
+        1, lo=1, help="one network per object: train this many at once, each in a process of its own with its share "
+        "of the CPU threads (auto: one per thread on a CPU, one process, no torchrun; see docs/train.md); 1 = one "
+        "after another")
     init: str = _f("scratch", help="start weights: scratch (random), trunk (the pretrained trunk that ships with "
                    "cslpose) or a PATH (a trunk folder, a run folder or checkpoint.pt); the output layers start fresh")
     amsgrad: bool = _f(True)
@@ -227,7 +233,7 @@ class TrainRunConfig:
         if self.data.cache and self.data.crop_variants == 0:
             raise ConfigError("data.cache needs data.crop_variants > 0 (the cache holds that many crops per instance)",
                               path=path)
-        if self.data.negatives > 0 and self.train.share_objects:
+        if self.data.negatives > 0 and self.train.share_objects is True:
             raise ConfigError("data.negatives is for one network per object (with train.share_objects every "
                               "object's crops are already another slice's positives)", path=path)
         return self

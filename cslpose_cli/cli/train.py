@@ -44,8 +44,10 @@ def train_cmd(
     random parts; only the per-object output layers start fresh) that reaches a given accuracy in
     fewer minutes; see docs/train.md.
 
-    One network per object by default (train.share_objects: true for one shared network); --objects
-    trains a slice of them, and `cslpose merge` joins the slices' run folders into one. The run
+    One network per object, or one shared by all (train.share_objects: false, true, or auto: the
+    mode that measured better for the number of objects and --minutes, the CPU presets' default;
+    docs/train.md); --objects trains a slice of them, and `cslpose merge` joins the slices' run
+    folders (per-object networks) into one. The run
     folder gets the resolved config.yaml, run.json, and per network checkpoint.pt, metrics.jsonl
     (JSON lines) and curves.png. With val.every > 0 a held-out validation (segmentation IoU,
     coordinate error against the best constant output, AR_MSSD/AR_MSPD from GT boxes) is scored

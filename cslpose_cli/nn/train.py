@@ -4,7 +4,10 @@
 symmetry, star targets and full capacity, and networks of different objects can train in
 parallel on different machines) or one network for all objects (``train.share_objects``: shared
 trunk, a per-object 1 x 1 output slice; less to train and store for many objects; the trunk's
-pretraining, configs/pretrain-cpu.yaml, is such a run).
+pretraining, configs/pretrain-cpu.yaml, is such a run; ``auto``: the mode that measured better,
+:mod:`.share`). On a CPU, one network per object can train several networks at once
+(``train.parallel_networks``), each in a spawned process with its share of the threads
+(:mod:`cslpose_cli.training.side_by_side`); they learn exactly what they learn one after another.
 
 Under ``torchrun --nproc_per_node N`` rank r takes its own slice of every step's samples (see
 ``training.loader``), gradients are averaged, rank 0 writes the files.
@@ -23,6 +26,7 @@ metrics.jsonl as lines ``{"step", "val": {...}}`` and to the progress callback.
 from __future__ import annotations
 
 import math
+import pickle
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable
@@ -36,15 +40,17 @@ from ..training.loader import make_loader
 from ..training.metrics import Panel, plot_curves
 from ..training.run_folder import RESUMABLE_CHANGES as ENGINE_RESUMABLE
 from ..training.run_folder import RunFolder
+from ..training.side_by_side import run_side_by_side
 from .cache import open_or_build
 from .data import CropDataset, choose_negatives, coord_scales, index_instances, object_symmetries
 from .losses import SymmetryTable, compute_losses
 from .model import CslNet, build_model
-from .run import CHECKPOINT_KEYS, CHECKPOINT_SCHEMA, RUN_SCHEMA, network_name, spec_to_dict
+from .run import CHECKPOINT_KEYS, CHECKPOINT_SCHEMA, RUN_SCHEMA, network_name, read_checkpoint, spec_to_dict
+from .share import resolve_share_objects
 from .trunk import Trunk, read_trunk, resolve_init
 
 #: Keys that may differ between a run's saved config and the config it is resumed with.
-RESUMABLE_CHANGES = ENGINE_RESUMABLE | {"data.cache", "data.cache_dir", "train.finetune"}
+RESUMABLE_CHANGES = ENGINE_RESUMABLE | {"data.cache", "data.cache_dir", "train.finetune", "train.parallel_networks"}
 #: validate(network name, model (eval mode), obj_ids, step) -> {metric: value}
 Validate = Callable[[str, torch.nn.Module, list, int], dict]
 
@@ -88,8 +94,24 @@ def train(cfg: TrainRunConfig, *, resume: bool = False, progress: Progress | Non
         return _train_all(cfg, dist, resume, progress, validate)
 
 
-def _train_all(cfg: TrainRunConfig, dist: Dist, resume: bool, progress: Progress | None,
-               validate: Validate | None) -> list[TrainedNetwork]:
+@dataclass
+class _Plan:
+    """What every network of a run is made from (:func:`_plan`)."""
+
+    cfg: TrainRunConfig  # with train.share_objects resolved to a bool
+    instances: list
+    scales: dict
+    trunk: Trunk | None
+    groups: list[list[int]]
+    names: list[str]
+    info: dict  # run.json
+    others: list
+    companions: list
+    crop_specs: dict
+
+
+def _plan(cfg: TrainRunConfig, resume: bool, device: torch.device) -> _Plan:
+    """Index the data, resolve train.share_objects and train.init, group the objects into networks."""
     method = cfg.train.method
     holdout = cfg.val.holdout if cfg.val.every > 0 and not cfg.val.split else 0.0
     instances = index_instances(cfg.data, method, holdout=holdout, part="train")
@@ -104,28 +126,113 @@ def _train_all(cfg: TrainRunConfig, dist: Dist, resume: bool, progress: Progress
     trunk = read_trunk(init) if init is not None else None
     if trunk is not None:
         trunk.check_fits(cfg.model)  # before anything is written
-    groups = [obj_ids] if cfg.train.share_objects else [[o] for o in obj_ids]
-    names = [network_name(g, cfg.train.share_objects) for g in groups]
-    precision = resolve_precision(cfg.train.precision, dist.device)
-    info = {"schema": RUN_SCHEMA, "method": method, "share_objects": cfg.train.share_objects,
-            "input_size": cfg.crop.input_size, "output_size": cfg.crop.input_size // 2, "precision": precision,
+    share = _share_objects(cfg, len(obj_ids), resume)
+    cfg = replace(cfg, train=replace(cfg.train, share_objects=share))  # the run saves the resolved value
+    groups = [obj_ids] if share else [[o] for o in obj_ids]
+    names = [network_name(g, share) for g in groups]
+    info = {"schema": RUN_SCHEMA, "method": method, "share_objects": share,
+            "input_size": cfg.crop.input_size, "output_size": cfg.crop.input_size // 2,
+            "precision": resolve_precision(cfg.train.precision, device),
             "init": trunk.info if trunk is not None else {"init": "scratch"},
             "networks": [{"name": n, "objects": g, "symmetries": {str(o): spec_to_dict(specs[o]) for o in g},
                           "coord_scale_mm": [scales[o] for o in g]} for n, g in zip(names, groups)]}
-    folder = RunFolder(cfg, dist, info, resume=resume, resumable=RESUMABLE_CHANGES)
     others, companions, crop_specs = negative_pools(cfg, instances, specs, holdout)
+    return _Plan(cfg, instances, scales, trunk, groups, names, info, others, companions, crop_specs)
+
+
+def _task(plan: _Plan, index: int, device: torch.device, validate: Validate | None) -> PoseTask:
+    """The task of the plan's network ``index``."""
+    cfg, group = plan.cfg, plan.groups[index]
+    mine = set(group)
+    insts = [i for i in plan.instances if i.obj_id in mine]
+    negatives = choose_negatives(insts, [i for i in plan.others if i.obj_id not in mine], cfg.data.negatives,
+                                 cfg.train.seed)
+    return PoseTask(cfg, device, plan.names[index], group, insts, plan.crop_specs, plan.scales, validate, plan.trunk,
+                    negatives, [i for i in plan.companions if i.obj_id in mine])
+
+
+def _train_all(cfg: TrainRunConfig, dist: Dist, resume: bool, progress: Progress | None,
+               validate: Validate | None) -> list[TrainedNetwork]:
+    plan = _plan(cfg, resume, dist.device)
+    folder = RunFolder(plan.cfg, dist, plan.info, resume=resume, resumable=RESUMABLE_CHANGES)
+    at_once = side_by_side_count(plan.cfg, dist, len(plan.names), validate)
+    if at_once > 1:
+        return _train_side_by_side(plan, folder, at_once, resume, progress, validate)
     results = []
-    for index, (name, group) in enumerate(zip(names, groups)):
-        mine = set(group)
-        insts = [i for i in instances if i.obj_id in mine]
-        negatives = choose_negatives(insts, [i for i in others if i.obj_id not in mine], cfg.data.negatives,
-                                     cfg.train.seed)
-        task = PoseTask(cfg, dist.device, name, group, insts, crop_specs, scales, validate, trunk, negatives,
-                        [i for i in companions if i.obj_id in mine])
-        engine = Engine(task, dist, precision=precision, index=index, count=len(groups), progress=progress)
+    for index, (name, group) in enumerate(zip(plan.names, plan.groups)):
+        task = _task(plan, index, dist.device, validate)
+        engine = Engine(task, dist, precision=plan.info["precision"], index=index, count=len(plan.names),
+                        progress=progress)
         done = engine.run(resume, folder.budget(name), lambda b, n=name: folder.record_budget(n, b))
         results.append(TrainedNetwork(name, group, task.model, done.step, done.total_steps, done.finished, done.val))
     return results
+
+
+def side_by_side_count(cfg: TrainRunConfig, dist: Dist, networks: int, validate: Validate | None = None) -> int:
+    """How many of the run's ``networks`` train at once (``train.parallel_networks``): more than one
+    only for one network per object on a CPU, in one process (no torchrun), with a picklable
+    ``validate``; auto = one per CPU thread of the run (``train.threads``, or torch's default)."""
+    value = cfg.train.parallel_networks
+    if networks < 2 or value == 1 or dist.world > 1 or dist.device.type != "cpu":
+        return 1
+    try:
+        pickle.dumps(validate)
+    except Exception:
+        return 1
+    threads = cfg.train.threads or torch.get_num_threads()
+    return max(1, min(threads if value == "auto" else value, networks))
+
+
+def _train_side_by_side(plan: _Plan, folder: RunFolder, at_once: int, resume: bool, progress: Progress | None,
+                        validate: Validate | None) -> list[TrainedNetwork]:
+    """The networks of ``plan`` trained ``at_once`` at a time (:mod:`..training.side_by_side`), each
+    process with its share of the threads; with ``--minutes`` every network gets the time of one
+    round of them (a round: ``at_once`` networks side by side)."""
+    cfg = plan.cfg
+    threads = max(1, (cfg.train.threads or torch.get_num_threads()) // at_once)
+    share = 1.0 / math.ceil(len(plan.names) / at_once)
+    budgets = {n: folder.budget(n) for n in plan.names}
+
+    def on_event(kind: str, payload) -> None:
+        if kind == "budget":
+            folder.record_budget(*payload)
+        elif progress is not None:
+            progress(payload)
+
+    done = run_side_by_side(len(plan.names), at_once, _side_by_side_worker,
+                            (cfg, resume, validate, threads, share, budgets), on_event)
+    results = []
+    for index, (name, group) in enumerate(zip(plan.names, plan.groups)):
+        out = done[index]
+        model = build_model(cfg.model, cfg.train.method, len(group), [plan.scales[o] for o in group])
+        model.load_state_dict(read_checkpoint(Path(cfg.out) / name / "checkpoint.pt")["model"])
+        results.append(TrainedNetwork(name, group, model, out.step, out.total_steps, out.finished, out.val))
+    return results
+
+
+def _side_by_side_worker(cfg: TrainRunConfig, resume: bool, validate: Validate | None, threads: int, share: float,
+                         budgets: dict, take, emit) -> None:
+    """One process of :func:`_train_side_by_side`: trains the networks it takes, one at a time."""
+    cfg = replace(cfg, train=replace(cfg.train, threads=threads))
+    with distributed(cfg.train) as dist:
+        plan = _plan(cfg, resume, dist.device)
+        while (index := take()) is not None:
+            name = plan.names[index]
+            engine = Engine(_task(plan, index, dist.device, validate), dist, precision=plan.info["precision"],
+                            index=index, count=len(plan.names), progress=lambda ev: emit("progress", ev),
+                            minutes_share=share)
+            done = engine.run(resume, budgets[name], lambda b, n=name: emit("budget", (n, b)))
+            emit("done", (index, done))
+
+
+def _share_objects(cfg: TrainRunConfig, parts: int, resume: bool) -> bool:
+    """``train.share_objects`` as a bool: "auto" resolved by :func:`.share.resolve_share_objects`,
+    or, resuming a run, as that run resolved it when it started (its config.yaml)."""
+    value = cfg.train.share_objects
+    saved = Path(cfg.out) / "config.yaml"
+    if value == "auto" and resume and saved.is_file():
+        value = load_yaml(saved).get("train", {}).get("share_objects", value)
+    return resolve_share_objects(value, parts, cfg.train.minutes, cfg.data.negatives)
 
 
 def negative_pools(cfg: TrainRunConfig, instances, specs, holdout: float):

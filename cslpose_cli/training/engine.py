@@ -21,7 +21,8 @@ The engine owns everything around them, identically for every task:
   a few steps on the run's first batches; the step count that fills the budget (with the
   validations it implies) follows from their speed, split into the phases by
   ``Task.phase1_fraction``, and is kept in run.json (:class:`~.run_folder.RunFolder`), so a
-  resumed run keeps it. The budget is shared equally by the ``count`` networks of a run.
+  resumed run keeps it. The budget is shared equally by the ``count`` networks of a run (or each
+  network gets ``minutes_share`` of it: networks trained side by side each get a larger share).
 
 Frames of reference do not apply here; times are seconds, the budget's minutes are minutes.
 """
@@ -157,16 +158,18 @@ class Engine:
     """Trains one :class:`Task` in the run folder ``cfg.out`` (its files under ``OUT/NAME/``).
 
     dist: the process group; precision "fp32" | "bf16"; index / count: this network's place among
-    the run's networks (a budget of minutes is shared by ``count``); progress: called on rank 0
+    the run's networks (a budget of minutes is shared by ``count``, or this network gets
+    ``minutes_share`` of it); progress: called on rank 0
     after every step with {"network", "index", "count", "step", "total", "phase", "loss",
     "images_per_s", "val"}, with {"warning": one line} (e.g. the step could not be compiled) and
     with the task's own events (:meth:`Task.prepare`).
     """
 
     def __init__(self, task: Task, dist: Dist, *, precision: str = "fp32", index: int = 0, count: int = 1,
-                 progress: Progress | None = None):
+                 progress: Progress | None = None, minutes_share: float | None = None):
         self.task, self.dist, self.precision = task, dist, precision
         self.index, self.count, self.progress = index, count, progress
+        self.minutes_share = 1.0 / count if minutes_share is None else minutes_share
         self.cfg = task.cfg
         folder = Path(self.cfg.out) / task.name
         self.ckpt_file, self.metrics_file = folder / "checkpoint.pt", folder / "metrics.jsonl"
@@ -294,13 +297,13 @@ class Engine:
         val_s = self.last_val["seconds"] - self.last_val.get("setup_seconds", 0.0) if self.last_val else 0.0
         every = self.cfg.val.every if self.task.has_validation else 0
         per_step = f1 * s1 + (1 - f1) * s2 + (val_s / every if every else 0.0)
-        left = t.minutes * 60.0 / self.count - (time.perf_counter() - self.t_start) - val_s
+        left = t.minutes * 60.0 * self.minutes_share - (time.perf_counter() - self.t_start) - val_s
         total = max(1, int(left / per_step))
         if self.dist.world > 1:  # every rank takes rank 0's count
             n = torch.tensor([total], dtype=torch.long, device=self.dist.device)
             torch.distributed.broadcast(n, 0)
             total = int(n.item())
-        return {"minutes": round(t.minutes / self.count, 4), "steps": total, "pretrain_steps": int(round(total * f1)),
+        return {"minutes": round(t.minutes * self.minutes_share, 4), "steps": total, "pretrain_steps": int(round(total * f1)),
                 "seconds_per_step": [round(s1, 5), round(s2, 5)], "validation_seconds": val_s}
 
     def _resume(self) -> tuple[int, bool]:

@@ -50,7 +50,7 @@ def test_every_preset_trains_two_steps(preset, dataset, tmp_path):
     # One image per step for the ~10 M-parameter paper network keeps this test short on a CPU.
     cfg = _cfg(preset, dataset, tmp_path / "run", "data.objects=[5]", *(["train.batch_size=1"] if preset == "paper.yaml" else []))
     (net,) = train(cfg)
-    name = "shared" if cfg.train.share_objects else "obj_000005"
+    name = "shared" if cfg.train.share_objects is True else "obj_000005"
     assert net.name == name and net.finished and net.step == 2
     lines = _metrics(tmp_path / "run" / name / "metrics.jsonl")
     assert [m["phase"] for m in lines] == [1, 2]
