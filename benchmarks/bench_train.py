@@ -8,6 +8,9 @@ backward, optimizer, the rest = Python and logging).
 
     .venv/bin/python benchmarks/bench_train.py [--config configs/cpu.yaml] [--steps 60] [--set KEY=VALUE ...]
     .venv/bin/python benchmarks/bench_train.py --compare      # the committed preset against the earlier one
+    .venv/bin/python benchmarks/bench_train.py --side-by-side [--repeats 3] [--steps 300]
+        # two per-object networks (configs/cpu.yaml) one after another with all threads, against
+        # side by side (train.parallel_networks: auto, one process per thread): crops per second
     .venv/bin/python benchmarks/bench_train.py --accounting [--baseline REV] [--repeats 3]
         # pose (configs/cpu.yaml), detector (configs/detect-cpu.yaml) and pretraining
         # (configs/pretrain-cpu.yaml, one network for the six built-in parts) with the step compiled
@@ -17,8 +20,8 @@ backward, optimizer, the rest = Python and logging).
 The data are the built-in objects rendered by `cslpose render-gt` (720 x 540, cached under
 --data) and encoded by `cslpose encode`. Figures are medians over the logged windows after a
 warm-up (and over --repeats); the result is printed and written to docs/results/bench_train.json
-(--compare: its "results"; --accounting: its "accounting"). The numbers depend on what else runs on
-the machine: say so when quoting them.
+(--compare: its "results"; --accounting: its "accounting"; --side-by-side: its "side_by_side").
+The numbers depend on what else runs on the machine: say so when quoting them.
 """
 
 from __future__ import annotations
@@ -175,6 +178,63 @@ def measure(config: str, overrides: list[str], args, ddp: int = 0) -> dict:
             result[f"phase{phase}_loader_frac"] = round(statistics.median(m["loader_frac"] for m in sel), 4)
     result["load_average_1min"] = round(os.getloadavg()[0], 2)
     return result
+
+
+# -- side by side ---------------------------------------------------------------------------------
+
+#: --side-by-side: label -> overrides of a per-object run of two objects with the machine's threads.
+SIDE_BY_SIDE = {"one after another, all threads each": ["train.parallel_networks=1"],
+                "side by side, one process per thread": ["train.parallel_networks=auto"]}
+
+
+def measure_pair(config: str, overrides: list[str], args) -> dict:
+    """Train two per-object networks (objects 1 and 2, ``args.steps`` steps per phase each) with
+    ``overrides`` in this process; crops per second of the whole run (both networks' crops over
+    the wall time of ``train``, start-up included) and the networks' logged speed (median after
+    the warm-up; summed over the networks when they ran at once)."""
+    import torch
+
+    from cslpose_cli.config import load_train_config, load_yaml
+    from cslpose_cli.nn.train import side_by_side_count, train
+    from cslpose_cli.training.dist import Dist
+
+    root = make_data(Path(args.data), args.images)
+    with tempfile.TemporaryDirectory() as tmp:
+        sets = [*run_sets(load_yaml(config), root, Path(tmp) / "run", args.steps), "data.objects=[1,2]",
+                "train.share_objects=false", *overrides]
+        cfg = load_train_config(config, sets)
+        at_once = side_by_side_count(cfg, Dist(0, 1, 0, torch.device("cpu")), 2)
+        t0 = time.perf_counter()
+        nets = train(cfg)
+        wall = time.perf_counter() - t0
+        speeds = []
+        for net in nets:
+            lines = [json.loads(s) for s in (Path(cfg.out) / net.name / "metrics.jsonl").read_text().splitlines()]
+            speeds.append(statistics.median(m["images_per_s"] for m in lines if "loss" in m and m["step"] > args.warmup))
+    crops = sum(n.step for n in nets) * cfg.train.batch_size
+    logged = sum(speeds) if at_once > 1 else statistics.mean(speeds)
+    return {"overrides": overrides, "networks_at_once": at_once, "threads": torch.get_num_threads(),
+            "steps_per_network": nets[0].step, "wall_s": round(wall, 1), "crops_per_s": round(crops / wall, 1),
+            "logged_images_per_s": round(logged, 1), "load_average_1min": round(os.getloadavg()[0], 2)}
+
+
+def side_by_side(args) -> None:
+    """--side-by-side: the rows of SIDE_BY_SIDE, each in a fresh process, --repeats times alternating."""
+    make_data(Path(args.data), args.images)
+    child(args.config, ["train.parallel_networks=1", *args.overrides], args, extra=["--pair", "--steps", "2"])
+    runs: dict[str, list[dict]] = {}  # (that run cut both networks' crop caches: no row pays for it)
+    for _ in range(args.repeats):
+        for label, sets in SIDE_BY_SIDE.items():
+            runs.setdefault(label, []).append(child(args.config, [*sets, *args.overrides], args, extra=["--pair"]))
+            print(label, json.dumps(runs[label][-1]), flush=True)
+    rows = [{"label": label, **{k: round(statistics.median(r[k] for r in rs), 1)
+                                for k in ("wall_s", "crops_per_s", "logged_images_per_s")},
+             "networks_at_once": rs[0]["networks_at_once"], "steps_per_network": rs[0]["steps_per_network"],
+             "runs": rs} for label, rs in runs.items()]
+    config = str(Path(args.config).relative_to(ROOT)) if Path(args.config).is_relative_to(ROOT) else args.config
+    update_report(args.out, side_by_side={"config": config, "machine": machine(),
+                                          "command": "python benchmarks/bench_train.py " + " ".join(sys.argv[1:]),
+                                          "rows": rows})
 
 
 # -- accounting -----------------------------------------------------------------------------------
@@ -334,12 +394,17 @@ def main() -> None:
                     "eager and compiled")
     ap.add_argument("--baseline", metavar="REV", help="with --accounting: also measure the presets at this git revision")
     ap.add_argument("--repeats", type=int, default=2, help="with --accounting: measurements per variant")
+    ap.add_argument("--side-by-side", action="store_true", help="two per-object networks one after another with "
+                    "all threads against side by side (train.parallel_networks), --repeats times")
     ap.add_argument("--json", action="store_true", help=argparse.SUPPRESS)  # one measurement as JSON on stdout
+    ap.add_argument("--pair", action="store_true", help=argparse.SUPPRESS)  # with --json: measure_pair
     ap.add_argument("--account", action="store_true", help=argparse.SUPPRESS)  # with --json: FLOPs and breakdown
     ap.add_argument("--out", default=str(RESULTS / "bench_train.json"))
     args = ap.parse_args()
     if args.json:
-        if args.account:
+        if args.pair:
+            print(json.dumps(measure_pair(args.config, args.overrides, args)))
+        elif args.account:
             print(json.dumps({**step_flops(args.config, args.overrides, args),
                               "breakdown_ms": step_breakdown(args.config, args.overrides, args)}))
         else:
@@ -347,6 +412,9 @@ def main() -> None:
         return
     if args.accounting:
         accounting(args)
+        return
+    if args.side_by_side:
+        side_by_side(args)
         return
     rows = [(label, sets, 0) for label, sets in COMPARE.items()] if args.compare else [("run", args.overrides, args.ddp)]
     if args.compare:

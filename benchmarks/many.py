@@ -28,6 +28,7 @@ budget get the same share of the machine.
 from __future__ import annotations
 
 import argparse
+import json
 from pathlib import Path
 
 from sixdof import INPUTS, finished, infer_and_score, last_validation, prepare_data, score_fields
@@ -71,12 +72,13 @@ def collect(work: Path, grid) -> list[dict]:
         if not (run / "run.json").is_file():
             continue
         val = last_validation(run) or {}
+        precision = json.loads((run / "run.json").read_text()).get("precision")
         for inp in INPUTS:
             scores = score_fields(work / part_set / "results" / f"{mode}-{minutes:g}min-{inp}")
             if scores is None:
                 continue
             rows.append({"objects": n_objects, "set": part_set, "mode": mode, "total_minutes": minutes,
-                         "steps": val.get("steps"), "input": inp,
+                         "steps": val.get("steps"), "precision": precision, "input": inp,
                          **{k: scores[k] for k in ("AR", "AR_discrete", "AR_continuous")},
                          "held_out_star_over_const": val.get("star_ratio")})
     return rows
@@ -125,19 +127,23 @@ def main() -> None:
                                 f"{m.replace('-', '')}{b:g}min{inp}", inp, log)
     rows = with_earlier_rows(args.out.with_suffix(".json"), collect(work, grid),
                              ("set", "mode", "total_minutes", "input"))
-    head = ["parts", "set", "mode", "total minutes", "steps", "input", "AR", "AR discrete", "AR continuous",
-            "held-out star / const"]
+    head = ["parts", "set", "mode", "total minutes", "steps", "precision", "input", "AR", "AR discrete",
+            "AR continuous", "held-out star / const"]
     table = [table_row(head), table_row(["---"] * len(head))]
     for r in sorted(rows, key=lambda r: (r["objects"], r["total_minutes"], r["input"], r["mode"])):
-        table.append(table_row([r["objects"], r["set"], r["mode"], f"{r['total_minutes']:g}", r["steps"], r["input"],
+        table.append(table_row([r["objects"], r["set"], r["mode"], f"{r['total_minutes']:g}", r["steps"],
+                                r.get("precision") or "?", r["input"],
                                 *(f"{r[k]:.3f}" for k in ("AR", "AR_discrete", "AR_continuous")),
                                 r["held_out_star_over_const"]]))
     lines = ["# Many objects at a fixed CPU budget: one shared network against one network per part", "",
              f"csl from `train.init={args.init}` with `{args.preset.relative_to(ROOT) if args.preset.is_relative_to(ROOT) else args.preset}`, "
              f"{args.train_images} training images per set, {args.test_images} test images (3-5 parts each, GT "
-             "visible boxes with a 5 % jitter), RGB and RGB-D as first measured (no refinement). `total minutes` is "
+             "visible boxes with a 5 % jitter). Inputs: `rgb` and `rgbd` as first measured (no refinement, one "
+             "hypothesis), `rgb-verified` and `rgbd-icp` with infer's refinement (its defaults). `total minutes` is "
              "the whole run's budget (per-object mode shares it between the networks); `steps` is summed over a "
-             f"run's networks; {args.parallel} trainings side by side. Figures also in "
+             f"run's networks; {args.parallel} trainings side by side. `precision` is the training's (run.json: "
+             "bf16 where the CPU has it natively, which trained about 3 times the steps per minute of fp32 in these rows): "
+             "compare rows of different machines by steps. Figures also in "
              f"`{args.out.with_suffix('.json').name}`.", "", *table, "", "## Machine and commands", "",
              f"{machine()}. Reproduce: `.venv/bin/python benchmarks/many.py`, which ran:", "", "```",
              *report_commands(args.out, log), "```", ""]
