@@ -26,8 +26,11 @@ class Cell(NamedTuple):
 
 
 #: docs/results/many.json, rows with input "rgbd" (add a cell here when the benchmark measures one).
+#: The minutes are those of the machine that measured the cell: 6 parts in 30 minutes on an fp32
+#: CPU (11,822 steps in all), 12 parts in 120 minutes on a CPU with native bf16 (141,601 steps).
 MEASURED = (
     Cell(6, 30, 0.271, 0.191),
+    Cell(12, 120, 0.420, 0.277),
 )
 
 
