@@ -221,7 +221,8 @@ def measure_pair(config: str, overrides: list[str], args) -> dict:
 def side_by_side(args) -> None:
     """--side-by-side: the rows of SIDE_BY_SIDE, each in a fresh process, --repeats times alternating."""
     make_data(Path(args.data), args.images)
-    child(args.config, ["train.parallel_networks=1", *args.overrides], args, extra=["--pair", "--steps", "2"])
+    child(args.config, ["train.parallel_networks=1", *args.overrides], args,
+          extra=["--pair", "--steps", "5", "--warmup", "0"])
     runs: dict[str, list[dict]] = {}  # (that run cut both networks' crop caches: no row pays for it)
     for _ in range(args.repeats):
         for label, sets in SIDE_BY_SIDE.items():

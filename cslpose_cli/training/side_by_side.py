@@ -1,9 +1,9 @@
 """Jobs of a run trained side by side: a few spawned processes that take the next job index until
 none is left, and send their events to the parent.
 
-On a CPU, two processes of one thread each train about 1.4 times the crops per second of one
-process with two threads (docs/train.md, "Networks side by side"), so a run of one network per
-object can train several networks at once. The parent keeps the run folder's shared files
+On a 2-core CPU, two processes of one thread each trained 1.35 times the crops per second of one
+process with two threads (docs/train.md, "Networks side by side on one machine"), so a run of one
+network per object trains several networks at once. The parent keeps the run folder's shared files
 (run.json) and the progress display; each child writes only its own networks' folders.
 """
 
