@@ -210,7 +210,8 @@ def measure_pair(config: str, overrides: list[str], args) -> dict:
         speeds = []
         for net in nets:
             lines = [json.loads(s) for s in (Path(cfg.out) / net.name / "metrics.jsonl").read_text().splitlines()]
-            speeds.append(statistics.median(m["images_per_s"] for m in lines if "loss" in m and m["step"] > args.warmup))
+            speeds.append(statistics.median(m["images_per_s"] for m in lines
+                                            if "loss" in m and m["step"] > args.warmup))
     crops = sum(n.step for n in nets) * cfg.train.batch_size
     logged = sum(speeds) if at_once > 1 else statistics.mean(speeds)
     return {"overrides": overrides, "networks_at_once": at_once, "threads": torch.get_num_threads(),

@@ -5,8 +5,9 @@ mix of symmetries, from a seed the trunk's pretraining never used), renders a tr
 held-out validation split and a fresh test split (`benchmarks/sixdof.py`'s data: 400 x 300, the
 test with 3-5 parts per image, detections = GT visible boxes with a 5 % jitter), trains csl from
 the shipped trunk (`configs/cpu.yaml`) in both modes at equal total budgets (`--minutes` in all:
-per-object mode splits it between the networks), infers from RGB and RGB-D (as first measured: no
-refinement, one hypothesis) and scores with `cslpose eval`. Writes docs/results/many.md and
+per-object mode splits it between the networks), infers (`--inputs`: rgb and rgbd as first
+measured, no refinement and one hypothesis; rgb-verified and rgbd-icp with infer's refinement) and
+scores with `cslpose eval`. Writes docs/results/many.md and
 docs/results/many.json: a list of {"objects", "set", "mode", "total_minutes", "steps", "input",
 "AR", "AR_discrete", "AR_continuous", "held_out_star_over_const"}.
 
@@ -142,8 +143,8 @@ def main() -> None:
              "hypothesis), `rgb-verified` and `rgbd-icp` with infer's refinement (its defaults). `total minutes` is "
              "the whole run's budget (per-object mode shares it between the networks); `steps` is summed over a "
              f"run's networks; {args.parallel} trainings side by side. `precision` is the training's (run.json: "
-             "bf16 where the CPU has it natively, which trained about 3 times the steps per minute of fp32 in these rows): "
-             "compare rows of different machines by steps. Figures also in "
+             "bf16 where the CPU has it natively, which trained about 3 times the steps per minute of fp32 in these "
+             "rows): compare rows of different machines by steps. Figures also in "
              f"`{args.out.with_suffix('.json').name}`.", "", *table, "", "## Machine and commands", "",
              f"{machine()}. Reproduce: `.venv/bin/python benchmarks/many.py`, which ran:", "", "```",
              *report_commands(args.out, log), "```", ""]
