@@ -200,7 +200,7 @@ def _train_side_by_side(plan: _Plan, folder: RunFolder, at_once: int, resume: bo
             progress(payload)
 
     done = run_side_by_side(len(plan.names), at_once, _side_by_side_worker,
-                            (cfg, resume, validate, threads, share, budgets), on_event)
+                            (plan, resume, validate, threads, share, budgets), on_event)
     results = []
     for index, (name, group) in enumerate(zip(plan.names, plan.groups)):
         out = done[index]
@@ -210,12 +210,11 @@ def _train_side_by_side(plan: _Plan, folder: RunFolder, at_once: int, resume: bo
     return results
 
 
-def _side_by_side_worker(cfg: TrainRunConfig, resume: bool, validate: Validate | None, threads: int, share: float,
+def _side_by_side_worker(plan: _Plan, resume: bool, validate: Validate | None, threads: int, share: float,
                          budgets: dict, take, emit) -> None:
-    """One process of :func:`_train_side_by_side`: trains the networks it takes, one at a time."""
-    cfg = replace(cfg, train=replace(cfg.train, threads=threads))
-    with distributed(cfg.train) as dist:
-        plan = _plan(cfg, resume, dist.device)
+    """One process of :func:`_train_side_by_side`: trains the networks of the parent's ``plan`` that
+    it takes, one at a time, with ``threads`` torch threads."""
+    with distributed(replace(plan.cfg.train, threads=threads)) as dist:
         while (index := take()) is not None:
             name = plan.names[index]
             engine = Engine(_task(plan, index, dist.device, validate), dist, precision=plan.info["precision"],
