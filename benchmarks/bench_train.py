@@ -2,8 +2,8 @@
 all processes together (trainer + DataLoader workers; resident memory and its anonymous part, i.e.
 without the file pages of the memory-mapped crop cache), and the accounting: FLOPs per image of the
 training step (counted by torch.utils.flop_counter.FlopCounterMode), the GFLOP/s achieved, the
-machine's fp32 peak measured in the same run (a large matmul and a conv of the network's shapes,
-all threads), their ratio (MFU) and where the step's time goes (torch.profiler: loader, forward,
+machine's peak measured in the same run (a large matmul and a conv of the network's shapes, all
+threads; in fp32, or in bf16 on a CPU where `train.precision: auto` trains in bf16), their ratio (MFU) and where the step's time goes (torch.profiler: loader, forward,
 backward, optimizer, the rest = Python and logging).
 
     .venv/bin/python benchmarks/bench_train.py [--config configs/cpu.yaml] [--steps 60] [--set KEY=VALUE ...]
@@ -20,7 +20,8 @@ backward, optimizer, the rest = Python and logging).
 The data are the built-in objects rendered by `cslpose render-gt` (720 x 540, cached under
 --data) and encoded by `cslpose encode`. Figures are medians over the logged windows after a
 warm-up (and over --repeats); the result is printed and written to docs/results/bench_train.json
-(--compare: its "results"; --accounting: its "accounting"; --side-by-side: its "side_by_side").
+(--compare: its "results"; --accounting: its "accounting", or "accounting_bf16" on a CPU with
+native bf16; --side-by-side: its "side_by_side").
 The numbers depend on what else runs on the machine: say so when quoting them.
 """
 
@@ -295,17 +296,21 @@ def step_breakdown(config: str, overrides: list[str], args) -> dict:
     return res
 
 
-def peak_gflops(repeats: int = 20) -> dict:
-    """The machine's fp32 GFLOP/s with all threads: a 2048 x 2048 matmul, and the 3 x 3 convolution
-    of 64 -> 64 channels on 16 x 32 x 32 (channels_last: the pose network's half-resolution level)."""
+def peak_gflops(repeats: int = 20, precision: str = "fp32") -> dict:
+    """The machine's GFLOP/s with all threads: a 2048 x 2048 matmul, and the 3 x 3 convolution of
+    64 -> 64 channels on 16 x 32 x 32 (channels_last: the pose network's half-resolution level); in
+    fp32, or under bf16 autocast (``precision="bf16"``, as the presets train where the CPU has it)."""
+    import contextlib
+
     import torch
 
     a, b = torch.randn(2048, 2048), torch.randn(2048, 2048)
     conv = torch.nn.Conv2d(64, 64, 3, padding=1, bias=False).to(memory_format=torch.channels_last)
     x = torch.randn(16, 64, 32, 32).contiguous(memory_format=torch.channels_last)
+    cast = torch.autocast("cpu", dtype=torch.bfloat16) if precision == "bf16" else contextlib.nullcontext()
 
     def rate(fn, flops: float) -> float:
-        with torch.no_grad():
+        with torch.no_grad(), cast:
             for _ in range(3):
                 fn()
             best = float("inf")
@@ -317,7 +322,8 @@ def peak_gflops(repeats: int = 20) -> dict:
 
     mm = rate(lambda: a @ b, 2 * 2048**3)
     cv = rate(lambda: conv(x), 2 * 16 * 64 * 64 * 9 * 32 * 32)
-    return {"matmul_gflops": mm, "conv_gflops": cv, "peak_gflops": max(mm, cv), "threads": torch.get_num_threads()}
+    return {"matmul_gflops": mm, "conv_gflops": cv, "peak_gflops": max(mm, cv), "threads": torch.get_num_threads(),
+            "precision": precision}
 
 
 def child(config: str, sets: list[str], args, *, baseline: Path | None = None, extra: list[str] = ()) -> dict:
@@ -330,6 +336,15 @@ def child(config: str, sets: list[str], args, *, baseline: Path | None = None, e
     return json.loads(out)
 
 
+def machine_precision() -> str:
+    """What ``train.precision: auto`` trains in on this machine's CPU: fp32 or bf16."""
+    import torch
+
+    from cslpose_cli.training.dist import resolve_precision
+
+    return resolve_precision("auto", torch.device("cpu"))
+
+
 def accounting(args) -> None:
     """--accounting: every preset, eager and compiled (and at --baseline REV), --repeats times
     alternating; FLOPs, peak, MFU and the step breakdown."""
@@ -340,8 +355,9 @@ def accounting(args) -> None:
         subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(worktree), args.baseline],
                        check=True, capture_output=True)
     variants = {"eager": ["train.compile=false"], "compiled": ["train.compile=true"]}
+    precision = machine_precision()
     try:
-        peak_before = peak_gflops()
+        peak_before = peak_gflops(precision=precision)
         rows = []
         for name, (rel, sets) in PRESETS.items():
             config = str(ROOT / rel)
@@ -360,7 +376,7 @@ def accounting(args) -> None:
                                   for r in results]
             rows.append(row)
             print(json.dumps(row), flush=True)
-        peak_after = peak_gflops()
+        peak_after = peak_gflops(precision=precision)
         peak = max(peak_before["peak_gflops"], peak_after["peak_gflops"])
         for row in rows:
             for v in (*variants, "baseline"):
@@ -371,10 +387,11 @@ def accounting(args) -> None:
                     if ips and fl:
                         row[v][f"phase{ph}_gflops"] = round(ips * fl, 1)
                         row[v][f"phase{ph}_mfu"] = round(ips * fl / peak, 3)
-        update_report(args.out, accounting={
+        # fp32 machines write "accounting", others "accounting_bf16": each keeps its own table.
+        update_report(args.out, **{"accounting" if precision == "fp32" else f"accounting_{precision}": {
             "command": "python benchmarks/bench_train.py " + " ".join(sys.argv[1:]), "machine": machine(),
-            "baseline": args.baseline, "peak": {"before": peak_before, "after": peak_after, "peak_gflops": peak},
-            "load_average_1min": round(os.getloadavg()[0], 2), "presets": rows})
+            "precision": precision, "baseline": args.baseline, "peak": {"before": peak_before, "after": peak_after, "peak_gflops": peak},
+            "load_average_1min": round(os.getloadavg()[0], 2), "presets": rows}})
     finally:
         if worktree:
             subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(worktree)], check=False)

@@ -2,9 +2,11 @@
 
 ``Validator(cfg)`` is the ``validate`` callback of :func:`cslpose_cli.nn.train.train`. For a
 network it takes up to ``val.instances`` instances of its objects from the held-out images
-(``val.holdout`` of each scene of ``data.split``, which training then leaves out) or from the split
-``val.split``, crops them as inference does (the GT visible box jittered like ``gt-detections
---jitter val.jitter``, scale 1), runs the network (eval mode, fp32) and returns:
+(``val.holdout`` of each scene of ``data.split``, which training then leaves out; with
+``Validator(cfg, part="train")`` from the training images instead, to measure how much better the
+network does on what it trained on) or from the split ``val.split``, crops them as inference does
+(the GT visible box jittered like ``gt-detections --jitter val.jitter``, scale 1), runs the network
+(eval mode, fp32) and returns:
 
 * ``seg_iou``: mean IoU of the predicted segmentation (> 0.75, the inference threshold) with the
   instance's valid visible pixels;
@@ -83,8 +85,9 @@ class Validator:
     """The ``validate`` callback: ``validator(name, model, obj_ids, step) -> figures`` (see the module
     docstring). Validation crops and object geometry are prepared on first use and kept."""
 
-    def __init__(self, cfg: TrainRunConfig):
+    def __init__(self, cfg: TrainRunConfig, part: str = "val"):
         self.cfg = cfg
+        self.part = part  # with val.split "": "val" = the held-out images, "train" = the training images
         self.method = cfg.train.method
         self.split = cfg.val.split or cfg.data.split
         self.infer_cfg = InferConfig()
@@ -104,7 +107,7 @@ class Validator:
         if cfg.val.split:
             insts = index_instances(data, self.method, split=cfg.val.split, required=False)
         else:
-            insts = index_instances(data, self.method, holdout=cfg.val.holdout, part="val", required=False)
+            insts = index_instances(data, self.method, holdout=cfg.val.holdout, part=self.part, required=False)
         insts = [i for i in insts if i.obj_id in set(obj_ids)]
         if not insts:
             self._sets[name] = None

@@ -100,3 +100,17 @@ def test_a_validation_split_reads_the_symmetries_of_its_own_maps(dataset, tmp_pa
     for inst in insts:
         own = maps.read_encoded(maps.encoded_path(dataset, "val_other", inst.scene_id, inst.im_id, inst.gt_id)).sym
         assert specs[inst.obj_id].order == own.order and np.allclose(specs[inst.obj_id].axis, own.axis)
+
+
+def test_the_training_part_scores_the_images_training_used(dataset, tmp_path):
+    """Validator(cfg, part="train") (benchmarks/gap.py) takes its crops from the training images, the
+    default from the held-out ones: a network that memorised its training crops scores better there."""
+    sets = [f"data.dataset={dataset}", f"out={tmp_path / 'r'}", *MEMORISE, "val.split=''", "val.holdout=0.25",
+            "data.objects=null", "train.share_objects=true", "train.pretrain=150", "train.finetune=0", "val.every=0"]
+    cfg = load_train_config(CONFIGS / "cpu.yaml", sets)
+    (net,) = train(cfg)
+    held, seen = (Validator(cfg, part=p)(net.name, net.model, net.obj_ids, net.step) for p in ("val", "train"))
+    data = DataConfig(dataset=str(dataset), min_visib_fract=0.3)
+    counts = {p: len(D.index_instances(data, "csl", holdout=0.25, part=p)) for p in ("val", "train")}
+    assert (held["instances"], seen["instances"]) == (counts["val"], counts["train"])
+    assert seen["star_ratio"] < held["star_ratio"], (seen, held)
