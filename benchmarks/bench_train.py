@@ -3,8 +3,9 @@ all processes together (trainer + DataLoader workers; resident memory and its an
 without the file pages of the memory-mapped crop cache), and the accounting: FLOPs per image of the
 training step (counted by torch.utils.flop_counter.FlopCounterMode), the GFLOP/s achieved, the
 machine's peak measured in the same run (a large matmul and a conv of the network's shapes, all
-threads; in fp32, or in bf16 on a CPU where `train.precision: auto` trains in bf16), their ratio (MFU) and where the step's time goes (torch.profiler: loader, forward,
-backward, optimizer, the rest = Python and logging).
+threads; in fp32, or in bf16 on a CPU where `train.precision: auto` trains in bf16), their ratio
+(MFU) and where the step's time goes (torch.profiler: loader, forward, backward, optimizer, the
+rest = Python and logging).
 
     .venv/bin/python benchmarks/bench_train.py [--config configs/cpu.yaml] [--steps 60] [--set KEY=VALUE ...]
     .venv/bin/python benchmarks/bench_train.py --compare      # the committed preset against the earlier one

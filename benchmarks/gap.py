@@ -9,8 +9,9 @@ run's training split: the held-out images (the last `val.holdout` of each scene,
 never saw) and the same number of instances from the training images. Figures: star / dash error
 as a fraction of the best constant output's (on that set), segmentation IoU, AR (mean of AR_MSSD
 and AR_MSPD). --dataset: where the run's training data lies on this machine (default: the run's
-`data.dataset`). Networks that have not finished training are left out. Prints the table and writes docs/results/gap.md/json (rows of other labels are
-kept; a row of the same label, network and set is replaced).
+`data.dataset`). Networks that have not finished training are left out. Prints the table and
+writes docs/results/gap.md/json (rows of other labels are kept; a row of the same label, network
+and set is replaced).
 """
 
 from __future__ import annotations
