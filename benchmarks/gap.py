@@ -6,7 +6,7 @@ generalisation gap, which says whether more steps or more training images would 
 For every network of the run, the held-out validation of training (`cslpose_cli/nn/validate.py`:
 GT visible boxes with the run's `val.jitter`, fp32, RGB poses from the crops) on two sets of the
 run's training split: the held-out images (the last `val.holdout` of each scene, which training
-never saw) and the same number of instances from the training images. Figures: star / dash error
+never saw) and the training images, up to --instances (a fixed seeded subset) from each. Figures: star / dash error
 as a fraction of the best constant output's (on that set), segmentation IoU, AR (mean of AR_MSSD
 and AR_MSPD). --dataset: where the run's training data lies on this machine (default: the run's
 `data.dataset`). Networks that have not finished training are left out. Prints the table and
