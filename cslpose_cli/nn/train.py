@@ -199,6 +199,8 @@ def _train_side_by_side(plan: _Plan, folder: RunFolder, at_once: int, resume: bo
         elif progress is not None:
             progress(payload)
 
+    if cfg.data.cache:  # every cache first: no network measures its speed beside one cutting crops
+        run_side_by_side(len(plan.names), at_once, _cache_worker, (plan, threads), on_event)
     done = run_side_by_side(len(plan.names), at_once, _side_by_side_worker,
                             (plan, resume, validate, threads, share, budgets), on_event)
     results = []
@@ -208,6 +210,16 @@ def _train_side_by_side(plan: _Plan, folder: RunFolder, at_once: int, resume: bo
         model.load_state_dict(read_checkpoint(Path(cfg.out) / name / "checkpoint.pt")["model"])
         results.append(TrainedNetwork(name, group, model, out.step, out.total_steps, out.finished, out.val))
     return results
+
+
+def _cache_worker(plan: _Plan, threads: int, take, emit) -> None:
+    """The first pass of :func:`_train_side_by_side`: opens (or builds) the crop cache of each
+    network it takes. Each network's step budget (``--minutes``) comes from the speed of its first
+    steps, so a sibling cutting its cache then would have made it plan too few."""
+    with distributed(replace(plan.cfg.train, threads=threads)) as dist:
+        while (index := take()) is not None:
+            base = {"network": plan.names[index], "index": index, "count": len(plan.names)}
+            _task(plan, index, dist.device, None).prepare(dist, lambda ev: emit("progress", {**base, **ev}))
 
 
 def _side_by_side_worker(plan: _Plan, resume: bool, validate: Validate | None, threads: int, share: float,

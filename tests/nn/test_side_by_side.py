@@ -49,6 +49,18 @@ def test_side_by_side_learns_what_one_after_another_learns(rendered8, tmp_path):
     assert [n.step for n in again] == [3, 3]
 
 
+def test_side_by_side_cuts_every_cache_before_any_network_trains(rendered8, tmp_path):
+    """A network's step budget comes from the speed of its first steps: no sibling may be cutting
+    its crop cache then, so every network's cache is built before the first step."""
+    events = []
+    train(_cfg(rendered8, tmp_path / "run", "train.threads=2", "train.parallel_networks=2",
+               f"data.cache_dir={tmp_path / 'cache'}"), progress=events.append)
+    cut = [k for k, e in enumerate(events) if "cache" in e]
+    stepped = [k for k, e in enumerate(events) if "step" in e]
+    assert {events[k]["network"] for k in cut} == {"obj_000001", "obj_000005"}
+    assert stepped and max(cut) < min(stepped)
+
+
 def test_side_by_side_by_minutes_gives_each_network_a_round(rendered8, tmp_path):
     train(_cfg(rendered8, tmp_path / "run", "train.threads=2", "train.parallel_networks=2", "train.minutes=0.05"))
     info = json.loads((tmp_path / "run" / "run.json").read_text())
