@@ -1,6 +1,6 @@
-out: /work/exp/demo/run-a
+out: /work/exp/demo/run6k
 data:
-  dataset: /work/exp/demo/data
+  dataset: /work/exp/demo/data6k
   split: train_synth
   objects:
   - 1
@@ -12,6 +12,7 @@ data:
   models_info: ''
   image: auto
   min_visib_fract: 0.3
+  negatives: 0.0
   crops_per_instance: 1
   crop_variants: 8
   cache: true
@@ -78,28 +79,30 @@ loss:
   nll_cap: 20.0
   info_eps: 0.0001
 train:
-  method: csl
-  share_objects: false
-  init: trunk
   batch_size: 16
   lr: 0.003
   lr_schedule: cosine
   lr_final: 3.0e-05
   warmup_steps: 200
   decay_start: 0.5
-  minutes: 100.0
+  minutes: 80.0
   precision: auto
+  seed: 0
+  device: auto
+  threads: 0
+  log_every: 10
+  checkpoint_every: 500
+  deterministic: true
+  compile: auto
+  method: csl
+  share_objects: false
+  parallel_networks: auto
+  init: trunk
   amsgrad: true
   unit: steps
   pretrain: 4000.0
   finetune: 6000.0
   continuous_samples: 36
-  seed: 0
-  device: auto
-  threads: 1
-  log_every: 10
-  checkpoint_every: 500
-  deterministic: true
 val:
   every: 1000
   split: ''
