@@ -1,10 +1,11 @@
 # cslpose train configs/demo.yaml -- the networks `cslpose demo` ships: the cpu preset (configs/cpu.yaml, its
 # recipe measured in docs/results/recipe.md) for the six built-in objects, one network per object, started from
-# the shipped pretrained trunk (train.init: trunk, docs/results/trunk.md). The shipped networks: objects 1,3,5
-# and 2,4,6 in two trainings side by side, 100 minutes each, one thread each (docs/results/demo.md, with
-# scripts/ship_demo_run.py to join them). `cslpose demo --train` retrains it in one training; by hand:
-#   cslpose models builtin data/demo && cslpose render-gt data/demo/models --out data/demo -n 1500 --size 400x300 --distance 450-850
-#   cslpose encode data/demo --split train_synth && cslpose train configs/demo.yaml --minutes 60
+# the shipped pretrained trunk (train.init: trunk, docs/results/trunk.md). The shipped networks: 6,000 rendered
+# images, one training of 80 minutes, two networks side by side (one thread each) on a 2-core CPU with native
+# bf16 (docs/results/demo.md; scripts/ship_demo_run.py copies the run into the package). `cslpose demo --train`
+# retrains it; by hand:
+#   cslpose models builtin data/demo && cslpose render-gt data/demo/models --out data/demo -n 6000 --size 400x300 --distance 450-850
+#   cslpose encode data/demo --split train_synth && cslpose train configs/demo.yaml --minutes 80
 # Any key can be overridden on the command line: --set train.batch_size=8 --set data.objects=[1,2]
 
 out: runs/demo                    # run folder: config.yaml, run.json, NAME/checkpoint.pt, NAME/metrics.jsonl, NAME/curves.png

@@ -39,7 +39,7 @@ class DemoOptions:
     out: Path
     train: bool = False
     test_images: int = 10
-    train_images: int = 1500
+    train_images: int = 6000
     train_minutes: float = 60.0
     detector_minutes: float = 30.0
     train_steps: int = 0

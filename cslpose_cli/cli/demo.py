@@ -22,11 +22,12 @@ def demo_cmd(
                                "pretrained trunk, the detector's encoder too) instead of using the shipped ones (see "
                                "README for the time it takes)."),
     test_images: int = typer.Option(10, "--test-images", min=1, help="Images in the test split."),
-    train_images: int = typer.Option(1500, "--train-images", min=10, help="With --train: training images "
-                                     "(the shipped network saw 1500)."),
+    train_images: int = typer.Option(6000, "--train-images", min=10, help="With --train: training images "
+                                     "(the shipped networks saw 6000; with 1500 they learnt them by heart, "
+                                     "docs/results/gap.md)."),
     train_minutes: float = typer.Option(60.0, "--train-minutes", min=0.1, help="With --train: training time "
-                                        "in one training (the shipped networks: two trainings of 100 minutes side "
-                                        "by side on the 2-core development machine, docs/results/demo.md)."),
+                                        "in one training (the shipped networks: 80 minutes, two networks side by "
+                                        "side, on a 2-core CPU with native bf16, docs/results/demo.md)."),
     detector_minutes: float = typer.Option(30.0, "--detector-minutes", min=0.1, help="With --train: the "
                                            "detector's training time (the shipped one: 30 minutes)."),
     train_steps: int = typer.Option(0, "--train-steps", min=0, help="With --train: train this many steps of 16 "
