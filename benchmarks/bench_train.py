@@ -391,7 +391,8 @@ def accounting(args) -> None:
         # fp32 machines write "accounting", others "accounting_bf16": each keeps its own table.
         update_report(args.out, **{"accounting" if precision == "fp32" else f"accounting_{precision}": {
             "command": "python benchmarks/bench_train.py " + " ".join(sys.argv[1:]), "machine": machine(),
-            "precision": precision, "baseline": args.baseline, "peak": {"before": peak_before, "after": peak_after, "peak_gflops": peak},
+            "precision": precision, "baseline": args.baseline,
+            "peak": {"before": peak_before, "after": peak_after, "peak_gflops": peak},
             "load_average_1min": round(os.getloadavg()[0], 2), "presets": rows}})
     finally:
         if worktree:

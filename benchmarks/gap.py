@@ -40,13 +40,14 @@ def measure(run_dir: Path, dataset: str | None, instances: int, label: str) -> l
     images = sum(len(bop.read_scene_gt(bop.scene_dir(cfg.data.dataset, cfg.data.split, s) / "scene_gt.json"))
                  for s in bop.scene_ids(cfg.data.dataset, cfg.data.split))
     run = load_run(run_dir, "cpu")
+    validators = {part: Validator(cfg, part=key) for part, key in PARTS.items()}  # geometry read once
     rows = []
     for net in run.networks:
         if not net.finished:
             print(f"{net.name}: still training (step {net.step} of {net.total_steps}), left out")
             continue
-        for part, key in PARTS.items():
-            r = Validator(cfg, part=key)(net.name, net.model, net.obj_ids, net.step)
+        for part, validate in validators.items():
+            r = validate(net.name, net.model, net.obj_ids, net.step)
             rows.append({"label": label, "network": net.name, "objects": net.obj_ids, "steps": net.step,
                          "training_images": images, "set": part, "instances": r["instances"],
                          "star_over_const": r.get("star_ratio"), "dash_over_const": r.get("dash_ratio"),
