@@ -9,9 +9,10 @@ rest = Python and logging).
 
     .venv/bin/python benchmarks/bench_train.py [--config configs/cpu.yaml] [--steps 60] [--set KEY=VALUE ...]
     .venv/bin/python benchmarks/bench_train.py --compare      # the committed preset against the earlier one
-    .venv/bin/python benchmarks/bench_train.py --side-by-side [--repeats 3] [--steps 300]
+    .venv/bin/python benchmarks/bench_train.py --side-by-side [--repeats 3] [--steps 300] [--baseline REV]
         # two per-object networks (configs/cpu.yaml) one after another with all threads, against
-        # side by side (train.parallel_networks: auto, one process per thread): crops per second
+        # side by side (train.parallel_networks: auto, one process per thread): crops per second;
+        # --baseline: also the preset at git revision REV training the same two networks as it did
     .venv/bin/python benchmarks/bench_train.py --accounting [--baseline REV] [--repeats 3]
         # pose (configs/cpu.yaml), detector (configs/detect-cpu.yaml) and pretraining
         # (configs/pretrain-cpu.yaml, one network for the six built-in parts) with the step compiled
@@ -37,6 +38,7 @@ import sys
 import tempfile
 import threading
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 from cslpose_cli.fileio import write_text_atomic
@@ -197,7 +199,7 @@ def measure_pair(config: str, overrides: list[str], args) -> dict:
     import torch
 
     from cslpose_cli.config import load_train_config, load_yaml
-    from cslpose_cli.nn.train import side_by_side_count, train
+    from cslpose_cli.nn.train import train
     from cslpose_cli.training.dist import Dist
 
     root = make_data(Path(args.data), args.images)
@@ -205,7 +207,12 @@ def measure_pair(config: str, overrides: list[str], args) -> dict:
         sets = [*run_sets(load_yaml(config), root, Path(tmp) / "run", args.steps), "data.objects=[1,2]",
                 "train.share_objects=false", *overrides]
         cfg = load_train_config(config, sets)
-        at_once = side_by_side_count(cfg, Dist(0, 1, 0, torch.device("cpu")), 2)
+        try:
+            from cslpose_cli.nn.train import side_by_side_count
+        except ImportError:  # a --baseline revision from before side by side
+            at_once = 1
+        else:
+            at_once = side_by_side_count(cfg, Dist(0, 1, 0, torch.device("cpu")), 2)
         t0 = time.perf_counter()
         nets = train(cfg)
         wall = time.perf_counter() - t0
@@ -222,23 +229,52 @@ def measure_pair(config: str, overrides: list[str], args) -> dict:
 
 
 def side_by_side(args) -> None:
-    """--side-by-side: the rows of SIDE_BY_SIDE, each in a fresh process, --repeats times alternating."""
+    """--side-by-side: the rows of SIDE_BY_SIDE (and the preset at --baseline REV), each in a fresh
+    process, --repeats times alternating."""
     make_data(Path(args.data), args.images)
-    child(args.config, ["train.parallel_networks=1", *args.overrides], args,
-          extra=["--pair", "--steps", "5", "--warmup", "0"])
-    runs: dict[str, list[dict]] = {}  # (that run cut both networks' crop caches: no row pays for it)
-    for _ in range(args.repeats):
-        for label, sets in SIDE_BY_SIDE.items():
-            runs.setdefault(label, []).append(child(args.config, [*sets, *args.overrides], args, extra=["--pair"]))
-            print(label, json.dumps(runs[label][-1]), flush=True)
+    config = Path(args.config).resolve()
+    rel = config.relative_to(ROOT) if config.is_relative_to(ROOT) else None
+    with baseline_tree(args.baseline) as tree:
+        # label -> (config, overrides, the worktree whose package trains it)
+        variants = {label: (str(config), [*sets, *args.overrides], None) for label, sets in SIDE_BY_SIDE.items()}
+        if tree:
+            if rel is None:
+                raise SystemExit("--baseline needs a --config inside the repository")
+            variants = {f"{args.baseline}: its preset, one after another, all threads each":
+                        (str(tree / rel), list(args.overrides), tree), **variants}
+        for conf, sets, pkg in {(c, p): (c, s, p) for c, s, p in variants.values()}.values():
+            child(conf, sets, args, baseline=pkg, extra=["--pair", "--steps", "5", "--warmup", "0"])
+        runs: dict[str, list[dict]] = {}  # (those runs cut both networks' crop caches: no row pays for it)
+        for _ in range(args.repeats):
+            for label, (conf, sets, pkg) in variants.items():
+                runs.setdefault(label, []).append(child(conf, sets, args, baseline=pkg, extra=["--pair"]))
+                print(label, json.dumps(runs[label][-1]), flush=True)
     rows = [{"label": label, **{k: round(statistics.median(r[k] for r in rs), 1)
                                 for k in ("wall_s", "crops_per_s", "logged_images_per_s")},
              "networks_at_once": rs[0]["networks_at_once"], "steps_per_network": rs[0]["steps_per_network"],
              "runs": rs} for label, rs in runs.items()]
-    config = str(Path(args.config).relative_to(ROOT)) if Path(args.config).is_relative_to(ROOT) else args.config
-    update_report(args.out, side_by_side={"config": config, "machine": machine(),
+    if args.baseline:
+        for row in rows:
+            for k in ("crops_per_s", "logged_images_per_s"):
+                row[f"{k}_vs_baseline"] = round(row[k] / rows[0][k], 2)
+    update_report(args.out, side_by_side={"config": str(rel or config), "machine": machine(),
                                           "command": "python benchmarks/bench_train.py " + " ".join(sys.argv[1:]),
-                                          "rows": rows})
+                                          "baseline": args.baseline, "rows": rows})
+
+
+@contextmanager
+def baseline_tree(rev: str | None):
+    """A temporary git worktree of the repository at ``rev`` (None: yields None), removed after."""
+    if not rev:
+        yield None
+        return
+    tree = Path(tempfile.mkdtemp(prefix="cslpose-baseline-")) / "tree"
+    subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(tree), rev], check=True,
+                   capture_output=True)
+    try:
+        yield tree
+    finally:
+        subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(tree)], check=False)
 
 
 # -- accounting -----------------------------------------------------------------------------------
@@ -350,14 +386,9 @@ def accounting(args) -> None:
     """--accounting: every preset, eager and compiled (and at --baseline REV), --repeats times
     alternating; FLOPs, peak, MFU and the step breakdown."""
     make_data(Path(args.data), args.images)
-    worktree = None
-    if args.baseline:
-        worktree = Path(tempfile.mkdtemp(prefix="cslpose-baseline-")) / "tree"
-        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(worktree), args.baseline],
-                       check=True, capture_output=True)
     variants = {"eager": ["train.compile=false"], "compiled": ["train.compile=true"]}
     precision = machine_precision()
-    try:
+    with baseline_tree(args.baseline) as worktree:
         peak_before = peak_gflops(precision=precision)
         rows = []
         for name, (rel, sets) in PRESETS.items():
@@ -394,9 +425,6 @@ def accounting(args) -> None:
             "precision": precision, "baseline": args.baseline,
             "peak": {"before": peak_before, "after": peak_after, "peak_gflops": peak},
             "load_average_1min": round(os.getloadavg()[0], 2), "presets": rows}})
-    finally:
-        if worktree:
-            subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(worktree)], check=False)
 
 
 def main() -> None:
@@ -413,7 +441,8 @@ def main() -> None:
                     "with 2 ranks, each in its own process")
     ap.add_argument("--accounting", action="store_true", help="FLOPs, peak, MFU and step breakdown of every preset, "
                     "eager and compiled")
-    ap.add_argument("--baseline", metavar="REV", help="with --accounting: also measure the presets at this git revision")
+    ap.add_argument("--baseline", metavar="REV", help="with --accounting or --side-by-side: also measure the "
+                    "preset(s) at this git revision")
     ap.add_argument("--repeats", type=int, default=2, help="with --accounting: measurements per variant")
     ap.add_argument("--side-by-side", action="store_true", help="two per-object networks one after another with "
                     "all threads against side by side (train.parallel_networks), --repeats times")

@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import sys
 from pathlib import Path
 
 from sixdof import finished, last_validation, prepare_data
@@ -38,6 +40,9 @@ VARIANTS: dict[str, tuple[str, list[str]]] = {
     "final-narrow": ("final with the base network's widths (as configs/demo.yaml)", NARROW),
     "final-shared": ("final-narrow with one network for all objects", [*NARROW, "train.share_objects=true"]),
     "final-coords": ("final-narrow with CoordConv (model.coords)", [*NARROW, "model.coords=true"]),
+    "final-batch-32": ("final with batch 32 instead of 16", ["train.batch_size=32"]),
+    "final-batch-64": ("final with batch 64 instead of 16", ["train.batch_size=64"]),
+    "final-batch-64-lr": ("final with batch 64 and lr 6e-3 instead of 3e-3", ["train.batch_size=64", "train.lr=0.006"]),
     "recipe": ("the base recipe (BatchNorm + ReLU, output init x 0.01, visible box, visib > 0.3, lr 3e-3 with "
                "warm-up, hold and cosine decay, bf16, 8 cached crop variants)", []),
     "before": ("the earlier recipe: SELU without normalisation, full-scale output init, amodal box, visib > 0.1, "
@@ -151,11 +156,13 @@ def write_report(args, work: Path, log: Path, names: list[str]) -> None:
     table = [table_row(head), table_row(["---"] * len(head))]
     for r in rows:
         table.append(table_row([f"`{r['variant']}`", r["change"], r["steps"], *(r.get(k, "") for k in KEYS[:5])]))
-    picture = ROOT / "docs" / "images" / "recipe-curves.png"
+    picture = ROOT / "docs" / "images" / f"{args.out.stem}-curves.png"
     if all(curves(run_dir(work, n, args.minutes)) for n in ("before", "recipe")):
         _plot(work, args.minutes, rows, picture)
     else:
         print(f"the runs 'before' and 'recipe' are not here: {picture} is left as it is")
+    figure = ([f"![held-out star error against training minutes, and every variant after the budget]"
+               f"(../images/{picture.name})", ""] if picture.is_file() else [])
     lines = ["# The CPU training recipe: one change at a time, at equal wall time", "",
              f"Each variant is the base recipe (`configs/cpu.yaml` with `BASE` of `benchmarks/recipe.py`: one network "
              "shared by the objects, the narrow widths, l2, no context) with one change, or (`final...`) "
@@ -166,14 +173,14 @@ def write_report(args, work: Path, log: Path, names: list[str]) -> None:
              "the last held-out validation (300 instances of `val_synth`, GT boxes with a "
              "5 % jitter): star and dash error as a fraction of the best constant output's (below 1 = better than "
              "a constant), segmentation IoU, AR_MSSD and AR_MSPD of RGB poses. Steps differ at equal time because "
-             "the variants differ in speed. Figures also in `docs/results/recipe.json`.", "", *table, "",
-             "![held-out star error against training minutes, and every variant after the budget](../images/recipe-curves.png)", "",
-             "## Machine and commands", "",
-             f"{machine()}. Reproduce: "
-             "`.venv/bin/python benchmarks/recipe.py`, which ran:", "", "```", *report_commands(args.out, log), "```", ""]
+             f"the variants differ in speed. Figures also in `{os.path.relpath(json_path, ROOT)}`.", "", *table, "",
+             *figure, "## Machine and commands", "",
+             f"{machine()}. Reproduce: `.venv/bin/python benchmarks/recipe.py "
+             f"{' '.join(a for a in sys.argv[1:] if a != '--report-only')}`, which ran:", "", "```",
+             *report_commands(args.out, log), "```", ""]
     save_report(args.out, lines, rows)
     print("\n".join(table))
-    print(f"-> {args.out}, {json_path}, {picture}")
+    print(f"-> {args.out}, {json_path}" + (f", {picture}" if figure else ""))
 
 
 def _plot(work: Path, minutes: float, rows: list[dict], path: Path) -> None:

@@ -194,11 +194,12 @@ def collect(work: Path, runs) -> list[dict]:
         if not (run / "run.json").is_file():
             continue
         val = last_validation(run) or {}
+        precision = json.loads((run / "run.json").read_text()).get("precision", "fp32")
         for inp in INPUTS:
             scores = score_fields(work / "results" / f"{m}-{b:g}min-{inp}")
             if scores is None:
                 continue
-            out.append({"method": m, "input": inp, "minutes": b, "steps": val.get("steps"),
+            out.append({"method": m, "input": inp, "minutes": b, "precision": precision, "steps": val.get("steps"),
                         "train_minutes_measured": val.get("minutes"), **scores,
                         "val_star_or_xyz_ratio": val.get("star_ratio", val.get("xyz_ratio")),
                         "val_seg_iou": val.get("seg_iou")})
@@ -207,12 +208,13 @@ def collect(work: Path, runs) -> list[dict]:
 
 def write_report(args, work: Path, log: Path, runs) -> None:
     json_path = args.out.with_suffix(".json")
-    rows = with_earlier_rows(json_path, collect(work, runs), ("method", "input", "minutes"))
-    head = ["method", "input", "minutes", "steps", "AR", "AR_VSD", "AR_MSSD", "AR_MSPD", "AR discrete",
+    rows = with_earlier_rows(json_path, collect(work, runs), ("method", "input", "minutes", "precision"))
+    head = ["method", "input", "minutes", "precision", "steps", "AR", "AR_VSD", "AR_MSSD", "AR_MSPD", "AR discrete",
             "AR continuous", "held-out coord / const", "held-out seg IoU"]
     table = [table_row(head), table_row(["---"] * len(head))]
-    for r in sorted(rows, key=lambda r: (r["minutes"], METHODS.index(r["method"]), list(INPUTS).index(r["input"]))):
-        table.append(table_row([r["method"], INPUTS[r["input"]][0], f"{r['minutes']:g}", r["steps"],
+    for r in sorted(rows, key=lambda r: (r["minutes"], r["precision"] != "fp32", METHODS.index(r["method"]),
+                                         list(INPUTS).index(r["input"]))):
+        table.append(table_row([r["method"], INPUTS[r["input"]][0], f"{r['minutes']:g}", r["precision"], r["steps"],
                                 *(f"{r[k]:.3f}" for k in ("AR", "AR_VSD", "AR_MSSD", "AR_MSPD", "AR_discrete",
                                                            "AR_continuous")),
                                 r["val_star_or_xyz_ratio"], r["val_seg_iou"]]))
@@ -234,7 +236,9 @@ def write_report(args, work: Path, log: Path, runs) -> None:
              + (", " + ", ".join(f"`{kv}`" for kv in args.overrides) if args.overrides else "")
              + f") for the budget in minutes (`cslpose train --minutes`: the step count is fixed from the measured "
              f"speed; `steps` summed over a run's networks), {args.parallel} trainings side by side"
-             + (" with one torch thread each" if args.parallel > 1 else "") + ". `held-out coord / const` is the "
+             + (" with one torch thread each" if args.parallel > 1 else "") + ". `precision`: what the runs trained "
+             "in (`train.precision: auto`: bf16 on a CPU with native bf16, which here trained 2.4x the steps in the "
+             "same minutes, else fp32; compare rows of different machines by their steps). `held-out coord / const` is the "
              "last validation's coordinate error (star for csl, object points for the baselines) as a fraction of "
              "the best constant output's, on `val_synth`. Figures also in `"
              f"{os.path.relpath(json_path, ROOT)}`.", "", *table, "",

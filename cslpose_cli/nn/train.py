@@ -140,15 +140,21 @@ def _plan(cfg: TrainRunConfig, resume: bool, device: torch.device) -> _Plan:
     return _Plan(cfg, instances, scales, trunk, groups, names, info, others, companions, crop_specs)
 
 
-def _task(plan: _Plan, index: int, device: torch.device, validate: Validate | None) -> PoseTask:
-    """The task of the plan's network ``index``."""
+def _dataset(plan: _Plan, index: int) -> CropDataset:
+    """The training crops of the plan's network ``index``."""
     cfg, group = plan.cfg, plan.groups[index]
     mine = set(group)
     insts = [i for i in plan.instances if i.obj_id in mine]
     negatives = choose_negatives(insts, [i for i in plan.others if i.obj_id not in mine], cfg.data.negatives,
                                  cfg.train.seed)
-    return PoseTask(cfg, device, plan.names[index], group, insts, plan.crop_specs, plan.scales, validate, plan.trunk,
-                    negatives, [i for i in plan.companions if i.obj_id in mine])
+    return CropDataset(insts, group, plan.crop_specs, cfg.train.method, cfg.data, cfg.crop, cfg.augment,
+                       cfg.train.seed, negatives=negatives, companions=[i for i in plan.companions if i.obj_id in mine])
+
+
+def _task(plan: _Plan, index: int, device: torch.device, validate: Validate | None) -> PoseTask:
+    """The task of the plan's network ``index``."""
+    return PoseTask(plan.cfg, device, plan.names[index], plan.groups[index], _dataset(plan, index), plan.crop_specs,
+                    plan.scales, validate, plan.trunk)
 
 
 def _train_all(cfg: TrainRunConfig, dist: Dist, resume: bool, progress: Progress | None,
@@ -219,7 +225,24 @@ def _cache_worker(plan: _Plan, threads: int, take, emit) -> None:
     with distributed(replace(plan.cfg.train, threads=threads)) as dist:
         while (index := take()) is not None:
             base = {"network": plan.names[index], "index": index, "count": len(plan.names)}
-            _task(plan, index, dist.device, None).prepare(dist, lambda ev: emit("progress", {**base, **ev}))
+            open_crop_cache(_dataset(plan, index), plan.cfg.data, dist, lambda ev: emit("progress", {**base, **ev}))
+
+
+def open_crop_cache(ds: CropDataset, data, dist: Dist, progress: Progress | None) -> None:
+    """Open (or build) the crop cache of ``ds`` (``data.cache``; ``data``: the run's data config):
+    rank 0 builds it, the others open it once it is there; ``progress`` gets {"cache": (done, total)}."""
+    if not data.cache:
+        return
+
+    def report(done: int, total: int) -> None:
+        if progress is not None:
+            progress({"cache": (done, total)})
+
+    if dist.main:
+        ds.cache = open_or_build(ds, data.dataset, data.split, data.cache_dir or None, report, data.models_info)
+    dist.barrier()
+    if not dist.main:
+        ds.cache = open_or_build(ds, data.dataset, data.split, data.cache_dir or None, models_info=data.models_info)
 
 
 def _side_by_side_worker(plan: _Plan, resume: bool, validate: Validate | None, threads: int, share: float,
@@ -265,8 +288,8 @@ class PoseTask(Task):
     checkpoint_schema = CHECKPOINT_SCHEMA
     checkpoint_required = CHECKPOINT_KEYS
 
-    def __init__(self, cfg: TrainRunConfig, device: torch.device, name: str, obj_ids: list[int], instances, specs,
-                 scales, validate: Validate | None, trunk: Trunk | None = None, negatives=(), companions=None):
+    def __init__(self, cfg: TrainRunConfig, device: torch.device, name: str, obj_ids: list[int], ds: CropDataset,
+                 specs, scales, validate: Validate | None, trunk: Trunk | None = None):
         self.cfg, self.device, self.name, self.obj_ids = cfg, device, name, obj_ids
         self.specs, self.scales = specs, scales
         self.validator = validate
@@ -276,8 +299,7 @@ class PoseTask(Task):
         if trunk is not None:
             trunk.apply(model)  # encoder, decoder(s), context; the output layers stay fresh
         self.model = model.to(device).to(memory_format=torch.channels_last)
-        self.ds = CropDataset(instances, obj_ids, specs, self.method, cfg.data, cfg.crop, cfg.augment, cfg.train.seed,
-                              negatives=negatives, companions=companions)
+        self.ds = ds
         self.table = SymmetryTable.build([specs[o] for o in obj_ids], cfg.train.continuous_samples).to(device)
         self.coord_heads = ["seg", "star", "dash"] if self.method == "csl" else ["seg", "xyz"]
 
@@ -297,22 +319,7 @@ class PoseTask(Task):
         return t.pretrain / (t.pretrain + t.finetune)
 
     def prepare(self, dist: Dist, progress: Progress | None) -> None:
-        """Open (or build) the crop cache: rank 0 builds it, the others open it once it is there."""
-        data = self.cfg.data
-        if not data.cache:
-            return
-
-        def report(done: int, total: int) -> None:
-            if progress is not None:
-                progress({"cache": (done, total)})
-
-        if dist.main:
-            self.ds.cache = open_or_build(self.ds, data.dataset, data.split, data.cache_dir or None, report,
-                                          data.models_info)
-        dist.barrier()
-        if not dist.main:
-            self.ds.cache = open_or_build(self.ds, data.dataset, data.split, data.cache_dir or None,
-                                          models_info=data.models_info)
+        open_crop_cache(self.ds, self.cfg.data, dist, progress)
 
     def loader(self, start: int, total: int, dist: Dist):
         return make_loader(self.ds, self.cfg.data, self.cfg.train.batch_size, start, total, dist.rank, dist.world)
