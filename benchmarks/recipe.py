@@ -42,7 +42,8 @@ VARIANTS: dict[str, tuple[str, list[str]]] = {
     "final-coords": ("final-narrow with CoordConv (model.coords)", [*NARROW, "model.coords=true"]),
     "final-batch-32": ("final with batch 32 instead of 16", ["train.batch_size=32"]),
     "final-batch-64": ("final with batch 64 instead of 16", ["train.batch_size=64"]),
-    "final-batch-64-lr": ("final with batch 64 and lr 6e-3 instead of 3e-3", ["train.batch_size=64", "train.lr=0.006"]),
+    "final-batch-64-lr": ("final with batch 64 and lr 6e-3 instead of 3e-3",
+                          ["train.batch_size=64", "train.lr=0.006"]),
     "recipe": ("the base recipe (BatchNorm + ReLU, output init x 0.01, visible box, visib > 0.3, lr 3e-3 with "
                "warm-up, hold and cosine decay, bf16, 8 cached crop variants)", []),
     "before": ("the earlier recipe: SELU without normalisation, full-scale output init, amodal box, visib > 0.1, "

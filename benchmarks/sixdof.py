@@ -238,9 +238,9 @@ def write_report(args, work: Path, log: Path, runs) -> None:
              f"speed; `steps` summed over a run's networks), {args.parallel} trainings side by side"
              + (" with one torch thread each" if args.parallel > 1 else "") + ". `precision`: what the runs trained "
              "in (`train.precision: auto`: bf16 on a CPU with native bf16, which here trained 2.4x the steps in the "
-             "same minutes, else fp32; compare rows of different machines by their steps). `held-out coord / const` is the "
-             "last validation's coordinate error (star for csl, object points for the baselines) as a fraction of "
-             "the best constant output's, on `val_synth`. Figures also in `"
+             "same minutes, else fp32; compare rows of different machines by their steps). `held-out coord / const` "
+             "is the last validation's coordinate error (star for csl, object points for the baselines) as a "
+             "fraction of the best constant output's, on `val_synth`. Figures also in `"
              f"{os.path.relpath(json_path, ROOT)}`.", "", *table, "",
              "## Machine and commands", "",
              f"{machine()}. "
