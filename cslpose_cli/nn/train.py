@@ -33,7 +33,7 @@ from typing import Callable
 
 import torch
 
-from ..config import TrainRunConfig, load_yaml, train_config_from_dict
+from ..config import DataConfig, TrainRunConfig, load_yaml, train_config_from_dict
 from ..training.dist import Dist, distributed, fused_optimizer, resolve_precision
 from ..training.engine import Engine, Progress, Task
 from ..training.loader import make_loader
@@ -228,7 +228,7 @@ def _cache_worker(plan: _Plan, threads: int, take, emit) -> None:
             open_crop_cache(_dataset(plan, index), plan.cfg.data, dist, lambda ev: emit("progress", {**base, **ev}))
 
 
-def open_crop_cache(ds: CropDataset, data, dist: Dist, progress: Progress | None) -> None:
+def open_crop_cache(ds: CropDataset, data: DataConfig, dist: Dist, progress: Progress | None) -> None:
     """Open (or build) the crop cache of ``ds`` (``data.cache``; ``data``: the run's data config):
     rank 0 builds it, the others open it once it is there; ``progress`` gets {"cache": (done, total)}."""
     if not data.cache:
