@@ -133,7 +133,8 @@ class ScheduleConfig:
     warmup_steps: int = _f(0, lo=0, help="steps of linear lr warm-up from lr / warmup_steps to lr")
     decay_start: float = _f(0.0, lo=0.0, hi=1.0, help="fraction of the steps after which the cosine decay starts")
     minutes: float = _f(0.0, lo=0.0, help="train for this many minutes (the step count is fixed from the speed "
-                        "of the first steps and kept on --resume); 0 = the steps the config gives")
+                        "of the first steps, planned again until the lr decay begins, and kept on --resume); "
+                        "0 = the steps the config gives")
     precision: Literal["auto", "fp32", "bf16"] = _f(
         "fp32", help="bf16 autocast of the forward (the pose networks' coordinate and seg outputs stay fp32); "
         "auto = bf16 where the CPU or GPU has it natively")

@@ -23,6 +23,11 @@ The engine owns everything around them, identically for every task:
   ``Task.phase1_fraction``, and is kept in run.json (:class:`~.run_folder.RunFolder`), so a
   resumed run keeps it. The budget is shared equally by the ``count`` networks of a run (or each
   network gets ``minutes_share`` of it: networks trained side by side each get a larger share).
+  The first steps' speed can be far from the run's (a neighbour starts or ends, a cache is cut
+  beside it), so while the learning rate still holds (before the decay and after the warm-up
+  ends, or any time with a constant schedule) the count is planned again every ``replan_every``
+  steps (about a minute, at most a twentieth of the budget) from the speed since the last plan,
+  and run.json keeps the new count.
 
 Frames of reference do not apply here; times are seconds, the budget's minutes are minutes.
 """
@@ -31,6 +36,7 @@ from __future__ import annotations
 
 import abc
 import copy
+import itertools
 import json
 import math
 import time
@@ -54,6 +60,9 @@ Progress = Callable[[dict], None]
 CURVES_EVERY_S = 60.0
 #: Steps of the thrown-away copy that measures the speed for ``train.minutes`` (the first are not timed).
 SPEED_STEPS, SPEED_WARMUP = 25, 5
+#: A run by minutes plans its step count again after about this many seconds of training (at most a
+#: twentieth of its budget apart), while its learning rate still holds.
+REPLAN_S = 60.0
 
 
 def lr_at(cfg, step: int, total: int) -> float:
@@ -293,18 +302,65 @@ class Engine:
         t = self.cfg.train
         s1, s2 = self._measure_speed()
         f1 = self.task.phase1_fraction()
-        # A validation's time without the one-off setup (e.g. cutting the validation crops; step 0 did that).
-        val_s = self.last_val["seconds"] - self.last_val.get("setup_seconds", 0.0) if self.last_val else 0.0
+        val_s = self._validation_seconds()
         every = self.cfg.val.every if self.task.has_validation else 0
         per_step = f1 * s1 + (1 - f1) * s2 + (val_s / every if every else 0.0)
-        left = t.minutes * 60.0 * self.minutes_share - (time.perf_counter() - self.t_start) - val_s
-        total = max(1, int(left / per_step))
-        if self.dist.world > 1:  # every rank takes rank 0's count
-            n = torch.tensor([total], dtype=torch.long, device=self.dist.device)
-            torch.distributed.broadcast(n, 0)
-            total = int(n.item())
+        left = self._budget_seconds() - (time.perf_counter() - self.t_start) - val_s
+        total, replan_every = self._from_rank0(max(1, int(left / per_step)), self._replan_every(per_step))
         return {"minutes": round(t.minutes * self.minutes_share, 4), "steps": total, "pretrain_steps": int(round(total * f1)),
-                "seconds_per_step": [round(s1, 5), round(s2, 5)], "validation_seconds": val_s}
+                "seconds_per_step": [round(s1, 5), round(s2, 5)], "validation_seconds": val_s,
+                "replan_every": replan_every}
+
+    def _validation_seconds(self) -> float:
+        """The last validation's time without its one-off setup (e.g. cutting the validation crops,
+        which step 0 did); 0 without one."""
+        if not self.last_val or not self.task.has_validation:
+            return 0.0
+        return self.last_val["seconds"] - self.last_val.get("setup_seconds", 0.0)
+
+    def _replan_every(self, per_step: float) -> int:
+        """Steps between two plans of a run by minutes at ``per_step`` seconds a step."""
+        return max(1, int(min(REPLAN_S, self._budget_seconds() / 20) / per_step))
+
+    def _budget_seconds(self) -> float:
+        """This network's share of ``train.minutes``, in seconds."""
+        return self.cfg.train.minutes * 60.0 * self.minutes_share
+
+    def _from_rank0(self, *counts: int) -> tuple[int, ...]:
+        """``counts`` as rank 0 has them (every rank plans alike)."""
+        if self.dist.world == 1:
+            return counts
+        n = torch.tensor(counts, dtype=torch.long, device=self.dist.device)
+        torch.distributed.broadcast(n, 0)
+        return tuple(int(v) for v in n.tolist())
+
+    def _lr_holds(self, step: int, total: int) -> bool:
+        """Whether the learning rate of ``step`` and of every step before it is the same for any
+        step count (the schedule's decay has not begun at ``step`` of ``total``)."""
+        t = self.cfg.train
+        return t.lr_schedule == "constant" or step <= max(t.warmup_steps, int(t.decay_start * total))
+
+    def _replan(self, budget: dict, step: int, since: tuple[int, float]) -> dict | None:
+        """The budget planned again at ``step`` from the speed since ``since`` (step, perf_counter
+        time; validations included), or None where the decay of the old count has begun (then the
+        count stays). A count whose decay would have begun before ``step`` grows to the smallest
+        whose decay begins at ``step``."""
+        now = time.perf_counter()
+        per_step = (now - since[1]) / max(1, step - since[0])
+        left = self._budget_seconds() - (now - self.t_start + self.elapsed_before) - self._validation_seconds()
+        total, every = self._from_rank0(step + max(1, int(left / per_step)), self._replan_every(per_step))
+        if not self._lr_holds(step, budget["steps"]):
+            return None
+        if not self._lr_holds(step, total):
+            if self.cfg.train.decay_start <= 0:
+                return None
+            total = math.ceil(step / self.cfg.train.decay_start)
+            while not self._lr_holds(step, total):
+                total += 1
+        pre = budget["pretrain_steps"]
+        if step < pre:  # still in phase 1: it keeps its share of the new count (at least to this step)
+            pre = max(step, int(round(total * self.task.phase1_fraction())))
+        return {**budget, "steps": total, "pretrain_steps": pre, "replan_every": every, "replanned_at": step}
 
     def _resume(self) -> tuple[int, bool]:
         """Load the checkpoint into the model and optimizer; (its step, whether training is over)."""
@@ -387,7 +443,10 @@ class Engine:
         acc: dict[str, float] = {}
         acc_n, wait_s, busy_s, ips = 0, 0.0, 0.0, 0.0
         t_last = time.perf_counter()
-        it = iter(task.loader(step, total, dist))
+        it, stream_end = iter(task.loader(step, total, dist)), total
+        # A run by minutes plans again at step next_plan (never: 0; budgets of older runs lack it).
+        next_plan = step + budget.get("replan_every", 0) if cfg.train.minutes > 0 and "replan_every" in budget else 0
+        since = (step, t_last)
         while step < total:
             with record_function("cslpose.step"):  # the profiler's names (benchmarks/bench_train.py)
                 t0 = time.perf_counter()
@@ -427,6 +486,17 @@ class Engine:
                     t_last = time.perf_counter()
                 if step % cfg.train.checkpoint_every == 0 or step == total:
                     self._checkpoint(step, pre, total)
+                if step == next_plan and step < total:
+                    new = self._replan(budget, step, since)
+                    if new is None:
+                        next_plan = 0  # the decay has begun: the count stays
+                    else:
+                        if (new["steps"], new["pretrain_steps"]) != (total, pre):
+                            record_budget(new)
+                        budget, pre, total, next_plan = new, new["pretrain_steps"], new["steps"], step + new["replan_every"]
+                        if total > stream_end:  # the sample stream goes on where the loader stops
+                            it, stream_end = itertools.chain(it, task.loader(stream_end, total, dist)), total
+                    since = (step, time.perf_counter())
                 if dist.main and self.progress is not None:
                     self._event({"step": step, "total": total, "phase": phase, "loss": float(losses["loss"].detach()),
                                  "images_per_s": ips, "val": self.last_val})

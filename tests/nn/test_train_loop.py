@@ -188,7 +188,7 @@ def test_a_run_saved_before_a_key_existed_resumes_with_its_default(tmp_path):
         check_resume_config(saved, load_train_config(CONFIGS / "cpu.yaml"), tmp_path / "config.yaml", set())
 
 
-def test_minutes_fix_the_step_count_once_and_resume_keeps_it(dataset, tmp_path):
+def test_minutes_fix_the_step_count_and_resume_keeps_it(dataset, tmp_path):
     over = ["train.minutes=0.15", "train.pretrain=1", "train.finetune=3", "train.checkpoint_every=2",
             "data.objects=[2]", "val.every=0", "train.lr_schedule=cosine", "train.decay_start=0.5"]
 
@@ -202,12 +202,14 @@ def test_minutes_fix_the_step_count_once_and_resume_keeps_it(dataset, tmp_path):
     budget = json.loads((tmp_path / "a" / "run.json").read_text())["networks"][0]["budget"]
     assert budget["minutes"] == pytest.approx(0.15) and budget["steps"] > 3
     assert budget["pretrain_steps"] == round(budget["steps"] / 4) and min(budget["seconds_per_step"]) > 0
-    resumed = train(cfg, resume=True)[0]  # the step count is not measured again
-    assert resumed.finished and resumed.step == resumed.total_steps == budget["steps"]
-    # ... and the run equals one given that step count from the start.
+    resumed = train(cfg, resume=True)[0]  # the speed is not measured again (the count may be planned again)
+    kept = json.loads((tmp_path / "a" / "run.json").read_text())["networks"][0]["budget"]
+    assert kept["seconds_per_step"] == budget["seconds_per_step"]
+    assert resumed.finished and resumed.step == resumed.total_steps == kept["steps"]
+    # ... and the run equals one given its final step count from the start.
     fixed = train(_cfg("cpu.yaml", dataset, tmp_path / "b", *over[1:], "train.minutes=0",
-                       f"train.pretrain={budget['pretrain_steps']}",
-                       f"train.finetune={budget['steps'] - budget['pretrain_steps']}"))[0]
+                       f"train.pretrain={kept['pretrain_steps']}",
+                       f"train.finetune={kept['steps'] - kept['pretrain_steps']}"))[0]
     a, b = resumed.model.state_dict(), fixed.model.state_dict()
     assert all(torch.equal(a[k], b[k]) for k in a)
 

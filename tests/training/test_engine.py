@@ -1,6 +1,7 @@
 """The training engine driven by a toy task (a linear model on a synthetic stream): a killed and
 resumed run ends with the weights and metrics of an uninterrupted one, the metrics after the
-checkpoint are cut back on resume, a run by minutes fixes its step count once and keeps it, and a
+checkpoint are cut back on resume, a run by minutes fixes its step count from its speed, keeps it
+on resume and plans it again when the steps slow down, and a
 compiled step (``train.compile``) learns as the eager one, resumes across the switch and falls back
 to eager, with a warning, where it cannot compile."""
 
@@ -128,13 +129,41 @@ def test_a_run_by_minutes_fixes_its_step_count_once(tmp_path):
     budget = json.loads((tmp_path / "m" / "run.json").read_text())["networks"][0]["budget"]
     assert budget["minutes"] == 0.02 and budget["steps"] >= 7 and budget["pretrain_steps"] == budget["steps"]
     assert len(budget["seconds_per_step"]) == 2 and budget["seconds_per_step"][0] > 0
-    # Resumed, it keeps the count (no new measurement) and finishes it.
+    # Resumed, it keeps the plan (no new measurement; it may plan the count again from its speed)
+    # and finishes the count that run.json holds.
     _, done = _train(tmp_path / "m", resume=True, minutes=0.02, validation=True)
-    assert done.finished and done.total_steps == budget["steps"]
-    assert json.loads((tmp_path / "m" / "run.json").read_text())["networks"][0]["budget"] == budget
+    kept = json.loads((tmp_path / "m" / "run.json").read_text())["networks"][0]["budget"]
+    assert kept["seconds_per_step"] == budget["seconds_per_step"] and kept["replan_every"] > 0
+    assert done.finished and done.total_steps == kept["steps"]
     vals = [m for m in _metrics(tmp_path / "m") if "val" in m]
-    assert vals[0]["step"] == 0 and vals[-1]["step"] == budget["steps"]
-    assert all("elapsed_s" in v["val"] and v["step"] % 5 == 0 or v["step"] == budget["steps"] for v in vals)
+    assert vals[0]["step"] == 0 and vals[-1]["step"] == kept["steps"]
+    assert all("elapsed_s" in v["val"] and v["step"] % 5 == 0 or v["step"] == kept["steps"] for v in vals)
+
+
+def test_a_run_by_minutes_whose_steps_slow_down_plans_its_count_again_before_the_decay(tmp_path):
+    import time
+
+    from cslpose_cli.training.engine import lr_at
+
+    first = {}
+
+    def slow(ev):  # every step after the speed measurement costs 2 ms more: a neighbour started
+        if ev["step"] == 1:
+            first.update(json.loads((tmp_path / "s" / "run.json").read_text())["networks"][0]["budget"])
+        time.sleep(0.002)
+
+    opts = {"minutes": 0.05, "lr_schedule": "cosine", "decay_start": 0.5, "lr_final": 0.001, "log_every": 1}
+    task, done = _train(tmp_path / "s", progress=slow, **opts)
+    budget = json.loads((tmp_path / "s" / "run.json").read_text())["networks"][0]["budget"]
+    # The first plan, from the fast first steps, was far more steps than 3 s at 2 ms a step hold.
+    assert first["steps"] > 3 * budget["steps"] and budget["replanned_at"] > 0
+    assert done.finished and done.step == budget["steps"]
+    lrs = [m["lr"] for m in _metrics(tmp_path / "s") if "lr" in m]
+    assert len(lrs) == budget["steps"] and lrs[0] == 0.05
+    # The learning rate held until the decay of the final count, then fell to lr_final without a jump.
+    start = int(0.5 * budget["steps"])
+    assert all(lr == 0.05 for lr in lrs[:start]) and all(a >= b for a, b in zip(lrs, lrs[1:]))
+    assert lrs[-1] == pytest.approx(lr_at(task.cfg, budget["steps"] - 1, budget["steps"])) and lrs[-1] < 0.01
 
 
 def test_a_changed_config_is_refused_unless_only_resumable_keys_differ(tmp_path):
