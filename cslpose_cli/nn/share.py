@@ -29,8 +29,8 @@ class Cell(NamedTuple):
 #: The minutes are those of the machine that measured the cell: 6 parts in 30 minutes on an fp32
 #: CPU (11,822 steps in all), 12 parts in 120 minutes on a CPU with native bf16 (141,601 steps).
 MEASURED = (
-    Cell(6, 30, 0.271, 0.191),
-    Cell(12, 120, 0.420, 0.277),
+    Cell(6, 30, 0.2711, 0.1911),
+    Cell(12, 120, 0.4202, 0.2771),
 )
 
 

@@ -35,6 +35,18 @@ def test_auto_takes_the_better_mode_of_the_nearest_cell():
         assert resolve_share_objects("auto", c.parts, c.minutes) is (c.ar_shared > c.ar_per_object)
 
 
+def test_the_shipped_cells_are_the_benchmarks_rgbd_rows():
+    """MEASURED is docs/results/many.json: every cell whose two modes were measured with input rgbd,
+    with their AR (so that a rerun of the benchmark that changes a cell fails here until the
+    table follows)."""
+    rows = json.loads((REPO / "docs" / "results" / "many.json").read_text())
+    ar = {(r["objects"], r["total_minutes"], r["mode"]): r["AR"] for r in rows if r["input"] == "rgbd"}
+    cells = {(o, m) for o, m, mode in ar if (o, m, "shared") in ar and (o, m, "per-object") in ar}
+    assert {(c.parts, c.minutes) for c in MEASURED} == cells
+    for c in MEASURED:
+        assert (c.ar_per_object, c.ar_shared) == (ar[c.parts, c.minutes, "per-object"], ar[c.parts, c.minutes, "shared"])
+
+
 def _saved(run) -> tuple:
     info = json.loads((run / "run.json").read_text())
     cfg = yaml.safe_load((run / "config.yaml").read_text())
