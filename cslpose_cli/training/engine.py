@@ -26,8 +26,9 @@ The engine owns everything around them, identically for every task:
   The first steps' speed can be far from the run's (a neighbour starts or ends, a cache is cut
   beside it), so while the learning rate still holds (before the decay and after the warm-up
   ends, or any time with a constant schedule) the count is planned again every ``replan_every``
-  steps (about a minute, at most a twentieth of the budget) from the speed since the last plan,
-  and run.json keeps the new count.
+  steps (about a minute, at most a twentieth of the budget) from the speed since the last plan
+  (:func:`steps_filling`, the phases' ratio of the first measurement kept), and run.json keeps the
+  new count.
 
 Frames of reference do not apply here; times are seconds, the budget's minutes are minutes.
 """
@@ -79,6 +80,22 @@ def lr_at(cfg, step: int, total: int) -> float:
         return t.lr
     frac = min(1.0, max(0.0, (step - start) / (total - 1 - start)))
     return t.lr_final + 0.5 * (t.lr - t.lr_final) * (1.0 + math.cos(math.pi * frac))
+
+
+def steps_filling(seconds: float, step: int, pre: int | None, f1: float, per_step: tuple[float, float]
+                  ) -> tuple[int, int]:
+    """(total steps, steps of phase 1) of a run at ``step`` whose further steps fill ``seconds``
+    at ``per_step`` = (phase 1, phase 2) seconds a step. Where phase 1 has not ended (``pre``: None,
+    not fixed yet, or above ``step``) it keeps the share ``f1`` of the total, ending at ``step`` at
+    the earliest; an ended one keeps ``pre``. At least one more step."""
+    a1, a2 = per_step
+    if pre is None or step < pre:
+        total = (seconds + step * a1) / (f1 * a1 + (1 - f1) * a2)  # time(T) = (f1 T - step) a1 + (1 - f1) T a2
+        if total * f1 >= step:
+            total = max(step + 1, int(total))
+            return total, max(step, int(round(total * f1)))
+        pre = step  # the time left is too short for phase 1's share: it ends now
+    return step + max(1, int(seconds / a2)), pre
 
 
 class StopTraining(Exception):
@@ -304,10 +321,11 @@ class Engine:
         f1 = self.task.phase1_fraction()
         val_s = self._validation_seconds()
         every = self.cfg.val.every if self.task.has_validation else 0
-        per_step = f1 * s1 + (1 - f1) * s2 + (val_s / every if every else 0.0)
+        v = val_s / every if every else 0.0  # the validations' time per step
         left = self._budget_seconds() - (time.perf_counter() - self.t_start) - val_s
-        total, replan_every = self._from_rank0(max(1, int(left / per_step)), self._replan_every(per_step))
-        return {"minutes": round(t.minutes * self.minutes_share, 4), "steps": total, "pretrain_steps": int(round(total * f1)),
+        total, pre = steps_filling(left, 0, None, f1, (s1 + v, s2 + v))
+        total, pre, replan_every = self._from_rank0(total, pre, self._replan_every(f1 * s1 + (1 - f1) * s2 + v))
+        return {"minutes": round(t.minutes * self.minutes_share, 4), "steps": total, "pretrain_steps": pre,
                 "seconds_per_step": [round(s1, 5), round(s2, 5)], "validation_seconds": val_s,
                 "replan_every": replan_every}
 
@@ -343,12 +361,19 @@ class Engine:
     def _replan(self, budget: dict, step: int, since: tuple[int, float]) -> dict | None:
         """The budget planned again at ``step`` from the speed since ``since`` (step, perf_counter
         time; validations included), or None where the decay of the old count has begun (then the
-        count stays). A count whose decay would have begun before ``step`` grows to the smallest
-        whose decay begins at ``step``."""
+        count stays). The first measurement's ratio of the phases' speeds carries over (phase 2
+        trains more heads), scaled to the steps since ``since``. A count whose decay would have
+        begun before ``step`` grows to the smallest whose decay begins at ``step``."""
         now = time.perf_counter()
-        per_step = (now - since[1]) / max(1, step - since[0])
+        pre, f1 = budget["pretrain_steps"], self.task.phase1_fraction()
+        s1, s2 = budget["seconds_per_step"]
+        s1, s2 = (s1, s2) if min(s1, s2) > 0 else (1.0, 1.0)
+        n1 = max(0, min(step, pre) - since[0])  # steps since ``since`` in phase 1, then in phase 2
+        scale = (now - since[1]) / max(n1 * s1 + (step - since[0] - n1) * s2, 1e-12)
         left = self._budget_seconds() - (now - self.t_start + self.elapsed_before) - self._validation_seconds()
-        total, every = self._from_rank0(step + max(1, int(left / per_step)), self._replan_every(per_step))
+        total, new_pre = steps_filling(left, step, pre, f1, (scale * s1, scale * s2))
+        window = (now - since[1]) / max(1, step - since[0])
+        total, new_pre, every = self._from_rank0(total, new_pre, self._replan_every(window))
         if not self._lr_holds(step, budget["steps"]):
             return None
         if not self._lr_holds(step, total):
@@ -357,10 +382,9 @@ class Engine:
             total = math.ceil(step / self.cfg.train.decay_start)
             while not self._lr_holds(step, total):
                 total += 1
-        pre = budget["pretrain_steps"]
-        if step < pre:  # still in phase 1: it keeps its share of the new count (at least to this step)
-            pre = max(step, int(round(total * self.task.phase1_fraction())))
-        return {**budget, "steps": total, "pretrain_steps": pre, "replan_every": every, "replanned_at": step}
+            if step < pre:  # phase 1 keeps its share of the grown count
+                new_pre = max(step, int(round(total * f1)))
+        return {**budget, "steps": total, "pretrain_steps": new_pre, "replan_every": every, "replanned_at": step}
 
     def _resume(self) -> tuple[int, bool]:
         """Load the checkpoint into the model and optimizer; (its step, whether training is over)."""

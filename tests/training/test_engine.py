@@ -140,6 +140,22 @@ def test_a_run_by_minutes_fixes_its_step_count_once(tmp_path):
     assert all("elapsed_s" in v["val"] and v["step"] % 5 == 0 or v["step"] == kept["steps"] for v in vals)
 
 
+def test_the_count_that_fills_the_time_left_is_the_first_plan_at_the_first_speeds():
+    from cslpose_cli.training.engine import steps_filling
+
+    speeds, f1 = (0.05, 0.06), 0.4  # phase 2 slower, as the pose networks' (more heads)
+    total, pre = steps_filling(300.0, 0, None, f1, speeds)
+    assert (total, pre) == (5357, 2143)  # 300 s / (0.4 x 0.05 + 0.6 x 0.06) s
+    # Planned again in phase 1 or in phase 2, at the same speeds, with the time the plan left: the same count.
+    assert steps_filling(300.0 - 1000 * 0.05, 1000, pre, f1, speeds) == (5357, 2143)
+    used = 2143 * 0.05 + 857 * 0.06
+    assert steps_filling(300.0 - used, 3000, pre, f1, speeds) == (5357, 2143)
+    # Twice as slow from step 1000 on, phase 1 keeping its share: 250 s = (0.4 T - 1000) 0.1 + 0.6 T 0.12.
+    assert steps_filling(250.0, 1000, 2143, f1, (0.1, 0.12)) == (3125, 1250)
+    # Too little time left for phase 1's share: it ends now and the rest is phase 2.
+    assert steps_filling(1.2, 2000, 2143, f1, speeds) == (2020, 2000)
+
+
 def test_a_run_by_minutes_whose_steps_slow_down_plans_its_count_again_before_the_decay(tmp_path):
     import time
 
