@@ -27,8 +27,7 @@ The engine owns everything around them, identically for every task:
   beside it), so while the learning rate still holds (before the decay and after the warm-up
   ends, or any time with a constant schedule) the count is planned again every ``replan_every``
   steps (about a minute, at most a twentieth of the budget) from the speed since the last plan
-  (:func:`steps_filling`, the phases' ratio of the first measurement kept), and run.json keeps the
-  new count.
+  (:func:`steps_filling`), and run.json keeps the new count.
 
 Frames of reference do not apply here; times are seconds, the budget's minutes are minutes.
 """
@@ -361,19 +360,16 @@ class Engine:
     def _replan(self, budget: dict, step: int, since: tuple[int, float]) -> dict | None:
         """The budget planned again at ``step`` from the speed since ``since`` (step, perf_counter
         time; validations included), or None where the decay of the old count has begun (then the
-        count stays). The first measurement's ratio of the phases' speeds carries over (phase 2
-        trains more heads), scaled to the steps since ``since``. A count whose decay would have
-        begun before ``step`` grows to the smallest whose decay begins at ``step``."""
+        count stays). Both phases are taken to train at that speed: the first measurement's ratio
+        of the two is too noisy to carry over (25 steps each; 0.57-1.11 over the twelve networks of
+        one benchmarks/many.py run, where their logged speeds differed by about 5 %). A count whose
+        decay would have begun before ``step`` grows to the smallest whose decay begins at ``step``."""
         now = time.perf_counter()
         pre, f1 = budget["pretrain_steps"], self.task.phase1_fraction()
-        s1, s2 = budget["seconds_per_step"]
-        s1, s2 = (s1, s2) if min(s1, s2) > 0 else (1.0, 1.0)
-        n1 = max(0, min(step, pre) - since[0])  # steps since ``since`` in phase 1, then in phase 2
-        scale = (now - since[1]) / max(n1 * s1 + (step - since[0] - n1) * s2, 1e-12)
+        per_step = (now - since[1]) / max(1, step - since[0])
         left = self._budget_seconds() - (now - self.t_start + self.elapsed_before) - self._validation_seconds()
-        total, new_pre = steps_filling(left, step, pre, f1, (scale * s1, scale * s2))
-        window = (now - since[1]) / max(1, step - since[0])
-        total, new_pre, every = self._from_rank0(total, new_pre, self._replan_every(window))
+        total, new_pre = steps_filling(left, step, pre, f1, (per_step, per_step))
+        total, new_pre, every = self._from_rank0(total, new_pre, self._replan_every(per_step))
         if not self._lr_holds(step, budget["steps"]):
             return None
         if not self._lr_holds(step, total):
