@@ -25,11 +25,14 @@ class Cell(NamedTuple):
     ar_shared: float
 
 
-#: docs/results/many.json, rows with input "rgbd" (add a cell here when the benchmark measures one).
-#: The minutes are those of the machine that measured the cell: 6 parts in 30 minutes on an fp32
-#: CPU (11,822 steps in all), 12 parts in 120 minutes on a CPU with native bf16 (141,601 steps).
+#: docs/results/many.json, rows with input "rgbd" (add a cell here when the benchmark measures one;
+#: a test keeps the two equal). The minutes are those of the machine that measured the cell: 6
+#: parts in 30 minutes on an fp32 CPU (11,822 steps in all per object), 12 parts on CPUs with
+#: native bf16 (per object: 19,794 steps in 30 minutes, 42,396 in 60, 141,601 in 120 on a faster day).
 MEASURED = (
     Cell(6, 30, 0.2711, 0.1911),
+    Cell(12, 30, 0.1962, 0.1315),
+    Cell(12, 60, 0.2991, 0.1971),
     Cell(12, 120, 0.4202, 0.2771),
 )
 
