@@ -24,8 +24,8 @@ The engine owns everything around them, identically for every task:
   resumed run keeps it. The budget is shared equally by the ``count`` networks of a run (or each
   network gets ``minutes_share`` of it: networks trained side by side each get a larger share).
   The first steps' speed can be far from the run's (a neighbour starts or ends, a cache is cut
-  beside it), so while the learning rate still holds (before the decay and after the warm-up
-  ends, or any time with a constant schedule) the count is planned again every ``replan_every``
+  beside it), so until the cosine decay begins (any time with a constant schedule) the count is
+  planned again every ``replan_every``
   steps (about a minute, at most a twentieth of the budget) from the speed since the last plan
   (:func:`steps_filling`), and run.json keeps the new count.
 
@@ -364,14 +364,14 @@ class Engine:
         of the two is too noisy to carry over (25 steps each; 0.57-1.11 over the twelve networks of
         one benchmarks/many.py run, where their logged speeds differed by about 5 %). A count whose
         decay would have begun before ``step`` grows to the smallest whose decay begins at ``step``."""
+        if not self._lr_holds(step, budget["steps"]):
+            return None
         now = time.perf_counter()
         pre, f1 = budget["pretrain_steps"], self.task.phase1_fraction()
         per_step = (now - since[1]) / max(1, step - since[0])
         left = self._budget_seconds() - (now - self.t_start + self.elapsed_before) - self._validation_seconds()
         total, new_pre = steps_filling(left, step, pre, f1, (per_step, per_step))
         total, new_pre, every = self._from_rank0(total, new_pre, self._replan_every(per_step))
-        if not self._lr_holds(step, budget["steps"]):
-            return None
         if not self._lr_holds(step, total):
             if self.cfg.train.decay_start <= 0:
                 return None
@@ -465,7 +465,7 @@ class Engine:
         t_last = time.perf_counter()
         it, stream_end = iter(task.loader(step, total, dist)), total
         # A run by minutes plans again at step next_plan (never: 0; budgets of older runs lack it).
-        next_plan = step + budget.get("replan_every", 0) if cfg.train.minutes > 0 and "replan_every" in budget else 0
+        next_plan = step + budget["replan_every"] if cfg.train.minutes > 0 and "replan_every" in budget else 0
         since = (step, t_last)
         while step < total:
             with record_function("cslpose.step"):  # the profiler's names (benchmarks/bench_train.py)
