@@ -65,7 +65,8 @@ def setup_distributed(device_cfg: str) -> Dist:
 def distributed(train) -> Iterator[Dist]:
     """The process group of a training with the ``train`` config section (``config.ScheduleConfig``):
     device; CPU threads (``train.threads``, or under torchrun on the CPU the cores shared by the
-    ranks); deterministic kernels; the group is closed again on exit when this call opened it."""
+    ranks); deterministic kernels; the group is closed again on exit when this call opened it (on a
+    normal exit after a barrier, so that no rank tears it down while another still uses it)."""
     dist = setup_distributed(train.device)
     try:
         if train.threads > 0:
@@ -76,6 +77,8 @@ def distributed(train) -> Iterator[Dist]:
             torch.backends.cudnn.deterministic = True
             torch.backends.cudnn.benchmark = False
         yield dist
+        if dist.created_group:  # no rank tears the group down while another still uses it
+            torch.distributed.barrier()
     finally:
         if dist.created_group:
             torch.distributed.destroy_process_group()
