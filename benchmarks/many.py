@@ -8,8 +8,9 @@ the shipped trunk (`configs/cpu.yaml`) in both modes at equal total budgets (`--
 per-object mode splits it between the networks), infers (`--inputs`: rgb and rgbd as first
 measured, no refinement and one hypothesis; rgb-verified and rgbd-icp with infer's refinement) and
 scores with `cslpose eval`. Writes docs/results/many.md and docs/results/many.json: a list of
-{"objects", "set", "mode", "total_minutes", "train_minutes", "steps", "precision", "input", "AR",
-"AR_discrete", "AR_continuous", "held_out_star_over_const"}.
+{"objects", "set", "mode", "total_minutes", "train_minutes", "network_minutes" ([least, most] of one
+network), "steps", "precision", "input", "AR", "AR_discrete", "AR_continuous",
+"held_out_star_over_const"}.
 
 Runnable in parts and resumable (every step is a kept `cslpose` command; training resumes):
 
@@ -79,8 +80,8 @@ def collect(work: Path, grid) -> list[dict]:
             if scores is None:
                 continue
             rows.append({"objects": n_objects, "set": part_set, "mode": mode, "total_minutes": minutes,
-                         "steps": val.get("steps"), "train_minutes": val.get("minutes"), "precision": precision,
-                         "input": inp,
+                         "steps": val.get("steps"), "train_minutes": val.get("minutes"),
+                         "network_minutes": val.get("network_minutes"), "precision": precision, "input": inp,
                          **{k: scores[k] for k in ("AR", "AR_discrete", "AR_continuous")},
                          "held_out_star_over_const": val.get("star_ratio")})
     return rows
@@ -129,12 +130,14 @@ def main() -> None:
                                 f"{m.replace('-', '')}{b:g}min{inp}", inp, log)
     rows = with_earlier_rows(args.out.with_suffix(".json"), collect(work, grid),
                              ("set", "mode", "total_minutes", "input"))
-    head = ["parts", "set", "mode", "total minutes", "trained minutes", "steps", "precision", "input", "AR",
-            "AR discrete", "AR continuous", "held-out star / const"]
+    head = ["parts", "set", "mode", "total minutes", "trained minutes", "one network's", "steps", "precision",
+            "input", "AR", "AR discrete", "AR continuous", "held-out star / const"]
     table = [table_row(head), table_row(["---"] * len(head))]
     for r in sorted(rows, key=lambda r: (r["objects"], r["total_minutes"], r["input"], r["mode"])):
         table.append(table_row([r["objects"], r["set"], r["mode"], f"{r['total_minutes']:g}",
-                                r.get("train_minutes") or "?", r["steps"],
+                                r.get("train_minutes") or "?",
+                                "-".join(f"{m:g}" for m in r["network_minutes"]) if r.get("network_minutes") else "?",
+                                r["steps"],
                                 r.get("precision") or "?", r["input"],
                                 *(f"{r[k]:.3f}" for k in ("AR", "AR_discrete", "AR_continuous")),
                                 r["held_out_star_over_const"]]))
@@ -144,7 +147,8 @@ def main() -> None:
              "visible boxes with a 5 % jitter). Inputs: `rgb` and `rgbd` as first measured (no refinement, one "
              "hypothesis), `rgb-verified` and `rgbd-icp` with infer's refinement (its defaults). `total minutes` is "
              "the whole run's budget (per-object mode shares it between the networks); `trained minutes` (the "
-             "validations' elapsed_s) and `steps` are summed over a run's networks; "
+             "validations' elapsed_s) and `steps` are summed over a run's networks, `one network's` is the least "
+             "and most minutes of one of them; "
              f"{args.parallel} trainings side by side. `precision` is the training's (run.json: "
              "bf16 where the CPU has it natively, which trained about 3 times the steps per minute of fp32 in these "
              "rows): compare rows of different machines by steps. Figures also in "

@@ -151,24 +151,26 @@ def finished(run: Path) -> bool:
 
 
 def last_validation(run: Path) -> dict | None:
-    """A run's steps and training minutes (summed over its networks) and its last held-out
-    validation: every figure weighted by the networks' validation instances. None without any."""
+    """A run's steps and training minutes (summed over its networks; ``network_minutes``: the
+    least and most of one network) and its last held-out validation: every figure weighted by the
+    networks' validation instances. None without any."""
     if not (run / "run.json").is_file():
         return None
-    steps, seconds, last = 0, 0.0, []
+    steps, seconds, last = 0, [], []
     for net in json.loads((run / "run.json").read_text())["networks"]:
         path = run / net["name"] / "metrics.jsonl"
         lines = [json.loads(x) for x in path.read_text().splitlines() if x.strip()] if path.is_file() else []
         vals = [(x["step"], x["val"]) for x in lines if "val" in x]
         if vals and vals[-1][1].get("instances"):
             steps += vals[-1][0]
-            seconds += vals[-1][1].get("elapsed_s", 0.0)
+            seconds.append(vals[-1][1].get("elapsed_s", 0.0))
             last.append(vals[-1][1])
     if not last:
         return None
     n = sum(v["instances"] for v in last)
     keys = set.intersection(*(set(v) for v in last)) - {"instances", "seconds", "setup_seconds", "elapsed_s"}
-    return {"steps": steps, "minutes": round(seconds / 60, 1), "networks": len(last),
+    return {"steps": steps, "minutes": round(sum(seconds) / 60, 1), "networks": len(last),
+            "network_minutes": [round(min(seconds) / 60, 2), round(max(seconds) / 60, 2)],
             **{k: round(sum(v[k] * v["instances"] for v in last) / n, 4) for k in sorted(keys)}}
 
 

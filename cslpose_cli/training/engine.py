@@ -74,11 +74,17 @@ def lr_at(cfg, step: int, total: int) -> float:
     t = cfg.train
     if step < t.warmup_steps:
         return t.lr * (step + 1) / t.warmup_steps
-    start = max(t.warmup_steps, int(t.decay_start * total))
+    start = decay_begins(cfg, total)
     if t.lr_schedule == "constant" or total - 1 <= start:
         return t.lr
     frac = min(1.0, max(0.0, (step - start) / (total - 1 - start)))
     return t.lr_final + 0.5 * (t.lr - t.lr_final) * (1.0 + math.cos(math.pi * frac))
+
+
+def decay_begins(cfg, total: int) -> int:
+    """The step after which the cosine schedule of a run of ``total`` steps decays (see :func:`lr_at`)."""
+    t = cfg.train
+    return max(t.warmup_steps, int(t.decay_start * total))
 
 
 def steps_filling(seconds: float, step: int, pre: int | None, f1: float, per_step: tuple[float, float]
@@ -354,8 +360,7 @@ class Engine:
     def _lr_holds(self, step: int, total: int) -> bool:
         """Whether the learning rate of ``step`` and of every step before it is the same for any
         step count (the schedule's decay has not begun at ``step`` of ``total``)."""
-        t = self.cfg.train
-        return t.lr_schedule == "constant" or step <= max(t.warmup_steps, int(t.decay_start * total))
+        return self.cfg.train.lr_schedule == "constant" or step <= decay_begins(self.cfg, total)
 
     def _replan(self, budget: dict, step: int, since: tuple[int, float]) -> dict | None:
         """The budget planned again at ``step`` from the speed since ``since`` (step, perf_counter
