@@ -11,7 +11,8 @@ rest = Python and logging).
     .venv/bin/python benchmarks/bench_train.py --compare      # the committed preset against the earlier one
     .venv/bin/python benchmarks/bench_train.py --side-by-side [--repeats 3] [--steps 300] [--baseline REV]
         # two per-object networks (configs/cpu.yaml) one after another with all threads, against
-        # side by side (train.parallel_networks: auto, one process per thread): crops per second;
+        # side by side (train.parallel_networks: auto, one process per thread), eager and compiled
+        # (the compile time is in the wall time: give --steps enough to see it paid): crops per second;
         # --baseline: also the preset at git revision REV training the same two networks as it did
     .venv/bin/python benchmarks/bench_train.py --accounting [--baseline REV] [--repeats 3]
         # pose (configs/cpu.yaml), detector (configs/detect-cpu.yaml) and pretraining
@@ -188,7 +189,8 @@ def measure(config: str, overrides: list[str], args, ddp: int = 0) -> dict:
 
 #: --side-by-side: label -> overrides of a per-object run of two objects with the machine's threads.
 SIDE_BY_SIDE = {"one after another, all threads each": ["train.parallel_networks=1"],
-                "side by side, one process per thread": ["train.parallel_networks=auto"]}
+                "side by side, one process per thread": ["train.parallel_networks=auto"],
+                "side by side, compiled": ["train.parallel_networks=auto", "train.compile=true"]}
 
 
 def measure_pair(config: str, overrides: list[str], args) -> dict:

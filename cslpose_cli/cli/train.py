@@ -24,8 +24,7 @@ def train_cmd(
     dataset: Optional[Path] = typer.Option(None, "--dataset", help="BOP dataset root (overrides data.dataset)."),
     minutes: Optional[float] = typer.Option(None, "--minutes", help="Train for about this many minutes in all "
                                             "(train.minutes): the step count is fixed from the speed of the first "
-                                            "steps, planned again until the lr decay begins, and kept on "
-                                            "--resume."),
+                                            "steps, planned again about once a minute, and kept on --resume."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in the out folder where it stopped."),
     objects: Optional[str] = typer.Option(None, "--objects", help="Train only these object ids, e.g. 3,7 "
                                           "(data.objects): a slice of the objects, for trainings spread over "

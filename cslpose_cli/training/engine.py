@@ -24,10 +24,11 @@ The engine owns everything around them, identically for every task:
   resumed run keeps it. The budget is shared equally by the ``count`` networks of a run (or each
   network gets ``minutes_share`` of it: networks trained side by side each get a larger share).
   The first steps' speed can be far from the run's (a neighbour starts or ends, a cache is cut
-  beside it), so until the cosine decay begins (any time with a constant schedule) the count is
-  planned again every ``replan_every``
-  steps (about a minute, at most a twentieth of the budget) from the speed since the last plan
-  (:func:`steps_filling`), and run.json keeps the new count.
+  beside it), so the count is planned again every ``replan_every`` steps (about a minute, at most
+  a twentieth of the budget) from the speed since the last plan (:func:`steps_filling`); where
+  the learning rate has begun to decay, the decay's start moves so that the rate goes on from
+  where it is (:func:`decay_keeping_lr`). run.json keeps the new count (and ``decay_from``), and a
+  checkpoint is written on it.
 
 Frames of reference do not apply here; times are seconds, the budget's minutes are minutes.
 """
@@ -61,20 +62,20 @@ CURVES_EVERY_S = 60.0
 #: Steps of the thrown-away copy that measures the speed for ``train.minutes`` (the first are not timed).
 SPEED_STEPS, SPEED_WARMUP = 25, 5
 #: A run by minutes plans its step count again after about this many seconds of training (at most a
-#: twentieth of its budget apart), while its learning rate still holds.
+#: twentieth of its budget apart).
 REPLAN_S = 60.0
 
 
-def lr_at(cfg, step: int, total: int) -> float:
+def lr_at(cfg, step: int, total: int, decay_from: float | None = None) -> float:
     """The learning rate of the update that follows ``step`` updates (0-based) of ``total``, from the
     config's ``train`` section: a linear warm-up over ``warmup_steps``, then ``lr``; with the cosine
-    schedule it decays from ``lr`` to ``lr_final`` between ``decay_start x total`` (or the end of
-    the warm-up) and the last step. A pure function of the step: a resumed run needs no scheduler
-    state."""
+    schedule it decays from ``lr`` to ``lr_final`` between ``decay_from`` (by default
+    :func:`decay_begins`: ``decay_start x total`` or the end of the warm-up) and the last step. A
+    pure function of the step: a resumed run needs no scheduler state."""
     t = cfg.train
     if step < t.warmup_steps:
         return t.lr * (step + 1) / t.warmup_steps
-    start = decay_begins(cfg, total)
+    start = decay_begins(cfg, total) if decay_from is None else decay_from
     if t.lr_schedule == "constant" or total - 1 <= start:
         return t.lr
     frac = min(1.0, max(0.0, (step - start) / (total - 1 - start)))
@@ -85,6 +86,19 @@ def decay_begins(cfg, total: int) -> int:
     """The step after which the cosine schedule of a run of ``total`` steps decays (see :func:`lr_at`)."""
     t = cfg.train
     return max(t.warmup_steps, int(t.decay_start * total))
+
+
+def decay_keeping_lr(cfg, step: int, total: int, decay_from: float | None, new_total: int) -> float | None:
+    """The ``decay_from`` of a run of ``total`` steps (> ``step`` + 1) whose count becomes ``new_total``
+    (> ``step`` + 1) at ``step``, such that its learning rate at ``step`` and before stays that of the old count: None
+    where the old schedule has not begun to decay at ``step`` and the new one's own start is not
+    before ``step`` (the run is then one of ``new_total`` steps from the start); else the start that
+    keeps the decay's progress at ``step`` (``step`` itself where the decay had not begun)."""
+    start = decay_begins(cfg, total) if decay_from is None else decay_from
+    if step <= start:
+        return None if decay_begins(cfg, new_total) >= step else float(step)
+    frac = (step - start) / (total - 1 - start)  # the cosine's progress at step (< 1: step < total - 1), kept
+    return (step - frac * (new_total - 1)) / (1.0 - frac)
 
 
 def steps_filling(seconds: float, step: int, pre: int | None, f1: float, per_step: tuple[float, float]
@@ -207,6 +221,7 @@ class Engine:
         self.opt = task.new_optimizer(task.model.parameters())
         self.last_val: dict | None = None
         self.elapsed_before = 0.0
+        self.decay_from: float | None = None  # a run by minutes planned again in its decay: where it begins
         compiled, why_not = resolve_compile(self.cfg.train.compile, dist.device, dist.world)
         if why_not and self.cfg.train.compile is True:
             self._warn(f"train.compile: {why_not}; training eager")
@@ -239,7 +254,7 @@ class Engine:
             first = (str(err).strip().splitlines() or [""])[0][:160]
             self._warn(f"train.compile: torch.compile failed ({type(err).__name__}: {first}); training eager")
             return self.update(net, opt, batch, step, pre, total)
-        lr = lr_at(self.cfg, step, total)
+        lr = lr_at(self.cfg, step, total, self.decay_from)
         for group in opt.param_groups:
             group["lr"] = lr
         with record_function("cslpose.optimizer"):
@@ -357,35 +372,31 @@ class Engine:
         torch.distributed.broadcast(n, 0)
         return tuple(int(v) for v in n.tolist())
 
-    def _lr_holds(self, step: int, total: int) -> bool:
-        """Whether the learning rate of ``step`` and of every step before it is the same for any
-        step count (the schedule's decay has not begun at ``step`` of ``total``)."""
-        return self.cfg.train.lr_schedule == "constant" or step <= decay_begins(self.cfg, total)
-
     def _replan(self, budget: dict, step: int, since: tuple[int, float]) -> dict | None:
         """The budget planned again at ``step`` from the speed since ``since`` (step, perf_counter
-        time; validations included), or None where the decay of the old count has begun (then the
-        count stays). Both phases are taken to train at that speed: the first measurement's ratio
-        of the two is too noisy to carry over (25 steps each; 0.57-1.11 over the twelve networks of
-        one benchmarks/many.py run, where their logged speeds differed by about 5 %). A count whose
-        decay would have begun before ``step`` grows to the smallest whose decay begins at ``step``."""
-        if not self._lr_holds(step, budget["steps"]):
+        time; validations included), or None where too few steps are left to plan. Both phases are
+        taken to train at that speed: the first measurement's ratio of the two is too noisy to carry
+        over (25 steps each; 0.57-1.11 over the twelve networks of one benchmarks/many.py run, where
+        their logged speeds differed by about 5 %). Where the learning rate would change at or before
+        ``step`` (the cosine decay of the old count has begun, or the new count's would have), the
+        budget's ``decay_from`` moves the decay's start so that the rate goes on from where it is
+        (:func:`decay_keeping_lr`)."""
+        if step + 1 >= budget["steps"]:
             return None
         now = time.perf_counter()
         pre, f1 = budget["pretrain_steps"], self.task.phase1_fraction()
         per_step = (now - since[1]) / max(1, step - since[0])
         left = self._budget_seconds() - (now - self.t_start + self.elapsed_before) - self._validation_seconds()
         total, new_pre = steps_filling(left, step, pre, f1, (per_step, per_step))
+        if total < step + 2:  # one more step: two, so that the decay can end at lr_final
+            total, new_pre = step + 2, (step + 2 if new_pre >= total else new_pre)
         total, new_pre, every = self._from_rank0(total, new_pre, self._replan_every(per_step))
-        if not self._lr_holds(step, total):
-            if self.cfg.train.decay_start <= 0:
-                return None
-            total = math.ceil(step / self.cfg.train.decay_start)
-            while not self._lr_holds(step, total):
-                total += 1
-            if step < pre:  # phase 1 keeps its share of the grown count
-                new_pre = max(step, int(round(total * f1)))
-        return {**budget, "steps": total, "pretrain_steps": new_pre, "replan_every": every, "replanned_at": step}
+        new = {k: v for k, v in budget.items() if k != "decay_from"}
+        if self.cfg.train.lr_schedule != "constant":
+            decay_from = decay_keeping_lr(self.cfg, step, budget["steps"], budget.get("decay_from"), total)
+            if decay_from is not None:
+                new["decay_from"] = round(decay_from, 3)
+        return {**new, "steps": total, "pretrain_steps": new_pre, "replan_every": every, "replanned_at": step}
 
     def _resume(self) -> tuple[int, bool]:
         """Load the checkpoint into the model and optimizer; (its step, whether training is over)."""
@@ -455,7 +466,7 @@ class Engine:
             if budget is None:
                 budget = self._budget()
                 record_budget(budget)
-            pre, total = budget["pretrain_steps"], budget["steps"]
+            pre, total, self.decay_from = budget["pretrain_steps"], budget["steps"], budget.get("decay_from")
         else:
             pre, total = task.plan(dist.world)
         if step >= total:
@@ -482,7 +493,7 @@ class Engine:
                 if phase != net_phase:
                     net, net_phase = self._wrap(phase), phase
                 losses = self.update(net, self.opt, batch, step, pre, total)
-                lr = lr_at(cfg, step, total)
+                lr = lr_at(cfg, step, total, self.decay_from)
                 step += 1
                 t2 = time.perf_counter()
                 wait_s += t1 - t0
@@ -514,11 +525,15 @@ class Engine:
                 if step == next_plan and step < total:
                     new = self._replan(budget, step, since)
                     if new is None:
-                        next_plan = 0  # the decay has begun: the count stays
+                        next_plan = 0  # the last step: nothing to plan
                     else:
-                        if (new["steps"], new["pretrain_steps"]) != (total, pre):
-                            record_budget(new)
+                        changed = (new["steps"], new["pretrain_steps"], new.get("decay_from")) != (
+                            total, pre, self.decay_from)
                         budget, pre, total, next_plan = new, new["pretrain_steps"], new["steps"], step + new["replan_every"]
+                        self.decay_from = new.get("decay_from")
+                        if changed:  # kept, and a checkpoint on it: a resume goes on with this schedule
+                            record_budget(new)
+                            self._checkpoint(step, pre, total)
                         if total > stream_end:  # the sample stream goes on where the loader stops
                             it, stream_end = itertools.chain(it, task.loader(stream_end, total, dist)), total
                     since = (step, time.perf_counter())

@@ -189,8 +189,10 @@ def test_a_run_saved_before_a_key_existed_resumes_with_its_default(tmp_path):
 
 
 def test_minutes_fix_the_step_count_and_resume_keeps_it(dataset, tmp_path):
+    # A constant learning rate: a count planned again inside a cosine decay moves the decay's start
+    # (budget.decay_from), which no run by steps has (tests/training/test_engine.py covers that).
     over = ["train.minutes=0.15", "train.pretrain=1", "train.finetune=3", "train.checkpoint_every=2",
-            "data.objects=[2]", "val.every=0", "train.lr_schedule=cosine", "train.decay_start=0.5"]
+            "data.objects=[2]", "val.every=0", "train.lr_schedule=constant"]
 
     def kill_at_3(ev):
         if ev.get("step") == 3:

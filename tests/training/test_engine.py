@@ -156,30 +156,84 @@ def test_the_count_that_fills_the_time_left_is_the_first_plan_at_the_first_speed
     assert steps_filling(1.2, 2000, 2143, f1, speeds) == (2020, 2000)
 
 
-def test_a_run_by_minutes_whose_steps_slow_down_plans_its_count_again_before_the_decay(tmp_path):
+def test_a_count_planned_again_inside_the_decay_keeps_the_learning_rate_where_it_is():
+    from types import SimpleNamespace
+
+    from cslpose_cli.training.engine import decay_keeping_lr, lr_at
+
+    cfg = SimpleNamespace(train=SimpleNamespace(lr=0.05, lr_final=0.001, warmup_steps=10, decay_start=0.5,
+                                                lr_schedule="cosine"))
+    # Before the decay, where the new count's own decay begins later: nothing to move (a run of 900 steps).
+    assert decay_keeping_lr(cfg, 300, 1000, None, 900) is None
+    # ... or already begun: the decay begins now, the rate still the full one.
+    d = decay_keeping_lr(cfg, 480, 1000, None, 700)
+    assert d == 480 and lr_at(cfg, 480, 700, d) == 0.05 and lr_at(cfg, 481, 700, d) < 0.05
+    # Inside the decay, fewer or more steps left, once or twice: the rate at the step and before it stays.
+    for old_from, new_total in ((None, 800), (None, 1500), (620.5, 720)):
+        d = decay_keeping_lr(cfg, 700, 1000, old_from, new_total)
+        assert lr_at(cfg, 700, new_total, d) == pytest.approx(lr_at(cfg, 700, 1000, old_from), rel=1e-12)
+        assert d < 700 and lr_at(cfg, new_total - 1, new_total, d) == pytest.approx(0.001)
+        assert (lr_at(cfg, 701, new_total, d) < lr_at(cfg, 701, 1000, old_from)) == (new_total < 1000)
+
+
+def _slowed_run(out, in_decay: bool, sleep: float, **opts):
+    """A run by minutes (0.05, cosine from half the count) whose steps cost ``sleep`` seconds more
+    from its first step on, or (``in_decay``) once its learning rate has begun to fall (a neighbour
+    started): (task, outcome, the budget when the steps slowed and that step, the kept one, the
+    logged lrs {update index: lr}, every tenth)."""
     import time
 
+    from cslpose_cli.training.engine import decay_begins
+
+    at_slowdown = {}
+    cfg = LineConfig(train=LineTrain(decay_start=0.5))
+
+    def slow(ev):
+        if not at_slowdown:
+            budget = json.loads((out / "run.json").read_text())["networks"][0]["budget"]
+            if not in_decay or ev["step"] > budget.get("decay_from", decay_begins(cfg, budget["steps"])) + 10:
+                at_slowdown.update(budget, step=ev["step"])
+        if at_slowdown:
+            time.sleep(sleep)
+
+    # Checkpoints and metrics lines as seldom as a real run has them: the plan's speed is the steps' own.
+    task, done = _train(out, progress=slow, minutes=0.05, lr_schedule="cosine", decay_start=0.5, lr_final=0.001,
+                        checkpoint_every=1000, log_every=10, **opts)
+    budget = json.loads((out / "run.json").read_text())["networks"][0]["budget"]
+    lrs = {m["step"] - 1: m["lr"] for m in _metrics(out) if "lr" in m}  # update index -> its lr
+    return task, done, at_slowdown, budget, lrs
+
+
+def test_a_run_by_minutes_whose_steps_slow_down_plans_its_count_again_before_the_decay(tmp_path):
     from cslpose_cli.training.engine import lr_at
 
-    first = {}
-
-    def slow(ev):  # every step after the speed measurement costs 2 ms more: a neighbour started
-        if ev["step"] == 1:
-            first.update(json.loads((tmp_path / "s" / "run.json").read_text())["networks"][0]["budget"])
-        time.sleep(0.002)
-
-    opts = {"minutes": 0.05, "lr_schedule": "cosine", "decay_start": 0.5, "lr_final": 0.001, "log_every": 1}
-    task, done = _train(tmp_path / "s", progress=slow, **opts)
-    budget = json.loads((tmp_path / "s" / "run.json").read_text())["networks"][0]["budget"]
+    task, done, first, budget, lrs = _slowed_run(tmp_path / "s", False, 0.002)
     # The first plan, from the fast first steps, was far more steps than 3 s at 2 ms a step hold.
     assert first["steps"] > 3 * budget["steps"] and budget["replanned_at"] > 0
     assert done.finished and done.step == budget["steps"]
-    lrs = [m["lr"] for m in _metrics(tmp_path / "s") if "lr" in m]
-    assert len(lrs) == budget["steps"] and lrs[0] == 0.05
-    # The learning rate held until the decay of the final count, then fell to lr_final without a jump.
-    start = int(0.5 * budget["steps"])
-    assert all(lr == 0.05 for lr in lrs[:start]) and all(a >= b for a, b in zip(lrs, lrs[1:]))
-    assert lrs[-1] == pytest.approx(lr_at(task.cfg, budget["steps"] - 1, budget["steps"])) and lrs[-1] < 0.01
+    assert max(lrs) == budget["steps"] - 1 and lrs[9] == 0.05
+    # The learning rate held, then fell to lr_final once, without a jump (a decay of many steps).
+    seq = [lrs[k] for k in sorted(lrs)]
+    assert all(a >= b and a - b < 0.02 for a, b in zip(seq, seq[1:])) and seq[-1] == pytest.approx(0.001)
+    assert seq[-1] == pytest.approx(lr_at(task.cfg, budget["steps"] - 1, budget["steps"], budget.get("decay_from")))
+
+
+def test_a_run_by_minutes_that_slows_down_inside_its_decay_moves_the_decay_and_ends_on_time(tmp_path):
+    task, done, then, budget, lrs = _slowed_run(tmp_path / "d", True, 0.01)
+    # Slowed after its count's decay had begun: planned again there, to fewer steps, and the decay's
+    # start moved later so that the rate's fall goes on from where it was, faster.
+    assert budget["steps"] < 0.8 * then["steps"] and budget["replanned_at"] > then["step"]
+    assert then.get("decay_from", 0.5 * then["steps"]) < budget["decay_from"] < budget["replanned_at"]
+    assert done.finished and max(lrs) == budget["steps"] - 1
+    # One decay from the full rate to lr_final (steeper after the plan): never up, the last step at lr_final.
+    seq = [lrs[k] for k in sorted(lrs)]
+    assert seq[0] == 0.05 and all(a >= b for a, b in zip(seq, seq[1:])) and seq[-1] == pytest.approx(0.001)
+    # The rate of each step is the kept schedule's, so a resume goes on with it (a checkpoint on the plan).
+    from cslpose_cli.training.engine import lr_at
+
+    tail = [k for k in sorted(lrs) if k >= budget["replanned_at"]]
+    assert tail and [lrs[k] for k in tail] == pytest.approx(
+        [lr_at(task.cfg, k, budget["steps"], budget["decay_from"]) for k in tail])
 
 
 def test_a_changed_config_is_refused_unless_only_resumable_keys_differ(tmp_path):
