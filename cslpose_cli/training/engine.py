@@ -89,11 +89,12 @@ def decay_begins(cfg, total: int) -> int:
 
 
 def decay_keeping_lr(cfg, step: int, total: int, decay_from: float | None, new_total: int) -> float | None:
-    """The ``decay_from`` of a run of ``total`` steps (> ``step`` + 1) whose count becomes ``new_total``
-    (> ``step`` + 1) at ``step``, such that its learning rate at ``step`` and before stays that of the old count: None
-    where the old schedule has not begun to decay at ``step`` and the new one's own start is not
-    before ``step`` (the run is then one of ``new_total`` steps from the start); else the start that
-    keeps the decay's progress at ``step`` (``step`` itself where the decay had not begun)."""
+    """The ``decay_from`` (see :func:`lr_at`) of a run of ``total`` steps whose count becomes
+    ``new_total`` at ``step`` (both > ``step`` + 1), such that its learning rate at ``step`` is that
+    of the old count: None where the old schedule has not begun to decay at ``step`` and the new
+    one's own start is not before ``step`` (the run is then one of ``new_total`` steps from the
+    start); else the start that keeps the cosine's progress at ``step`` (``step`` itself where the
+    decay had not begun). ``decay_from``: the old count's, None for its default."""
     start = decay_begins(cfg, total) if decay_from is None else decay_from
     if step <= start:
         return None if decay_begins(cfg, new_total) >= step else float(step)
