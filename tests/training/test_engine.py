@@ -218,7 +218,9 @@ def test_a_run_by_minutes_whose_steps_slow_down_plans_its_count_again_before_the
     assert seq[-1] == pytest.approx(lr_at(task.cfg, budget["steps"] - 1, budget["steps"], budget.get("decay_from")))
 
 
-def test_a_run_by_minutes_that_slows_down_inside_its_decay_moves_the_decay_and_ends_on_time(tmp_path):
+def test_a_run_by_minutes_that_slows_down_inside_its_decay_plans_fewer_steps_and_moves_the_decay(tmp_path):
+    from cslpose_cli.training.engine import lr_at
+
     task, done, then, budget, lrs = _slowed_run(tmp_path / "d", True, 0.01)
     # Slowed after its count's decay had begun: planned again there, to fewer steps, and the decay's
     # start moved later so that the rate's fall goes on from where it was, faster.
@@ -228,9 +230,7 @@ def test_a_run_by_minutes_that_slows_down_inside_its_decay_moves_the_decay_and_e
     # One decay from the full rate to lr_final (steeper after the plan): never up, the last step at lr_final.
     seq = [lrs[k] for k in sorted(lrs)]
     assert seq[0] == 0.05 and all(a >= b for a, b in zip(seq, seq[1:])) and seq[-1] == pytest.approx(0.001)
-    # The rate of each step is the kept schedule's, so a resume goes on with it (a checkpoint on the plan).
-    from cslpose_cli.training.engine import lr_at
-
+    # From the last plan on, each step's rate is that of the schedule run.json keeps (what a resume reads).
     tail = [k for k in sorted(lrs) if k >= budget["replanned_at"]]
     assert tail and [lrs[k] for k in tail] == pytest.approx(
         [lr_at(task.cfg, k, budget["steps"], budget["decay_from"]) for k in tail])
