@@ -107,8 +107,8 @@ def resolve_compile(value, device: torch.device, world: int) -> tuple[bool, str]
     CPU the compiled step measured from 8 % slower to 17 % faster than the eager one, by preset and
     phase, after 15-50 s of compiling that count against ``--minutes`` (docs/results/bench_train.json,
     "accounting"; about 86 s for a pose network's two phases on an empty inductor cache, and 1.14x
-    side by side over 2,000 steps: docs/train.md). true on a CPU needs a C++ compiler (inductor: ``CXX`` or g++); under torchrun
-    the step stays eager."""
+    side by side over 2,000 steps: docs/train.md). true on a CPU needs a C++ compiler (inductor:
+    ``CXX`` or g++); under torchrun the step stays eager."""
     if value is False or (value == "auto" and device.type != "cuda"):
         return False, ""
     if world > 1:

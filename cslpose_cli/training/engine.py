@@ -494,7 +494,7 @@ class Engine:
                 if phase != net_phase:
                     net, net_phase = self._wrap(phase), phase
                 losses = self.update(net, self.opt, batch, step, pre, total)
-                lr = lr_at(cfg, step, total, self.decay_from)
+                lr = self.opt.param_groups[0]["lr"]  # the update's, by lr_at
                 step += 1
                 t2 = time.perf_counter()
                 wait_s += t1 - t0
