@@ -56,6 +56,24 @@ def disk_full(err: OSError) -> bool:
     return err.errno in (errno.ENOSPC, errno.EDQUOT)
 
 
+def reserve(path: str | os.PathLike) -> None:
+    """Allocate the disk blocks of the whole file ``path`` now (a sparse file, e.g. a fresh
+    ``numpy.lib.format.open_memmap``), so that filling it through a memory map later cannot meet a
+    full disk: that kills the process with SIGBUS instead of raising. A full disk raises
+    :class:`WriteError` naming ``path``; a filesystem without fallocate is left as it is."""
+    try:
+        fd = os.open(path, os.O_RDWR)
+    except OSError as err:
+        raise write_error(path, err) from None
+    try:
+        os.posix_fallocate(fd, 0, os.fstat(fd).st_size)
+    except OSError as err:
+        if disk_full(err):
+            raise write_error(path, err) from None
+    finally:
+        os.close(fd)
+
+
 def _nearly_full(folder: Path, margin: int = 1 << 20) -> bool:
     try:
         st = os.statvfs(folder)

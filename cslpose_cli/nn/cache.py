@@ -21,7 +21,9 @@ image kind, crop settings, variants, seed, and the instances with the size and m
 of their image and map files (re-rendering or re-encoding makes a new cache; with ``data.negatives``
 also whose maps each negative shows). A cache is built in ``SPLIT-KEY.tmp-PID`` and renamed when
 complete, so a killed build leaves no cache that looks finished (and is removed by the next build);
-two runs building the same cache do not collide.
+two runs building the same cache do not collide. The disk space of the whole cache is reserved
+before the first crop is cut: a disk too small for it is a one-line error, and the partial build
+is removed.
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ from typing import Callable
 import numpy as np
 
 from ..errors import FormatError
-from ..fileio import write_text_atomic
+from ..fileio import reserve, write_error, write_text_atomic
 
 CACHE_SCHEMA = "cslpose.crop-cache/1"
 
@@ -131,13 +133,30 @@ def open_or_build(ds, dataset: str, split: str, root: str | Path | None = None,
     tmp = root / f"{split}-{key}.tmp-{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir()
+    try:
+        _build(ds, key, fields, tmp, progress)
+    except BaseException:  # a full disk, a bad file, ^C: nothing half-built stays behind
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    try:
+        os.replace(tmp, folder)
+    except OSError:  # another process finished the same cache first
+        shutil.rmtree(tmp, ignore_errors=True)
+    return CropCache(folder)
+
+
+def _build(ds, key: str, fields: dict, tmp: Path, progress: Callable[[int, int], None] | None) -> None:
+    """Cut every variant of every instance of ``ds`` into the arrays and meta.json in ``tmp``."""
     V, N = ds.variants, len(ds.instances) * ds.variants
     first = ds.raw_variants(0)[0]
     arrays = {}
     for name, value in first.items():
-        value = np.asarray(value)
-        arrays[name] = np.lib.format.open_memmap(tmp / f"{name}.npy", mode="w+", dtype=value.dtype,
-                                                 shape=(N, *value.shape))
+        value, path = np.asarray(value), tmp / f"{name}.npy"
+        try:
+            arrays[name] = np.lib.format.open_memmap(path, mode="w+", dtype=value.dtype, shape=(N, *value.shape))
+        except OSError as err:
+            raise write_error(path, err) from None
+        reserve(path)  # a disk too small fails here, in one line, not later with SIGBUS
     for idx in range(len(ds.instances)):
         for v, raw in enumerate(ds.raw_variants(idx)):
             for name, a in arrays.items():
@@ -150,11 +169,6 @@ def open_or_build(ds, dataset: str, split: str, root: str | Path | None = None,
         a.flush()
     del arrays
     write_text_atomic(tmp / "meta.json", json.dumps(meta))
-    try:
-        os.replace(tmp, folder)
-    except OSError:  # another process finished the same cache first
-        shutil.rmtree(tmp, ignore_errors=True)
-    return CropCache(folder)
 
 
 def _alive(pid: str) -> bool:

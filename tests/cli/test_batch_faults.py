@@ -21,6 +21,7 @@ from cslpose_cli.demo import SHIPPED_RUN
 from cslpose_cli.detections import gt_detections
 from cslpose_cli.errors import BusyError, FormatError, WriteError
 from cslpose_cli.fileio import append_record, atomic_path, output_lock
+from conftest import REPO
 
 ENV = dict(os.environ, COLUMNS="200", NO_COLOR="1")
 CSLPOSE = [sys.executable, "-m", "cslpose_cli"]
@@ -255,6 +256,27 @@ def test_encode_on_a_full_disk_stops_in_one_line_and_resumes(rendered8, tmp_path
 
     for p in (tmp_path / "after").glob("train_synth/*/csl/*.npz"):
         read_encoded(p)  # every map whole
+
+
+def test_a_crop_cache_bigger_than_the_disk_stops_in_one_line_and_leaves_nothing(rendered8, tmp_path):
+    # 8 images x 3 parts x 8 variants of a 64 px crop and its maps: about 8 MB, on a 2 MB disk. Its
+    # files are memory-mapped, so an unreserved (sparse) cache would die of SIGBUS while being cut.
+    sets = ["train.unit=steps", "train.pretrain=2", "train.finetune=2", "train.batch_size=2", "train.threads=1",
+            "data.workers=0", "data.cache=true", "data.crop_variants=8", "val.every=0", "train.init=scratch"]
+    cmd = " ".join(f"'{a}'" for a in [*CSLPOSE, "train", REPO / "configs" / "cpu.yaml", "--out", tmp_path / "run",
+                                       "--dataset", rendered8, *(x for s in sets for x in ("--set", s))])
+    proc = _small_filesystem(tmp_path, f"""
+        {cmd} --set "data.cache_dir=$MNT/cache" > first.out 2> first.err; echo $? > first.rc
+        find "$MNT" -mindepth 1 > leftovers.txt
+    """)
+    assert proc.returncode == 0, proc.stderr
+    _one_line_error(_outcome(tmp_path, "first"), "no space left on device while writing", "/cache/train_synth-",
+                    ".npy")
+    # One network per part: the caches that fitted are whole (and reused by the rerun), the one that did
+    # not is gone.
+    left = [Path(p) for p in (tmp_path / "leftovers.txt").read_text().splitlines()]
+    caches = [p for p in left if p.parent.name == "cache"]
+    assert caches and all(".tmp-" not in p.name and p / "meta.json" in left for p in caches), left
 
 
 # ------------------------------------------------------------------------------------------------
