@@ -28,8 +28,8 @@ class Cell(NamedTuple):
 #: docs/results/many.json, rows with input "rgbd" (add a cell here when the benchmark measures one;
 #: a test keeps the two equal). The minutes are those of the machine that measured the cell (steps
 #: summed over the per-object networks): 6 parts in 30 minutes on an fp32 CPU (11,822 steps), in 60
-#: and 120 on a CPU with native bf16 (48,329 and 86,088), 12 parts on CPUs with native bf16 (19,794 steps in 30
-#: minutes, 42,396 in 60, 141,601 in 120 in a faster session).
+#: and 120 on a CPU with native bf16 (48,329 and 86,088), 12 parts on CPUs with native bf16 (19,794
+#: steps in 30 minutes, 42,396 in 60, 141,601 in 120 in a faster session).
 MEASURED = (
     Cell(6, 30, 0.2711, 0.1911),
     Cell(6, 60, 0.4234, 0.3655),

@@ -259,8 +259,9 @@ def test_encode_on_a_full_disk_stops_in_one_line_and_resumes(rendered8, tmp_path
 
 
 def test_a_crop_cache_bigger_than_the_disk_stops_in_one_line_and_leaves_nothing(rendered8, tmp_path):
-    # 8 images x 3 parts x 8 variants of a 64 px crop and its maps: about 8 MB, on a 2 MB disk. Its
-    # files are memory-mapped, so an unreserved (sparse) cache would die of SIGBUS while being cut.
+    # 8 variants of a 64 px crop and its maps for every instance of 8 images: one cache per part's
+    # network, more in all than the 2 MB disk holds. Its files are memory-mapped, so an unreserved
+    # (sparse) cache dies of SIGBUS while being cut (exit 135).
     sets = ["train.unit=steps", "train.pretrain=2", "train.finetune=2", "train.batch_size=2", "train.threads=1",
             "data.workers=0", "data.cache=true", "data.crop_variants=8", "val.every=0", "train.init=scratch"]
     cmd = " ".join(f"'{a}'" for a in [*CSLPOSE, "train", REPO / "configs" / "cpu.yaml", "--out", tmp_path / "run",
