@@ -15,7 +15,8 @@ import torch
 
 from cslpose_cli.config import ScheduleConfig, ValSchedule
 from cslpose_cli.training.dist import Dist
-from cslpose_cli.training.engine import Engine, StopTraining, Task
+from cslpose_cli.training.engine import (Engine, StopTraining, Task, decay_begins, decay_keeping_lr, lr_at,
+                                         steps_filling)
 from cslpose_cli.training.run_folder import RESUMABLE_CHANGES, RunFolder
 
 TRUE_W = torch.tensor([[1.5], [-2.0], [0.5]])
@@ -141,8 +142,6 @@ def test_a_run_by_minutes_fixes_its_step_count_once(tmp_path):
 
 
 def test_the_count_that_fills_the_time_left_is_the_first_plan_at_the_first_speeds():
-    from cslpose_cli.training.engine import steps_filling
-
     speeds, f1 = (0.05, 0.06), 0.4  # phase 2 slower, as the pose networks' (more heads)
     total, pre = steps_filling(300.0, 0, None, f1, speeds)
     assert (total, pre) == (5357, 2143)  # 300 s / (0.4 x 0.05 + 0.6 x 0.06) s
@@ -158,8 +157,6 @@ def test_the_count_that_fills_the_time_left_is_the_first_plan_at_the_first_speed
 
 def test_a_count_planned_again_inside_the_decay_keeps_the_learning_rate_where_it_is():
     from types import SimpleNamespace
-
-    from cslpose_cli.training.engine import decay_keeping_lr, lr_at
 
     cfg = SimpleNamespace(train=SimpleNamespace(lr=0.05, lr_final=0.001, warmup_steps=10, decay_start=0.5,
                                                 lr_schedule="cosine"))
@@ -183,8 +180,6 @@ def _slowed_run(out, in_decay: bool, sleep: float, **opts):
     logged lrs {update index: lr}, every tenth)."""
     import time
 
-    from cslpose_cli.training.engine import decay_begins
-
     at_slowdown = {}
     cfg = LineConfig(train=LineTrain(decay_start=0.5))
 
@@ -205,8 +200,6 @@ def _slowed_run(out, in_decay: bool, sleep: float, **opts):
 
 
 def test_a_run_by_minutes_whose_steps_slow_down_plans_its_count_again_before_the_decay(tmp_path):
-    from cslpose_cli.training.engine import lr_at
-
     task, done, first, budget, lrs = _slowed_run(tmp_path / "s", False, 0.002)
     # The first plan, from the fast first steps, was far more steps than 3 s at 2 ms a step hold.
     assert first["steps"] > 3 * budget["steps"] and budget["replanned_at"] > 0
@@ -219,8 +212,6 @@ def test_a_run_by_minutes_whose_steps_slow_down_plans_its_count_again_before_the
 
 
 def test_a_run_by_minutes_that_slows_down_inside_its_decay_plans_fewer_steps_and_moves_the_decay(tmp_path):
-    from cslpose_cli.training.engine import lr_at
-
     task, done, then, budget, lrs = _slowed_run(tmp_path / "d", True, 0.01)
     # Slowed after its count's decay had begun: planned again there, to fewer steps, and the decay's
     # start moved later so that the rate's fall goes on from where it was, faster.
