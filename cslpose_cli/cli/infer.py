@@ -64,8 +64,9 @@ def infer_cmd(
     seg_threshold: float = typer.Option(0.75, "--seg-threshold", min=0.0, max=1.0,
                                         help="Segmentation probability for a pixel to count."),
     score_mode: str = typer.Option("auto", "--score", help="auto: the detection score times the verified pose's "
-                                   "agreement with the image (the detection score alone with --hypotheses 1); "
-                                   "det: the detection score; det*conf: times the RANSAC inlier fraction."),
+                                   "agreement with the image (the detection score alone with --hypotheses 1; with "
+                                   "--categories pose: the category's probability); det: the detection score; det*conf: times the RANSAC inlier "
+                                   "fraction."),
     no_uncertainty: bool = typer.Option(False, "--no-uncertainty", help="Unweighted refinement (ignore Omega)."),
     det_masks: bool = typer.Option(False, "--det-masks/--no-det-masks", help="Keep only pixels inside a "
                                    "detection's COCO RLE segmentation, where it has one (off: the network's own "
@@ -76,8 +77,9 @@ def infer_cmd(
                                 "or depth cannot be used, instead of skipping it."),
     categories: str = typer.Option("detector", "--categories", help="detector: each detection keeps its category. "
                                    "pose: the boxes are merged across categories, and each takes the category (of "
-                                   "the --candidates the detector gave it) whose pose network's verified pose agrees "
-                                   "best with the image (for networks trained with data.negatives; docs/infer.md): "
+                                   "the --candidates the detector gave it) that is most probable by what its pose "
+                                   "network found: the verified pose's agreement with the image, the pixels it "
+                                   "segmented, the inliers of PnP (and ICP), the detection score (docs/infer.md): "
                                    "one estimate per box. pose-all: as pose, and each box's other candidates with a "
                                    "pose follow its choice at their lower scores (for BOP scoring, which takes the "
                                    "best-scored estimates of each object in an image)."),

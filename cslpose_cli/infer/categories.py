@@ -5,15 +5,18 @@ A detector of grey, textureless parts finds the boxes well but often names the w
 class-agnostic, the best-scoring box of each group of boxes that overlap by IoU >= ``iou``), and
 each merged box keeps the few categories the detector gave its group, best first. ``infer`` runs
 every candidate's pose network on the box's crop and verifies each pose against the image
-(:func:`geometry.refine.agreement`); :func:`choose` keeps the candidate whose verified pose agrees
-best, and that candidate's category, pose and score become the box's estimate. A network trained
-with ``data.negatives`` leaves another part unsegmented, so its pose of a wrong part fails or
-agrees poorly.
+(:func:`geometry.refine.agreement`); :func:`category_probabilities` turns what each network found
+into the probability that the box is its part, and :func:`choose` keeps the most probable
+candidate, whose category, pose and probability become the box's estimate. A network trained with
+``data.negatives`` leaves another part unsegmented, so its pose of a wrong part fails, covers few
+pixels or agrees poorly.
 """
 
 from __future__ import annotations
 
 from dataclasses import replace
+
+import numpy as np
 
 from .. import bop
 
@@ -71,17 +74,49 @@ def candidate_detections(det: bop.Detection, candidates: list[tuple[int, float]]
     return [replace(det, obj_id=obj_id, score=score) for obj_id, score in candidates]
 
 
-def choose(options: list[tuple[bop.Detection, object]]) -> int:
-    """Index of the candidate to keep among (detection, :class:`decode.Decoded` or None): the
-    highest detection score times the verified pose's agreement (1 when unverified), the
-    detector's order on ties; -1 when no candidate has a pose."""
-    best, best_key = -1, float("-inf")
-    for i, (det, dec) in enumerate(options):
+#: The category model: the probability that a candidate is its box's part, a logistic function
+#: (bias, weights) of what the candidate's pose network found there. Features: the log of the
+#: detection score, the verified pose's agreement (1 when unverified), the network's valid pixels
+#: over the most any candidate of the box had, and an inlier fraction: ICP's with ICP ("icp",
+#: depth), else PnP's ("image"). Fitted on held-out splits of the built-in parts and of six random
+#: ones (docs/results/detect.md, "A category model").
+CATEGORY_MODEL = {
+    "image": (-3.318, 3.157, 0.458, 3.287, 3.115),
+    "icp": (-5.678, 2.425, 1.458, 1.959, 5.363),
+}
+
+
+def category_features(options: list[tuple[bop.Detection, object]], icp: bool) -> list[list[float] | None]:
+    """The features of :data:`CATEGORY_MODEL` per candidate among (detection, :class:`decode.Decoded`
+    or None); None for a candidate without a pose. icp: the poses were refined by ICP (a pose whose
+    ICP did not run has an ICP inlier fraction of 0)."""
+    most = max((dec.n_points for _, dec in options if dec is not None), default=1) or 1
+    out: list[list[float] | None] = []
+    for det, dec in options:
         if dec is None:
+            out.append(None)
             continue
-        key = det.score * (dec.agreement if dec.agreement is not None else 1.0)
-        if key > best_key:
-            best, best_key = i, key
+        inliers = dec.refine.get("inlier_fraction", 0.0) if icp else dec.n_inliers / max(dec.n_points, 1)
+        out.append([float(np.log(max(det.score, 1e-4))), 1.0 if dec.agreement is None else float(dec.agreement),
+                    dec.n_points / most, float(inliers)])
+    return out
+
+
+def category_probabilities(options: list[tuple[bop.Detection, object]], icp: bool) -> list[float | None]:
+    """:data:`CATEGORY_MODEL`'s probability per candidate (None without a pose); icp as
+    :func:`category_features`."""
+    w = np.asarray(CATEGORY_MODEL["icp" if icp else "image"])
+    return [None if f is None else float(1.0 / (1.0 + np.exp(-(w[0] + np.dot(w[1:], f)))))
+            for f in category_features(options, icp)]
+
+
+def choose(probabilities: list[float | None]) -> int:
+    """Index of the candidate to keep: the highest probability (:func:`category_probabilities`),
+    the detector's order on ties; -1 when no candidate has a pose."""
+    best, best_p = -1, float("-inf")
+    for i, p in enumerate(probabilities):
+        if p is not None and p > best_p:
+            best, best_p = i, p
     return best
 
 
@@ -89,7 +124,7 @@ def detections_by_pose(detections: list[bop.Detection], estimates: list[dict]) -
     """``cslpose detect --pose-model``: the merged boxes as detections, from the estimates of an
     ``infer --categories pose`` run on ``detections`` (poses.json dicts). Each estimate's box (its
     ``det_index``) is written once per candidate category with a verified pose, scored by that
-    category's detection score x its agreement / the best agreement of the box: the chosen
+    category's probability (:func:`category_probabilities`): the chosen
     category leads, and the others stay behind it (COCO AP counts a box in every category it is
     written with, so a second candidate keeps a box whose first choice was wrong). A box without
     candidates keeps its estimate's category and score; a box for which no candidate gave a pose
@@ -97,12 +132,12 @@ def detections_by_pose(detections: list[bop.Detection], estimates: list[dict]) -
     out = []
     for e in estimates:
         det = replace(detections[e["det_index"]], time=float(e["time"]))
-        cands = [(o, s, a) for o, s, a in e["category"]["candidates"] if a is not None] if "category" in e else []
-        best = max((a for _, _, a in cands), default=0.0)
-        if not cands or best <= 0:
+        cat = e.get("category")
+        if not cat:
             out.append(replace(det, obj_id=int(e["obj_id"]), score=float(e["score"])))
             continue
-        out.extend(replace(det, obj_id=int(o), score=float(s) * a / best) for o, s, a in cands)
+        out.extend(replace(det, obj_id=int(o), score=p)
+                   for (o, _, _), p in zip(cat["candidates"], cat["probabilities"]) if p is not None)
     return sorted(out, key=lambda d: (d.scene_id, d.im_id, -d.score))
 
 

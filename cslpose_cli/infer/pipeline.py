@@ -15,7 +15,7 @@ from .. import bop, maps
 from ..errors import FormatError, GeometryError
 from ..geometry.camera import pixel_grid
 from ..geometry.refine import SurfaceCloud
-from .categories import candidate_detections, choose
+from .categories import candidate_detections, category_probabilities, choose
 from .decode import InferConfig, decode_instance, sample_depth, sample_mask
 from .jobs import ImageJob, SplitCameras, check_detection, detector_time, find_map_files, read_job_images, shard_keys
 from .predictor import NetworkPredictor, crop_detection
@@ -42,6 +42,7 @@ def infer_image(job: ImageJob, predictor: NetworkPredictor, cfg: InferConfig, *,
     estimates, skips = [], []
     usable = []
     candidates = job.candidates or {}
+    icp = depth is not None and cfg.refine == "icp"  # which category model (categories.CATEGORY_MODEL)
     for k, det in job.detections:
         reason = check_detection(det, W, H)
         if reason is None and det.obj_id not in predictor.obj_ids and not candidates.get(k):
@@ -76,7 +77,10 @@ def infer_image(job: ImageJob, predictor: NetworkPredictor, cfg: InferConfig, *,
                 if not isinstance(dec, str):
                     for stage, v in dec.timings.items():
                         tm[stage] = tm.get(stage, 0.0) + v
-            best = choose([(c, None if isinstance(dec, str) else dec) for c, dec, _ in options])
+            found = [(c, None if isinstance(dec, str) else dec) for c, dec, _ in options]
+            probs = category_probabilities(found, icp) if k in candidates else [
+                None if dec is None else 1.0 for _, dec in found]
+            best = choose(probs)
             cand, dec, out = options[max(best, 0)]
             if save_maps is not None:  # the chosen candidate's maps (the first's when none has a pose)
                 save_maps(k, replace(det, obj_id=cand.obj_id), out, crops[j][1])
@@ -86,14 +90,19 @@ def infer_image(job: ImageJob, predictor: NetworkPredictor, cfg: InferConfig, *,
             est = make_estimate(job.scene_id, job.im_id, cand.obj_id, k, cand.score, dec, cfg, tm)
             estimates.append(est)
             if k in candidates:
-                est.category = {"detector": det.obj_id, "candidates": [
-                    [c.obj_id, round(c.score, 4), None if isinstance(d, str) or d.agreement is None else
-                     round(d.agreement, 4)] for c, d, _ in options]}
-                if cfg.all_candidates:  # the others behind the choice (their score x agreement is lower)
-                    for c, d, _ in options:
-                        if c is not cand and not isinstance(d, str):
+                category = {"detector": det.obj_id, "candidates": [
+                    [c.obj_id, round(c.score, 4), None if d is None or d.agreement is None else round(d.agreement, 4)]
+                    for c, d in found], "probabilities": [None if p is None else round(p, 4) for p in probs]}
+                est.category = category
+                if cfg.score_mode == "auto":
+                    est.score = probs[best]
+                if cfg.all_candidates:  # the others behind the choice (their probability is lower)
+                    for (c, d), p in zip(found, probs):
+                        if c is not cand and d is not None:
                             other = make_estimate(job.scene_id, job.im_id, c.obj_id, k, c.score, d, cfg, {})
-                            other.category = est.category
+                            other.category = category
+                            if cfg.score_mode == "auto":
+                                other.score = p
                             estimates.append(other)
     elapsed = time.perf_counter() - t_start
     total = elapsed + detector_time(job.detections)

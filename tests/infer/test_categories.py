@@ -1,15 +1,19 @@
 """Category by the pose networks (``infer --categories pose``): boxes merged across categories, each
-box taking the candidate whose pose network's verified pose agrees best with the image."""
+box taking the candidate that the category model finds most probable from what its pose network
+found (the verified pose's agreement, the pixels segmented, the inliers, the detection score)."""
 
 from __future__ import annotations
 
 import importlib.util
 import json
+from dataclasses import replace
 
+import numpy as np
 import pytest
 
 from cslpose_cli import bop
-from cslpose_cli.infer.categories import box_iou, merge_categories
+from cslpose_cli.infer.categories import box_iou, category_probabilities, choose, merge_categories
+from cslpose_cli.infer.decode import Decoded
 from conftest import REPO, run_cli
 
 SHIPPED = REPO / "cslpose_cli" / "data" / "demo-run"
@@ -41,6 +45,33 @@ def test_boxes_merge_across_categories_with_their_best_candidates():
     assert [k for k, _ in boxes] == [0, 1] and cands == {1: [(1, 0.5)]}
 
 
+def _found(n_points, n_inliers, agreement, icp_inliers=None):
+    refine = {} if icp_inliers is None else {"method": "icp", "inlier_fraction": icp_inliers}
+    return Decoded(np.eye(3), np.zeros(3), np.eye(6), n_points, n_inliers, agreement, {}, refine)
+
+
+def test_the_category_model_weighs_what_each_network_found():
+    """The detector's favourite loses to a candidate whose network segmented the whole part and
+    whose pose agrees; every feature counts in its direction; a candidate without a pose has none."""
+    det = _det(0, 1, 0.6, (10, 10, 50, 50))
+    for icp in (False, True):
+        ici = (lambda f: f) if icp else (lambda f: None)
+        wrong = (det, _found(300, 120, 0.35, ici(0.3)))
+        right = (replace(det, obj_id=2, score=0.45), _found(800, 600, 0.7, ici(0.8)))
+        p = category_probabilities([wrong, right, (replace(det, obj_id=3), None)], icp)
+        assert p[2] is None and 0 < p[0] < p[1] < 1 and choose(p) == 1
+        base = category_probabilities([right, wrong], icp)[0]
+        def p_right(score=0.45, agreement=0.7, icp_inliers=0.8, other_points=300):
+            return category_probabilities([(replace(det, obj_id=2, score=score),
+                                            _found(800, 600, agreement, ici(icp_inliers))),
+                                           (det, _found(other_points, 120, 0.35, ici(0.3)))], icp)[0]
+        assert p_right(score=0.6) > base and p_right(agreement=0.8) > base
+        assert p_right(other_points=1600) < base  # fewer pixels than another candidate's
+        if icp:
+            assert p_right(icp_inliers=0.9) > base
+    assert choose([None, None]) == -1 and choose([0.5, 0.5]) == 0
+
+
 @pytest.fixture(scope="module")
 def uncluttered(tmp_path_factory):
     """7 images of 400 x 300, one built-in part each, rendered by the real commands."""
@@ -68,8 +99,9 @@ def test_pose_networks_correct_a_wrong_category(uncluttered, tmp_path, cli):
     assert [(e["im_id"], e["obj_id"]) for e in poses] == [(0, 1), (6, 2)]
     for e in poses:
         (wrong, s_wrong, a_wrong), (right, s_right, a_right) = e["category"]["candidates"]
+        p_wrong, p_right = e["category"]["probabilities"]
         assert e["category"]["detector"] == wrong != right == e["obj_id"] and s_wrong > s_right
-        assert a_right > a_wrong and abs(e["score"] - s_right * a_right) < 1e-3
+        assert a_right > a_wrong and p_right > p_wrong and abs(e["score"] - p_right) < 1e-3
     rows = (tmp_path / "pose" / "t_data-test.csv").read_text().splitlines()
     assert len(rows) == 3
     # pose-all: each box's other candidate follows its choice, at its own lower score x agreement.
@@ -77,9 +109,10 @@ def test_pose_networks_correct_a_wrong_category(uncluttered, tmp_path, cli):
     every = json.loads((tmp_path / "all" / "t_data-test.poses.json").read_text())["estimates"]
     assert [(e["im_id"], e["obj_id"]) for e in every[::2]] == [(e["im_id"], e["obj_id"]) for e in poses]
     for chosen, other in zip(every[::2], every[1::2]):
-        (wrong, s_wrong, a_wrong), _ = chosen["category"]["candidates"]
+        (wrong, _, _), _ = chosen["category"]["candidates"]
+        p_wrong, _ = chosen["category"]["probabilities"]
         assert other["det_index"] == chosen["det_index"] and other["obj_id"] == wrong
-        assert abs(other["score"] - s_wrong * a_wrong) < 1e-3 and other["score"] < chosen["score"]
+        assert abs(other["score"] - p_wrong) < 1e-3 and other["score"] < chosen["score"]
     if importlib.util.find_spec("onnxruntime") is not None:  # the exported networks choose alike
         cli("export", SHIPPED, "--onnx", tmp_path / "onnx", check=True)
         assert common[-4:-2] == ("--model", SHIPPED)
@@ -122,9 +155,9 @@ def test_detect_with_pose_model_scores_the_candidates(uncluttered, tmp_path, cli
     for e in chosen:
         b = plain[e["det_index"]]
         top = max(boxes[(b.im_id, b.bbox)], key=lambda d: d.score)
-        cands = [(o, s, a) for o, s, a in e["category"]["candidates"] if a is not None]
-        s_c, a_c = next((s, a) for o, s, a in cands if o == e["obj_id"])
-        assert top.obj_id == e["obj_id"] and abs(top.score - s_c * a_c / max(a for _, _, a in cands)) < 1e-3
+        cat = e["category"]
+        p_c = next(p for (o, _, _), p in zip(cat["candidates"], cat["probabilities"]) if o == e["obj_id"])
+        assert top.obj_id == e["obj_id"] and abs(top.score - p_c) < 1e-3 and abs(e["score"] - top.score) < 1e-3
     res = cli("eval", "--detections", tmp_path / "pose.json", "--dataset", uncluttered, "--split", "test",
               "--out", tmp_path / "ev", check=True)
     assert res.returncode == 0
