@@ -1,0 +1,174 @@
+"""Fit the category model of ``infer --categories pose`` (``CATEGORY_MODEL`` in
+cslpose_cli/infer/categories.py) on held-out images, and say what it changes there.
+
+    .venv/bin/python benchmarks/category_model.py [--work DIR] [--random-data DIR] [--threads 1]
+
+Two part sets, each with its own detector and pose run, on a split their training never used:
+
+- built-in: the shipped detector and pose networks on ``bench-detect`` (benchmarks/detect.py's data),
+  a ``val_det`` split of 200 images (render-gt --seed 3000; its test split has seed 2000);
+- random: benchmarks/detect.py ``--random-parts 6:4242``'s detector and pose run (run that first) on
+  their ``val_synth`` split (200 images, seed 500: the pose runs' validation images, never trained on).
+
+For each: ``cslpose detect`` (score threshold 0.05, as ``detect --pose-model`` uses it), then ``cslpose
+infer --categories pose-all`` with and without depth, so that every candidate's estimate is written
+(files under --work; a finished step is skipped). The candidates of each merged box whose box
+overlaps a GT box by IoU >= 0.5 are labelled right or wrong by that GT box's category, their
+features computed by the package's own ``category_features``, and a logistic regression (L2 0.01)
+is fitted per model ("image", "icp") on both sets together. Printed, and written to
+docs/results/category_model.json: the weights, and per set and model the share of boxes whose right
+category (among the candidates with a pose) is chosen, and the COCO AP50 / AP of the boxes written
+as ``detect --pose-model`` writes them, before (detection score x agreement / the box's best
+agreement, the rule until 2026-12-24) and with the fitted model. The test splits' figures come from
+benchmarks/detect.py with the weights in the package.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections import defaultdict
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+from scipy.optimize import minimize
+
+from toolbox import ROOT, RESULTS, cslpose, machine
+
+from cslpose_cli import bop
+from cslpose_cli.evaluation.detection import coco_ap, gt_coco
+from cslpose_cli.infer.categories import box_iou, category_features
+from cslpose_cli.infer.decode import Decoded
+
+SHIPPED_DETECTOR = ROOT / "cslpose_cli" / "data" / "demo-detector"
+SHIPPED_RUN = ROOT / "cslpose_cli" / "data" / "demo-run"
+
+
+def part_sets(work: Path, random: Path) -> list[dict]:
+    return [
+        {"name": "built-in", "data": ROOT / "bench-detect", "split": "val_det", "detector": SHIPPED_DETECTOR,
+         "pose": SHIPPED_RUN, "render": ["--seed", 3000, "--distance", "450-850"], "work": work / "built-in"},
+        {"name": "random 6:4242", "data": random, "split": "val_synth", "detector": random / "runs" / "detector",
+         "pose": random / "runs" / "pose", "render": None, "work": work / "random6-4242"},
+    ]
+
+
+def run_set(s: dict, threads: int) -> dict[str, Path]:
+    """The detections and the two pose-all runs of one set (skipped when their files exist)."""
+    data, split, work = s["data"], s["split"], s["work"]
+    work.mkdir(parents=True, exist_ok=True)
+    if not (data / split / "000000" / "scene_gt_info.json").is_file():
+        if s["render"] is None:
+            raise SystemExit(f"{data}/{split} is missing: run benchmarks/detect.py --random-parts 6:4242 first")
+        cslpose("render-gt", data / "models", "--out", data, "--split", split, "-n", 200, "--size", "400x300",
+                *s["render"], "-j", 1)
+    dets = work / "dets.json"
+    if not dets.is_file():
+        cslpose("detect", "--model", s["detector"], "--dataset", data, "--split", split, "--out", dets,
+                "--threads", threads)
+    poses = {}
+    for model, depth in (("icp", ["--use-depth"]), ("image", [])):
+        out = work / model
+        found = sorted(out.glob("*.poses.json")) if out.is_dir() else []
+        if not found:
+            cslpose("infer", "--dataset", data, "--split", split, "--model", s["pose"], "--detections", dets,
+                    "--categories", "pose-all", *depth, "--models", data / "models", "--threads", threads,
+                    "--name", model, "--out", out)
+            found = sorted(out.glob("*.poses.json"))
+        poses[model] = found[0]
+    return {"dets": dets, **poses}
+
+
+def candidates(s: dict, dets_path: Path, poses_path: Path, icp: bool) -> list[dict]:
+    """Per merged box with candidates: {box, rows: [(obj_id, detection score, agreement, features)],
+    truth: the GT category of the box it overlaps most at IoU >= 0.5, or 0}."""
+    dets = bop.read_detections(dets_path)
+    estimates = json.loads(poses_path.read_text())["estimates"]
+    gt = gt_coco(s["data"], s["split"])
+    by_image = defaultdict(list)
+    for a in gt["annotations"]:
+        if not a["iscrowd"]:
+            by_image[a["image_id"]].append(a)
+    boxes: dict[int, dict] = {}
+    for e in estimates:
+        if "category" in e:
+            boxes.setdefault(e["det_index"], {"cands": e["category"]["candidates"], "found": {}})["found"][
+                e["obj_id"]] = Decoded(None, None, None, e["n_points"], e["n_inliers"], None, {}, e.get("refine", {}))
+    out = []
+    for k, b in boxes.items():
+        det = dets[k]
+        options = []
+        for o, score, agreement in b["cands"]:
+            dec = b["found"].get(o)
+            options.append((replace(det, obj_id=o, score=score),
+                            None if dec is None else replace(dec, agreement=agreement)))
+        feats = category_features(options, icp)
+        ious = [(box_iou(a["bbox"], det.bbox), a["category_id"]) for a in
+                by_image[det.scene_id * 1_000_000 + det.im_id]]
+        best = max(ious, default=(0.0, 0))
+        out.append({"box": k, "truth": best[1] if best[0] >= 0.5 else 0,
+                    "rows": [(c.obj_id, c.score, 0.0 if d is None else d.agreement, f)
+                             for (c, d), f in zip(options, feats) if f is not None]})
+    return out
+
+
+def fit(boxes: list[dict]) -> np.ndarray:
+    """Logistic regression (bias, weights) of "this candidate is the box's part" on the boxes with a truth."""
+    X = np.array([f for b in boxes if b["truth"] for _, _, _, f in b["rows"]])
+    y = np.array([o == b["truth"] for b in boxes if b["truth"] for o, _, _, _ in b["rows"]], dtype=float)
+
+    def loss(w):
+        z = X @ w[1:] + w[0]
+        return np.sum(np.logaddexp(0.0, z) - y * z) + 1e-2 * np.sum(w[1:] ** 2)
+    return minimize(loss, np.zeros(X.shape[1] + 1), method="L-BFGS-B").x
+
+
+def evaluate(s: dict, boxes: list[dict], dets_path: Path, w: np.ndarray) -> dict:
+    """Choice accuracy and AP50 / AP before (score x agreement) and with the model's probabilities."""
+    dets = bop.read_detections(dets_path)
+    gt = gt_coco(s["data"], s["split"], images={(d.scene_id, d.im_id) for d in dets})
+    before, after, right_before, right_after, n = [], [], 0, 0, 0
+    for b in boxes:
+        det = dets[b["box"]]
+        if not b["rows"]:
+            continue
+        p = [1.0 / (1.0 + np.exp(-(w[0] + np.dot(w[1:], f)))) for _, _, _, f in b["rows"]]
+        best_a = max(a for _, _, a, _ in b["rows"]) or 1.0
+        for (o, score, a, _), pi in zip(b["rows"], p):
+            before.append(replace(det, obj_id=o, score=score * a / best_a))
+            after.append(replace(det, obj_id=o, score=pi))
+        if b["truth"] in [o for o, _, _, _ in b["rows"]]:
+            n += 1
+            right_before += max(b["rows"], key=lambda r: r[1] * r[2])[0] == b["truth"]
+            right_after += b["rows"][int(np.argmax(p))][0] == b["truth"]
+    ap_b, ap_a = coco_ap(gt, before), coco_ap(gt, after)
+    return {"boxes": n, "right_before": round(right_before / n, 3), "right_after": round(right_after / n, 3),
+            "AP50_before": round(ap_b["AP50"], 4), "AP50_after": round(ap_a["AP50"], 4),
+            "AP_before": round(ap_b["AP"], 4), "AP_after": round(ap_a["AP"], 4)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--work", type=Path, default=ROOT / "bench-category-model", help="the runs' files")
+    ap.add_argument("--random-data", type=Path, default=ROOT / "bench-detect-random6-4242",
+                    help="benchmarks/detect.py --random-parts 6:4242's --data")
+    ap.add_argument("--threads", type=int, default=1)
+    a = ap.parse_args()
+    sets = part_sets(a.work, a.random_data)
+    files = [run_set(s, a.threads) for s in sets]
+    report = {"machine": machine(), "command": "python benchmarks/category_model.py", "models": {}}
+    for model, icp in (("image", False), ("icp", True)):
+        boxes = [candidates(s, f["dets"], f[model], icp) for s, f in zip(sets, files)]
+        w = fit([b for bs in boxes for b in bs])
+        rows = {s["name"]: evaluate(s, bs, f["dets"], w) for s, bs, f in zip(sets, boxes, files)}
+        report["models"][model] = {"weights": [round(float(x), 3) for x in w], "sets": rows}
+        print(model, "weights", report["models"][model]["weights"])
+        for name, r in rows.items():
+            print(f"  {name}: right category {r['right_before']} -> {r['right_after']} of {r['boxes']} boxes, "
+                  f"AP50 {r['AP50_before']} -> {r['AP50_after']}, AP {r['AP_before']} -> {r['AP_after']}")
+    (RESULTS / "category_model.json").write_text(json.dumps(report, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()
