@@ -65,8 +65,8 @@ def infer_cmd(
                                         help="Segmentation probability for a pixel to count."),
     score_mode: str = typer.Option("auto", "--score", help="auto: the detection score times the verified pose's "
                                    "agreement with the image (the detection score alone with --hypotheses 1; with "
-                                   "--categories pose: the category's probability); det: the detection score; det*conf: times the RANSAC inlier "
-                                   "fraction."),
+                                   "--categories pose: the category's probability); det: the detection score; "
+                                   "det*conf: times the RANSAC inlier fraction."),
     no_uncertainty: bool = typer.Option(False, "--no-uncertainty", help="Unweighted refinement (ignore Omega)."),
     det_masks: bool = typer.Option(False, "--det-masks/--no-det-masks", help="Keep only pixels inside a "
                                    "detection's COCO RLE segmentation, where it has one (off: the network's own "

@@ -61,6 +61,7 @@ def test_the_category_model_weighs_what_each_network_found():
         p = category_probabilities([wrong, right, (replace(det, obj_id=3), None)], icp)
         assert p[2] is None and 0 < p[0] < p[1] < 1 and choose(p) == 1
         base = category_probabilities([right, wrong], icp)[0]
+
         def p_right(score=0.45, agreement=0.7, icp_inliers=0.8, other_points=300):
             return category_probabilities([(replace(det, obj_id=2, score=score),
                                             _found(800, 600, agreement, ici(icp_inliers))),
@@ -104,7 +105,7 @@ def test_pose_networks_correct_a_wrong_category(uncluttered, tmp_path, cli):
         assert a_right > a_wrong and p_right > p_wrong and abs(e["score"] - p_right) < 1e-3
     rows = (tmp_path / "pose" / "t_data-test.csv").read_text().splitlines()
     assert len(rows) == 3
-    # pose-all: each box's other candidate follows its choice, at its own lower score x agreement.
+    # pose-all: each box's other candidate follows its choice, at its own lower probability.
     cli(*common, "--categories", "pose-all", "--out", tmp_path / "all", check=True)
     every = json.loads((tmp_path / "all" / "t_data-test.poses.json").read_text())["estimates"]
     assert [(e["im_id"], e["obj_id"]) for e in every[::2]] == [(e["im_id"], e["obj_id"]) for e in poses]
