@@ -64,9 +64,10 @@ def demo_commands(opt: DemoOptions) -> list[tuple[str, list[str]]]:
             ("the pose networks, from the pretrained trunk",
              ["train", SHIPPED_RUN / "config.yaml", "--out", run, "--dataset", data,
               "--set", "data.split=train_synth", *_budget(opt)]),
+            # Every core: the shipped detector's run trained on one thread beside other work.
             ("the detector, its encoder from the trunk",
              ["train", SHIPPED_DETECTOR / "config.yaml", "--out", detector, "--dataset", data,
-              "--set", "data.split=train_synth", *_detector_budget(opt)]),
+              "--set", "data.split=train_synth", "--set", "train.threads=0", *_detector_budget(opt)]),
         ]
     dets = data / "test_detections.json"
     infer = ["infer", "--dataset", data, "--split", "test", "--detections", dets, "--model", run]

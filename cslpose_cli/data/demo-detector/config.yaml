@@ -1,7 +1,7 @@
 task: detect
-out: /work/exp/det2/w256lr01
+out: /work/exp/det/run90
 data:
-  dataset: /work/exp/det/data
+  dataset: /work/exp/det/DET
   split: train_det
   objects: null
   image: auto
@@ -25,6 +25,7 @@ model:
   - 1
   decoder_width: 48
   head_width: 32
+  freeze_levels: 2
 augment:
   enabled: true
   scale:
@@ -43,22 +44,25 @@ loss:
   cls_weight: 1.0
   box_weight: 1.0
   ctr_weight: 1.0
+  category_weight: 0.0
 train:
   batch_size: 8
-  steps: 3000
-  minutes: 30.0
   lr: 0.01
   lr_schedule: cosine
   lr_final: 2.0e-05
   warmup_steps: 200
   decay_start: 0.3
-  weight_decay: 0.0001
+  minutes: 90.0
   precision: auto
   seed: 0
   device: auto
-  threads: 0
+  threads: 1
   log_every: 10
   checkpoint_every: 250
+  deterministic: true
+  compile: auto
+  steps: 3000
+  weight_decay: 0.0001
 val:
   every: 1000
   split: ''
