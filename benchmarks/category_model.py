@@ -1,7 +1,8 @@
 """Fit the category model of ``infer --categories pose`` (``CATEGORY_MODEL`` in
 cslpose_cli/infer/categories.py) on held-out images, and say what it changes there.
 
-    .venv/bin/python benchmarks/category_model.py [--work DIR] [--random-data DIR] [--threads 1]
+    .venv/bin/python benchmarks/category_model.py [--work DIR] [--random-data DIR] [--builtin-detector RUN]
+        [--threads 1]
 
 Two part sets, each with its own detector and pose run, on a split their training never used:
 
@@ -21,6 +22,10 @@ category (among the candidates with a pose) is chosen, and the COCO AP50 / AP of
 as ``detect --pose-model`` writes them, before (detection score x agreement / the box's best
 agreement, the rule until 2026-12-24) and with the fitted model. The test splits' figures come from
 benchmarks/detect.py with the weights in the package.
+
+The package's weights were fitted with the built-in detector shipped until 2026-12-24 (the
+30-minute one, ``git show 46ef04c^:cslpose_cli/data/demo-detector``); the one shipped since then
+gives other detections, so a run from scratch with the default detector fits slightly other weights.
 """
 
 from __future__ import annotations
@@ -45,9 +50,9 @@ SHIPPED_DETECTOR = ROOT / "cslpose_cli" / "data" / "demo-detector"
 SHIPPED_RUN = ROOT / "cslpose_cli" / "data" / "demo-run"
 
 
-def part_sets(work: Path, random: Path) -> list[dict]:
+def part_sets(work: Path, random: Path, detector: Path) -> list[dict]:
     return [
-        {"name": "built-in", "data": ROOT / "bench-detect", "split": "val_det", "detector": SHIPPED_DETECTOR,
+        {"name": "built-in", "data": ROOT / "bench-detect", "split": "val_det", "detector": detector,
          "pose": SHIPPED_RUN, "render": ["--seed", 3000, "--distance", "450-850"], "work": work / "built-in"},
         {"name": "random 6:4242", "data": random, "split": "val_synth", "detector": random / "runs" / "detector",
          "pose": random / "runs" / "pose", "render": None, "work": work / "random6-4242"},
@@ -153,9 +158,11 @@ def main() -> None:
     ap.add_argument("--work", type=Path, default=ROOT / "bench-category-model", help="the runs' files")
     ap.add_argument("--random-data", type=Path, default=ROOT / "bench-detect-random6-4242",
                     help="benchmarks/detect.py --random-parts 6:4242's --data")
+    ap.add_argument("--builtin-detector", type=Path, default=SHIPPED_DETECTOR,
+                    help="the built-in parts' detector (default: the shipped one)")
     ap.add_argument("--threads", type=int, default=1)
     a = ap.parse_args()
-    sets = part_sets(a.work, a.random_data)
+    sets = part_sets(a.work, a.random_data, a.builtin_detector)
     files = [run_set(s, a.threads) for s in sets]
     report = {"machine": machine(), "command": "python benchmarks/category_model.py", "models": {}}
     for model, icp in (("image", False), ("icp", True)):
