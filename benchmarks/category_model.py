@@ -32,6 +32,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
+import sys
 from collections import defaultdict
 from dataclasses import replace
 from pathlib import Path
@@ -164,7 +166,8 @@ def main() -> None:
     a = ap.parse_args()
     sets = part_sets(a.work, a.random_data, a.builtin_detector)
     files = [run_set(s, a.threads) for s in sets]
-    report = {"machine": machine(), "command": "python benchmarks/category_model.py", "models": {}}
+    command = " ".join(["python benchmarks/category_model.py", *map(shlex.quote, sys.argv[1:])])
+    report = {"machine": machine(), "command": command, "models": {}}
     for model, icp in (("image", False), ("icp", True)):
         boxes = [candidates(s, f["dets"], f[model], icp) for s, f in zip(sets, files)]
         w = fit([b for bs in boxes for b in bs])
