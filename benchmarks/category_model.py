@@ -45,7 +45,8 @@ from toolbox import ROOT, RESULTS, cslpose, machine
 
 from cslpose_cli import bop
 from cslpose_cli.evaluation.detection import coco_ap, gt_coco
-from cslpose_cli.infer.categories import box_iou, category_features
+from cslpose_cli.fileio import write_text_atomic
+from cslpose_cli.infer.categories import box_iou, category_features, logistic
 from cslpose_cli.infer.decode import Decoded
 
 SHIPPED_DETECTOR = ROOT / "cslpose_cli" / "data" / "demo-detector"
@@ -61,8 +62,9 @@ def part_sets(work: Path, random: Path, detector: Path) -> list[dict]:
     ]
 
 
-def run_set(s: dict, threads: int) -> dict[str, Path]:
-    """The detections and the two pose-all runs of one set (skipped when their files exist)."""
+def run_set(s: dict, threads: int) -> dict:
+    """The detections and the two pose-all runs of one set (skipped when their files exist): their
+    files, the detections read and the split's ground truth (COCO dict)."""
     data, split, work = s["data"], s["split"], s["work"]
     work.mkdir(parents=True, exist_ok=True)
     if not (data / split / "000000" / "scene_gt_info.json").is_file():
@@ -84,15 +86,13 @@ def run_set(s: dict, threads: int) -> dict[str, Path]:
                     "--name", model, "--out", out)
             found = sorted(out.glob("*.poses.json"))
         poses[model] = found[0]
-    return {"dets": dets, **poses}
+    return {"dets": bop.read_detections(dets), "gt": gt_coco(data, split), **poses}
 
 
-def candidates(s: dict, dets_path: Path, poses_path: Path, icp: bool) -> list[dict]:
+def candidates(dets: list[bop.Detection], gt: dict, poses_path: Path, icp: bool) -> list[dict]:
     """Per merged box with candidates: {box, rows: [(obj_id, detection score, agreement, features)],
     truth: the GT category of the box it overlaps most at IoU >= 0.5, or 0}."""
-    dets = bop.read_detections(dets_path)
     estimates = json.loads(poses_path.read_text())["estimates"]
-    gt = gt_coco(s["data"], s["split"])
     by_image = defaultdict(list)
     for a in gt["annotations"]:
         if not a["iscrowd"]:
@@ -131,16 +131,14 @@ def fit(boxes: list[dict]) -> np.ndarray:
     return minimize(loss, np.zeros(X.shape[1] + 1), method="L-BFGS-B").x
 
 
-def evaluate(s: dict, boxes: list[dict], dets_path: Path, w: np.ndarray) -> dict:
+def evaluate(dets: list[bop.Detection], gt: dict, boxes: list[dict], w: np.ndarray) -> dict:
     """Choice accuracy and AP50 / AP before (score x agreement) and with the model's probabilities."""
-    dets = bop.read_detections(dets_path)
-    gt = gt_coco(s["data"], s["split"], images={(d.scene_id, d.im_id) for d in dets})
     before, after, right_before, right_after, n = [], [], 0, 0, 0
     for b in boxes:
         det = dets[b["box"]]
         if not b["rows"]:
             continue
-        p = [1.0 / (1.0 + np.exp(-(w[0] + np.dot(w[1:], f)))) for _, _, _, f in b["rows"]]
+        p = [logistic(w, f) for _, _, _, f in b["rows"]]
         best_a = max(a for _, _, a, _ in b["rows"]) or 1.0
         for (o, score, a, _), pi in zip(b["rows"], p):
             before.append(replace(det, obj_id=o, score=score * a / best_a))
@@ -169,15 +167,15 @@ def main() -> None:
     command = " ".join(["python benchmarks/category_model.py", *map(shlex.quote, sys.argv[1:])])
     report = {"machine": machine(), "command": command, "models": {}}
     for model, icp in (("image", False), ("icp", True)):
-        boxes = [candidates(s, f["dets"], f[model], icp) for s, f in zip(sets, files)]
+        boxes = [candidates(f["dets"], f["gt"], f[model], icp) for f in files]
         w = fit([b for bs in boxes for b in bs])
-        rows = {s["name"]: evaluate(s, bs, f["dets"], w) for s, bs, f in zip(sets, boxes, files)}
+        rows = {s["name"]: evaluate(f["dets"], f["gt"], bs, w) for s, bs, f in zip(sets, boxes, files)}
         report["models"][model] = {"weights": [round(float(x), 3) for x in w], "sets": rows}
         print(model, "weights", report["models"][model]["weights"])
         for name, r in rows.items():
             print(f"  {name}: right category {r['right_before']} -> {r['right_after']} of {r['boxes']} boxes, "
                   f"AP50 {r['AP50_before']} -> {r['AP50_after']}, AP {r['AP_before']} -> {r['AP_after']}")
-    (RESULTS / "category_model.json").write_text(json.dumps(report, indent=1) + "\n")
+    write_text_atomic(RESULTS / "category_model.json", json.dumps(report, indent=1) + "\n")
 
 
 if __name__ == "__main__":

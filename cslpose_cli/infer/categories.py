@@ -102,12 +102,16 @@ def category_features(options: list[tuple[bop.Detection, object]], icp: bool) ->
     return out
 
 
+def logistic(weights, features) -> float:
+    """The probability of a logistic model (bias, weights...) for one candidate's features."""
+    return float(1.0 / (1.0 + np.exp(-(weights[0] + np.dot(weights[1:], features)))))
+
+
 def category_probabilities(options: list[tuple[bop.Detection, object]], icp: bool) -> list[float | None]:
     """:data:`CATEGORY_MODEL`'s probability per candidate (None without a pose); icp as
     :func:`category_features`."""
-    w = np.asarray(CATEGORY_MODEL["icp" if icp else "image"])
-    return [None if f is None else float(1.0 / (1.0 + np.exp(-(w[0] + np.dot(w[1:], f)))))
-            for f in category_features(options, icp)]
+    w = CATEGORY_MODEL["icp" if icp else "image"]
+    return [None if f is None else logistic(w, f) for f in category_features(options, icp)]
 
 
 def choose(probabilities: list[float | None]) -> int:
