@@ -87,23 +87,18 @@ def infer_image(job: ImageJob, predictor: NetworkPredictor, cfg: InferConfig, *,
             if best < 0:
                 skips.append(Skip(job.scene_id, job.im_id, det.obj_id, k, options[0][1]))
                 continue
-            est = make_estimate(job.scene_id, job.im_id, cand.obj_id, k, cand.score, dec, cfg, tm)
-            estimates.append(est)
-            if k in candidates:
-                category = {"detector": det.obj_id, "candidates": [
-                    [c.obj_id, round(c.score, 4), None if d is None or d.agreement is None else round(d.agreement, 4)]
-                    for c, d in found], "probabilities": [None if p is None else round(p, 4) for p in probs]}
-                est.category = category
-                if cfg.score_mode == "auto":
-                    est.score = probs[best]
-                if cfg.all_candidates:  # the others behind the choice (their probability is lower)
-                    for (c, d), p in zip(found, probs):
-                        if c is not cand and d is not None:
-                            other = make_estimate(job.scene_id, job.im_id, c.obj_id, k, c.score, d, cfg, {})
-                            other.category = category
-                            if cfg.score_mode == "auto":
-                                other.score = p
-                            estimates.append(other)
+            if k not in candidates:
+                estimates.append(make_estimate(job.scene_id, job.im_id, cand.obj_id, k, cand.score, dec, cfg, tm))
+                continue
+            category = {"detector": det.obj_id, "candidates": [
+                [c.obj_id, round(c.score, 4), None if d is None or d.agreement is None else round(d.agreement, 4)]
+                for c, d in found], "probabilities": [None if p is None else round(p, 4) for p in probs]}
+            estimates.append(make_estimate(job.scene_id, job.im_id, cand.obj_id, k, cand.score, dec, cfg, tm,
+                                           category=category, probability=probs[best]))
+            if cfg.all_candidates:  # the others behind the choice (their probability is lower)
+                estimates += [make_estimate(job.scene_id, job.im_id, c.obj_id, k, c.score, d, cfg, {},
+                                            category=category, probability=p)
+                              for (c, d), p in zip(found, probs) if c is not cand and d is not None]
     elapsed = time.perf_counter() - t_start
     total = elapsed + detector_time(job.detections)
     for e in estimates:

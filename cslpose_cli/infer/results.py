@@ -35,7 +35,7 @@ class Estimate:
     time: float = -1.0
     timings: dict = field(default_factory=dict)
     refine: dict = field(default_factory=dict)
-    category: dict | None = None  # --categories pose: {"detector": obj_id, "candidates": [[obj_id, score, agreement]]}
+    category: dict | None = None  # --categories pose: {"detector", "candidates", "probabilities"} (docs/formats.md)
 
     def as_dict(self) -> dict:
         return {"scene_id": self.scene_id, "im_id": self.im_id, "obj_id": self.obj_id, "det_index": self.det_index,
@@ -65,15 +65,20 @@ class Skip:
 
 
 def make_estimate(scene_id: int, im_id: int, obj_id: int, det_index: int, det_score: float, dec: Decoded,
-              cfg: InferConfig, timings: dict) -> Estimate:
-    """An :class:`Estimate` from a decoded instance; its score by ``cfg.score_mode`` (docs/formats.md)."""
+              cfg: InferConfig, timings: dict, *, category: dict | None = None,
+              probability: float | None = None) -> Estimate:
+    """An :class:`Estimate` from a decoded instance; its score by ``cfg.score_mode`` (docs/formats.md):
+    under "auto", the category model's ``probability`` when the pose networks chose the category
+    (``category``: the poses.json record of that choice), else det score x agreement."""
     score = det_score
     if cfg.score_mode == "det*conf":
         score *= dec.n_inliers / max(dec.n_points, 1)
+    elif cfg.score_mode == "auto" and probability is not None:
+        score = probability
     elif cfg.score_mode == "auto" and dec.agreement is not None:
         score *= dec.agreement
     return Estimate(scene_id, im_id, obj_id, det_index, score, dec.R, dec.t, dec.cov, dec.n_points, dec.n_inliers,
-                    timings=timings, refine=dec.refine)
+                    timings=timings, refine=dec.refine, category=category)
 
 
 def output_stem(method: str, *, dataset: Path | None = None, split: str = "test", image: Path | None = None) -> str:
