@@ -2,7 +2,7 @@
 cslpose_cli/infer/categories.py) on held-out images, and say what it changes there.
 
     .venv/bin/python benchmarks/category_model.py [--work DIR] [--random-data DIR] [--builtin-detector RUN]
-        [--threads 1]
+        [--builtin-pose-run RUN] [--threads 1] [--out FILE]
 
 Two part sets, each with its own detector and pose run, on a split their training never used:
 
@@ -17,15 +17,18 @@ infer --categories pose-all`` with and without depth, so that every candidate's 
 overlaps a GT box by IoU >= 0.5 are labelled right or wrong by that GT box's category, their
 features computed by the package's own ``category_features``, and a logistic regression (L2 0.01)
 is fitted per model ("image", "icp") on both sets together. Printed, and written to
-docs/results/category_model.json: the weights, and per set and model the share of boxes whose right
-category (among the candidates with a pose) is chosen, and the COCO AP50 / AP of the boxes written
-as ``detect --pose-model`` writes them, before (detection score x agreement / the box's best
-agreement, the rule until 2026-12-24) and with the fitted model. The test splits' figures come from
+--out (default docs/results/category_model.json): the weights, and per set and model the share of
+boxes whose right category (among the candidates with a pose) is chosen, and the COCO AP50 / AP of
+the boxes written as ``detect --pose-model`` writes them, by three rules: before (detection score x
+agreement / the box's best agreement, the rule until 2026-12-24), with the package's weights
+(package) and with the fitted ones (after). The test splits' figures come from
 benchmarks/detect.py with the weights in the package.
 
 The package's weights were fitted with the built-in detector shipped until 2026-12-24 (the
 30-minute one, ``git show 46ef04c^:cslpose_cli/data/demo-detector``); the one shipped since then
-gives other detections, so a run from scratch with the default detector fits slightly other weights.
+gives other detections, so a run from scratch with the default detector fits slightly other weights:
+docs/results/category_model-det90.json (2026-12-25), no better on these images than the package's
+(docs/results/detect.md, "Pose networks trained with negatives").
 """
 
 from __future__ import annotations
@@ -46,17 +49,17 @@ from toolbox import ROOT, RESULTS, cslpose, machine
 from cslpose_cli import bop
 from cslpose_cli.evaluation.detection import coco_ap, gt_coco
 from cslpose_cli.fileio import write_text_atomic
-from cslpose_cli.infer.categories import box_iou, category_features, logistic
+from cslpose_cli.infer.categories import CATEGORY_MODEL, box_iou, category_features, logistic
 from cslpose_cli.infer.decode import Decoded
 
 SHIPPED_DETECTOR = ROOT / "cslpose_cli" / "data" / "demo-detector"
 SHIPPED_RUN = ROOT / "cslpose_cli" / "data" / "demo-run"
 
 
-def part_sets(work: Path, random: Path, detector: Path) -> list[dict]:
+def part_sets(work: Path, random: Path, detector: Path, pose: Path) -> list[dict]:
     return [
         {"name": "built-in", "data": ROOT / "bench-detect", "split": "val_det", "detector": detector,
-         "pose": SHIPPED_RUN, "render": ["--seed", 3000, "--distance", "450-850"], "work": work / "built-in"},
+         "pose": pose, "render": ["--seed", 3000, "--distance", "450-850"], "work": work / "built-in"},
         {"name": "random 6:4242", "data": random, "split": "val_synth", "detector": random / "runs" / "detector",
          "pose": random / "runs" / "pose", "render": None, "work": work / "random6-4242"},
     ]
@@ -131,26 +134,26 @@ def fit(boxes: list[dict]) -> np.ndarray:
     return minimize(loss, np.zeros(X.shape[1] + 1), method="L-BFGS-B").x
 
 
-def evaluate(dets: list[bop.Detection], gt: dict, boxes: list[dict], w: np.ndarray) -> dict:
-    """Choice accuracy and AP50 / AP before (score x agreement) and with the model's probabilities."""
-    before, after, right_before, right_after, n = [], [], 0, 0, 0
+def evaluate(dets: list[bop.Detection], gt: dict, boxes: list[dict], w: np.ndarray | None) -> dict:
+    """Choice accuracy and AP50 / AP of the boxes written with the probabilities of the logistic
+    weights ``w``, or with None by the rule until 2026-12-24 (detection score x agreement / the box's
+    best agreement)."""
+    written, right, n = [], 0, 0
     for b in boxes:
         det = dets[b["box"]]
         if not b["rows"]:
             continue
-        p = [logistic(w, f) for _, _, _, f in b["rows"]]
-        best_a = max(a for _, _, a, _ in b["rows"]) or 1.0
-        for (o, score, a, _), pi in zip(b["rows"], p):
-            before.append(replace(det, obj_id=o, score=score * a / best_a))
-            after.append(replace(det, obj_id=o, score=pi))
+        if w is None:
+            best_a = max(a for _, _, a, _ in b["rows"]) or 1.0
+            p = [score * a / best_a for _, score, a, _ in b["rows"]]
+        else:
+            p = [logistic(w, f) for _, _, _, f in b["rows"]]
+        written += [replace(det, obj_id=o, score=pi) for (o, _, _, _), pi in zip(b["rows"], p)]
         if b["truth"] in [o for o, _, _, _ in b["rows"]]:
             n += 1
-            right_before += max(b["rows"], key=lambda r: r[1] * r[2])[0] == b["truth"]
-            right_after += b["rows"][int(np.argmax(p))][0] == b["truth"]
-    ap_b, ap_a = coco_ap(gt, before), coco_ap(gt, after)
-    return {"boxes": n, "right_before": round(right_before / n, 3), "right_after": round(right_after / n, 3),
-            "AP50_before": round(ap_b["AP50"], 4), "AP50_after": round(ap_a["AP50"], 4),
-            "AP_before": round(ap_b["AP"], 4), "AP_after": round(ap_a["AP"], 4)}
+            right += b["rows"][int(np.argmax(p))][0] == b["truth"]
+    ap = coco_ap(gt, written)
+    return {"boxes": n, "right": round(right / n, 3), "AP50": round(ap["AP50"], 4), "AP": round(ap["AP"], 4)}
 
 
 def main() -> None:
@@ -160,22 +163,30 @@ def main() -> None:
                     help="benchmarks/detect.py --random-parts 6:4242's --data")
     ap.add_argument("--builtin-detector", type=Path, default=SHIPPED_DETECTOR,
                     help="the built-in parts' detector (default: the shipped one)")
+    ap.add_argument("--builtin-pose-run", type=Path, default=SHIPPED_RUN,
+                    help="the built-in parts' pose run (default: the shipped networks)")
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--out", type=Path, default=RESULTS / "category_model.json", help="the report (JSON)")
     a = ap.parse_args()
-    sets = part_sets(a.work, a.random_data, a.builtin_detector)
+    sets = part_sets(a.work, a.random_data, a.builtin_detector, a.builtin_pose_run)
     files = [run_set(s, a.threads) for s in sets]
     command = " ".join(["python benchmarks/category_model.py", *map(shlex.quote, sys.argv[1:])])
     report = {"machine": machine(), "command": command, "models": {}}
     for model, icp in (("image", False), ("icp", True)):
         boxes = [candidates(f["dets"], f["gt"], f[model], icp) for f in files]
         w = fit([b for bs in boxes for b in bs])
-        rows = {s["name"]: evaluate(f["dets"], f["gt"], bs, w) for s, bs, f in zip(sets, boxes, files)}
+        rows = {}
+        for s, bs, f in zip(sets, boxes, files):
+            rules = {"before": None, "package": np.array(CATEGORY_MODEL[model]), "after": w}
+            scored = {rule: evaluate(f["dets"], f["gt"], bs, weights) for rule, weights in rules.items()}
+            rows[s["name"]] = {"boxes": scored["after"]["boxes"],
+                               **{f"{k}_{rule}": r[k] for rule, r in scored.items() for k in ("right", "AP50", "AP")}}
         report["models"][model] = {"weights": [round(float(x), 3) for x in w], "sets": rows}
-        print(model, "weights", report["models"][model]["weights"])
+        print(model, "weights", report["models"][model]["weights"], "(package:", CATEGORY_MODEL[model], ")")
         for name, r in rows.items():
-            print(f"  {name}: right category {r['right_before']} -> {r['right_after']} of {r['boxes']} boxes, "
-                  f"AP50 {r['AP50_before']} -> {r['AP50_after']}, AP {r['AP_before']} -> {r['AP_after']}")
-    write_text_atomic(RESULTS / "category_model.json", json.dumps(report, indent=1) + "\n")
+            print(f"  {name}, {r['boxes']} boxes: " + "; ".join(
+                f"{k} {r[k + '_before']} -> {r[k + '_after']} (package {r[k + '_package']})" for k in ("right", "AP50", "AP")))
+    write_text_atomic(a.out, json.dumps(report, indent=1) + "\n")
 
 
 if __name__ == "__main__":
