@@ -184,8 +184,9 @@ def main() -> None:
         report["models"][model] = {"weights": [round(float(x), 3) for x in w], "sets": rows}
         print(model, "weights", report["models"][model]["weights"], "(package:", CATEGORY_MODEL[model], ")")
         for name, r in rows.items():
-            print(f"  {name}, {r['boxes']} boxes: " + "; ".join(
-                f"{k} {r[k + '_before']} -> {r[k + '_after']} (package {r[k + '_package']})" for k in ("right", "AP50", "AP")))
+            print(f"  {name}, {r['boxes']} boxes: " + "; ".join(f"{k} {r[k + '_before']} -> {r[k + '_after']} "
+                                                               f"(package {r[k + '_package']})"
+                                                               for k in ("right", "AP50", "AP")))
     write_text_atomic(a.out, json.dumps(report, indent=1) + "\n")
 
 
