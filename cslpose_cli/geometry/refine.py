@@ -114,8 +114,8 @@ def rigid_hypotheses(points_obj: np.ndarray, x_cam: np.ndarray, k: int, thr: flo
 @dataclass
 class DepthFit:
     """How a pose explains the observed points: inlier fraction (observed points within ``tol`` mm of
-    a camera-facing model point), rms_mm (RMS point-to-plane distance of the inliers), n (observed
-    points)."""
+    a camera-facing model point), rms_mm (RMS point-to-plane distance of the inliers; inf without
+    inliers), n (observed points)."""
 
     inlier_fraction: float
     rms_mm: float

@@ -6,6 +6,7 @@ refinement plan of a run (``--refine``, ``--hypotheses``).
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,7 +17,7 @@ from ..errors import ConfigError, FormatError, GeometryError
 from ..geometry import destar, refine_pose
 from ..geometry.camera import backproject
 from ..geometry.pnp import PnPResult, pnp_hypotheses
-from ..geometry.refine import SurfaceCloud, agreement, icp, place_by_depth, render_points, rigid_hypotheses
+from ..geometry.refine import DepthFit, SurfaceCloud, agreement, icp, place_by_depth, render_points, rigid_hypotheses
 from ..geometry.symmetry import SymmetrySpec
 
 
@@ -126,6 +127,13 @@ def _fuse(points, q, K, info, d, di, R, t, cfg: InferConfig) -> tuple[np.ndarray
     return ref.R_m2c, ref.t_m2c, ref.cov
 
 
+def fit_record(fit: DepthFit) -> dict:
+    """A depth fit as poses.json's ``refine`` records it: inlier_fraction, and rms_mm (None when no
+    observed point is an inlier, so that the file stays strict JSON)."""
+    return {"inlier_fraction": round(fit.inlier_fraction, 4),
+            "rms_mm": round(fit.rms_mm, 3) if math.isfinite(fit.rms_mm) else None}
+
+
 def _icp_step(R, t, cloud, x_obs, rec: dict) -> tuple[np.ndarray, np.ndarray, dict]:
     """ICP of one pose against the instance's depth points x_obs (M, 3) mm; the pose is kept (and
     the reason recorded) when ICP cannot run or does not improve the depth fit."""
@@ -139,10 +147,8 @@ def _icp_step(R, t, cloud, x_obs, rec: dict) -> tuple[np.ndarray, np.ndarray, di
     except GeometryError as err:
         return R, t, {**rec, "ok": False, "reason": str(err)}
     better = res.fit.inlier_fraction > res.fit_before.inlier_fraction
-    rec.update(ok=bool(better), iterations=res.iterations,
-               inlier_fraction=round(res.fit.inlier_fraction, 4), rms_mm=round(res.fit.rms_mm, 3),
-               inlier_fraction_before=round(res.fit_before.inlier_fraction, 4),
-               rms_mm_before=round(res.fit_before.rms_mm, 3))
+    rec.update(ok=bool(better), iterations=res.iterations, **fit_record(res.fit),
+               **{f"{k}_before": v for k, v in fit_record(res.fit_before).items()})
     if not better:
         rec["reason"] = "the depth fit got no better"
         return R, t, rec

@@ -83,6 +83,22 @@ def test_icp_refuses_depth_that_misses_the_model(part):
         icp(cloud, R_GT, T_GT, far)
 
 
+def test_a_depth_fit_without_inliers_is_recorded_as_strict_json(part):
+    import json
+
+    from cslpose_cli.geometry.refine import depth_fit
+    from cslpose_cli.infer.decode import fit_record
+
+    cloud, depth = part
+    tol = 0.02 * cloud.diameter
+    far = depth_fit(cloud, R_GT, T_GT, _observed(depth) + np.array([0.0, 0.0, 400.0]), tol)
+    assert far.inlier_fraction == 0.0 and far.rms_mm == np.inf
+    assert fit_record(far) == {"inlier_fraction": 0.0, "rms_mm": None}
+    json.dumps(fit_record(far), allow_nan=False)  # poses.json holds no Infinity
+    near = fit_record(depth_fit(cloud, R_GT, T_GT, _observed(depth), tol))
+    assert near["inlier_fraction"] > 0.9 and 0.0 <= near["rms_mm"] < 0.2, near
+
+
 def test_placement_moves_the_pose_along_its_ray(part):
     cloud, depth = part
     pts = cloud.points[::50]
