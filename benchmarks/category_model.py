@@ -47,7 +47,7 @@ from scipy.optimize import minimize
 from toolbox import ROOT, RESULTS, cslpose, machine
 
 from cslpose_cli import bop
-from cslpose_cli.evaluation.detection import coco_ap, gt_coco
+from cslpose_cli.evaluation.detection import coco_ap, coco_image_id, gt_coco
 from cslpose_cli.fileio import write_text_atomic
 from cslpose_cli.infer.categories import CATEGORY_MODEL, box_iou, category_features, logistic
 from cslpose_cli.infer.decode import Decoded
@@ -115,7 +115,7 @@ def candidates(dets: list[bop.Detection], gt: dict, poses_path: Path, icp: bool)
                             None if dec is None else replace(dec, agreement=agreement)))
         feats = category_features(options, icp)
         ious = [(box_iou(a["bbox"], det.bbox), a["category_id"]) for a in
-                by_image[det.scene_id * 1_000_000 + det.im_id]]
+                by_image[coco_image_id(det.scene_id, det.im_id)]]
         best = max(ious, default=(0.0, 0))
         out.append({"box": k, "truth": best[1] if best[0] >= 0.5 else 0,
                     "rows": [(c.obj_id, c.score, 0.0 if d is None else d.agreement, f)
