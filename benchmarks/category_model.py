@@ -2,7 +2,7 @@
 cslpose_cli/infer/categories.py) on held-out images, and say what it changes there.
 
     .venv/bin/python benchmarks/category_model.py [--work DIR] [--random-data DIR] [--builtin-detector RUN]
-        [--builtin-pose-run RUN] [--threads 1] [--out FILE]
+        [--builtin-pose-run RUN] [--features MODEL=NAME,...] [--threads 1] [--out FILE]
 
 Two part sets, each with its own detector and pose run, on a split their training never used:
 
@@ -16,7 +16,8 @@ infer --categories pose-all`` with and without depth, so that every candidate's 
 (files under --work; a finished step is skipped). The candidates of each merged box whose box
 overlaps a GT box by IoU >= 0.5 are labelled right or wrong by that GT box's category, their
 features computed by the package's own ``category_features``, and a logistic regression (L2 0.01)
-is fitted per model ("image", "icp") on both sets together. Printed, and written to
+is fitted per model ("image", "icp") on both sets together, on the features the package's model
+uses (or those ``--features`` names, among ``FEATURES``). Printed, and written to
 --out (default docs/results/category_model.json): the weights, and per set and model the share of
 boxes whose right category (among the candidates with a pose) is chosen, and the COCO AP50 / AP of
 the boxes written as ``detect --pose-model`` writes them, by three rules: before (detection score x
@@ -25,10 +26,13 @@ agreement / the box's best agreement, the rule until 2026-12-24), with the packa
 benchmarks/detect.py with the weights in the package.
 
 The package's weights were fitted with the built-in detector shipped until 2026-12-24 (the
-30-minute one, ``git show 46ef04c^:cslpose_cli/data/demo-detector``); the one shipped since then
-gives other detections, so a run from scratch with the default detector fits slightly other weights:
-docs/results/category_model-det90.json (2026-12-25), no better on these images than the package's
-(docs/results/detect.md, "Pose networks trained with negatives").
+30-minute one, ``git show 46ef04c^:cslpose_cli/data/demo-detector``) and the first run of the random
+parts (docs/results/category_model.json: the four features; the "icp" model's agreement ratio was
+added on those same files on 2026-12-25, which are gone). A run on new files fits slightly other
+weights, no better on those files than the package's: docs/results/category_model-det90.json (the
+detector shipped since 2026-12-24, four features) and docs/results/category_model-relag.json (that
+detector and a second run of the random parts, with the ratio; docs/results/detect.md, "The
+agreement over the box's best").
 """
 
 from __future__ import annotations
@@ -49,7 +53,7 @@ from toolbox import ROOT, RESULTS, cslpose, machine
 from cslpose_cli import bop
 from cslpose_cli.evaluation.detection import coco_ap, coco_image_id, gt_coco
 from cslpose_cli.fileio import write_text_atomic
-from cslpose_cli.infer.categories import CATEGORY_MODEL, box_iou, category_features, logistic
+from cslpose_cli.infer.categories import CATEGORY_MODEL, FEATURES, box_iou, category_features, logistic
 from cslpose_cli.infer.decode import Decoded
 
 SHIPPED_DETECTOR = ROOT / "cslpose_cli" / "data" / "demo-detector"
@@ -123,18 +127,20 @@ def candidates(dets: list[bop.Detection], gt: dict, poses_path: Path, icp: bool)
     return out
 
 
-def fit(boxes: list[dict]) -> np.ndarray:
-    """Logistic regression (bias, weights) of "this candidate is the box's part" on the boxes with a truth."""
-    X = np.array([f for b in boxes if b["truth"] for _, _, _, f in b["rows"]])
+def fit(boxes: list[dict], names: list[str]) -> dict[str, float]:
+    """Logistic regression ({"bias": b, name: weight}) of "this candidate is the box's part" on the
+    features ``names`` of the boxes with a truth."""
+    X = np.array([[f[k] for k in names] for b in boxes if b["truth"] for _, _, _, f in b["rows"]])
     y = np.array([o == b["truth"] for b in boxes if b["truth"] for o, _, _, _ in b["rows"]], dtype=float)
 
     def loss(w):
         z = X @ w[1:] + w[0]
         return np.sum(np.logaddexp(0.0, z) - y * z) + 1e-2 * np.sum(w[1:] ** 2)
-    return minimize(loss, np.zeros(X.shape[1] + 1), method="L-BFGS-B").x
+    w = minimize(loss, np.zeros(X.shape[1] + 1), method="L-BFGS-B").x
+    return {"bias": round(float(w[0]), 3), **{k: round(float(v), 3) for k, v in zip(names, w[1:])}}
 
 
-def evaluate(dets: list[bop.Detection], gt: dict, boxes: list[dict], w: np.ndarray | None) -> dict:
+def evaluate(dets: list[bop.Detection], gt: dict, boxes: list[dict], w: dict[str, float] | None) -> dict:
     """Choice accuracy and AP50 / AP of the boxes written with the probabilities of the logistic
     weights ``w``, or with None by the rule until 2026-12-24 (detection score x agreement / the box's
     best agreement)."""
@@ -165,23 +171,32 @@ def main() -> None:
                     help="the built-in parts' detector (default: the shipped one)")
     ap.add_argument("--builtin-pose-run", type=Path, default=SHIPPED_RUN,
                     help="the built-in parts' pose run (default: the shipped networks)")
+    ap.add_argument("--features", action="append", default=[], metavar="MODEL=NAME,...",
+                    help="fit MODEL (image, icp) on these features (of " + ", ".join(FEATURES) + ") instead of "
+                    "the package model's; repeat for both")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--out", type=Path, default=RESULTS / "category_model.json", help="the report (JSON)")
     a = ap.parse_args()
+    names = {model: [k for k in w if k != "bias"] for model, w in CATEGORY_MODEL.items()}
+    for spec in a.features:
+        model, _, listed = spec.partition("=")
+        names[model] = listed.split(",")
+        if model not in CATEGORY_MODEL or not set(names[model]) <= set(FEATURES):
+            ap.error(f"--features {spec}: give image= or icp= and names among {', '.join(FEATURES)}")
     sets = part_sets(a.work, a.random_data, a.builtin_detector, a.builtin_pose_run)
     files = [run_set(s, a.threads) for s in sets]
     command = " ".join(["python benchmarks/category_model.py", *map(shlex.quote, sys.argv[1:])])
     report = {"machine": machine(), "command": command, "models": {}}
     for model, icp in (("image", False), ("icp", True)):
         boxes = [candidates(f["dets"], f["gt"], f[model], icp) for f in files]
-        w = fit([b for bs in boxes for b in bs])
+        w = fit([b for bs in boxes for b in bs], names[model])
         rows = {}
         for s, bs, f in zip(sets, boxes, files):
-            rules = {"before": None, "package": np.array(CATEGORY_MODEL[model]), "after": w}
+            rules = {"before": None, "package": CATEGORY_MODEL[model], "after": w}
             scored = {rule: evaluate(f["dets"], f["gt"], bs, weights) for rule, weights in rules.items()}
             rows[s["name"]] = {"boxes": scored["after"]["boxes"],
                                **{f"{k}_{rule}": r[k] for rule, r in scored.items() for k in ("right", "AP50", "AP")}}
-        report["models"][model] = {"weights": [round(float(x), 3) for x in w], "sets": rows}
+        report["models"][model] = {"weights": w, "sets": rows}
         print(model, "weights", report["models"][model]["weights"], "(package:", CATEGORY_MODEL[model], ")")
         for name, r in rows.items():
             print(f"  {name}, {r['boxes']} boxes: " + "; ".join(f"{k} {r[k + '_before']} -> {r[k + '_after']} "

@@ -74,37 +74,49 @@ def candidate_detections(det: bop.Detection, candidates: list[tuple[int, float]]
     return [replace(det, obj_id=obj_id, score=score) for obj_id, score in candidates]
 
 
+#: What each candidate's pose network found, the category model's features
+#: (:func:`category_features`): the log of the detection score, the verified pose's agreement (1
+#: when unverified), the network's valid pixels over the most any candidate of the box had, an
+#: inlier fraction (ICP's with ICP, else PnP's) and the agreement over the best agreement among the
+#: box's candidates.
+FEATURES = ("log_score", "agreement", "points", "inliers", "agreement_ratio")
+
 #: The category model: the probability that a candidate is its box's part, a logistic function
-#: (bias, weights) of what the candidate's pose network found there. Features: the log of the
-#: detection score, the verified pose's agreement (1 when unverified), the network's valid pixels
-#: over the most any candidate of the box had, and an inlier fraction: ICP's with ICP ("icp",
-#: depth), else PnP's ("image"). Fitted on held-out splits of the built-in parts and of six random
-#: ones (docs/results/detect.md, "A category model").
+#: ("bias" and a weight per feature it uses) of what the candidate's pose network found there;
+#: "icp" for poses refined by ICP (depth), else "image". Fitted by benchmarks/category_model.py on
+#: held-out splits of the built-in parts and of six random ones (docs/results/detect.md, "A category
+#: model" and "The agreement over the box's best").
 CATEGORY_MODEL = {
-    "image": (-3.318, 3.157, 0.458, 3.287, 3.115),
-    "icp": (-5.678, 2.425, 1.458, 1.959, 5.363),
+    "image": {"bias": -3.318, "log_score": 3.157, "agreement": 0.458, "points": 3.287, "inliers": 3.115},
+    "icp": {"bias": -6.153, "log_score": 2.116, "agreement": -0.266, "points": -0.671, "inliers": 3.285,
+            "agreement_ratio": 6.25},
 }
 
 
-def category_features(options: list[tuple[bop.Detection, object]], icp: bool) -> list[list[float] | None]:
-    """The features of :data:`CATEGORY_MODEL` per candidate among (detection, :class:`decode.Decoded`
-    or None); None for a candidate without a pose. icp: the poses were refined by ICP (a pose whose
-    ICP did not run has an ICP inlier fraction of 0)."""
-    most = max((dec.n_points for _, dec in options if dec is not None), default=1) or 1
-    out: list[list[float] | None] = []
+def category_features(options: list[tuple[bop.Detection, object]], icp: bool) -> list[dict[str, float] | None]:
+    """The :data:`FEATURES` per candidate among (detection, :class:`decode.Decoded` or None); None for
+    a candidate without a pose. icp: the poses were refined by ICP (a pose whose ICP did not run has
+    an ICP inlier fraction of 0)."""
+    posed = [dec for _, dec in options if dec is not None]
+    most = max((dec.n_points for dec in posed), default=1) or 1
+    best = max((1.0 if dec.agreement is None else float(dec.agreement) for dec in posed), default=1.0) or 1.0
+    out: list[dict[str, float] | None] = []
     for det, dec in options:
         if dec is None:
             out.append(None)
             continue
+        agreement = 1.0 if dec.agreement is None else float(dec.agreement)
         inliers = dec.refine.get("inlier_fraction", 0.0) if icp else dec.n_inliers / max(dec.n_points, 1)
-        out.append([float(np.log(max(det.score, 1e-4))), 1.0 if dec.agreement is None else float(dec.agreement),
-                    dec.n_points / most, float(inliers)])
+        out.append({"log_score": float(np.log(max(det.score, 1e-4))), "agreement": agreement,
+                    "points": dec.n_points / most, "inliers": float(inliers), "agreement_ratio": agreement / best})
     return out
 
 
-def logistic(weights, features) -> float:
-    """The probability of a logistic model (bias, weights...) for one candidate's features."""
-    return float(1.0 / (1.0 + np.exp(-(weights[0] + np.dot(weights[1:], features)))))
+def logistic(weights: dict[str, float], features: dict[str, float]) -> float:
+    """The probability of a logistic model ({"bias": b, feature: weight...}) for one candidate's
+    features (a dict with at least the model's)."""
+    z = weights["bias"] + sum(w * features[k] for k, w in weights.items() if k != "bias")
+    return float(1.0 / (1.0 + np.exp(-z)))
 
 
 def category_probabilities(options: list[tuple[bop.Detection, object]], icp: bool) -> list[float | None]:

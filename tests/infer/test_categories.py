@@ -52,7 +52,8 @@ def _found(n_points, n_inliers, agreement, icp_inliers=None):
 
 def test_the_category_model_weighs_what_each_network_found():
     """The detector's favourite loses to a candidate whose network segmented the whole part and
-    whose pose agrees; every feature counts in its direction; a candidate without a pose has none."""
+    whose pose agrees; every feature counts in its direction (with depth the agreement against the
+    box's best); a candidate without a pose has none."""
     det = _det(0, 1, 0.6, (10, 10, 50, 50))
     for icp in (False, True):
         ici = (lambda f: f) if icp else (lambda f: None)
@@ -62,14 +63,16 @@ def test_the_category_model_weighs_what_each_network_found():
         assert p[2] is None and 0 < p[0] < p[1] < 1 and choose(p) == 1
         base = category_probabilities([right, wrong], icp)[0]
 
-        def p_right(score=0.45, agreement=0.7, icp_inliers=0.8, other_points=300):
+        def p_right(score=0.45, agreement=0.7, icp_inliers=0.8, other_points=300, other_agreement=0.35):
             return category_probabilities([(replace(det, obj_id=2, score=score),
                                             _found(800, 600, agreement, ici(icp_inliers))),
-                                           (det, _found(other_points, 120, 0.35, ici(0.3)))], icp)[0]
-        assert p_right(score=0.6) > base and p_right(agreement=0.8) > base
-        assert p_right(other_points=1600) < base  # fewer pixels than another candidate's
-        if icp:
-            assert p_right(icp_inliers=0.9) > base
+                                           (det, _found(other_points, 120, other_agreement, ici(0.3)))], icp)[0]
+        assert p_right(score=0.6) > base
+        if icp:  # with depth its agreement counts against the box's best
+            assert p_right(icp_inliers=0.9) > base and p_right(other_agreement=0.9) < base
+        else:
+            assert p_right(agreement=0.8) > base
+            assert p_right(other_points=1600) < base  # fewer pixels than another candidate's
     assert choose([None, None]) == -1 and choose([0.5, 0.5]) == 0
 
 
