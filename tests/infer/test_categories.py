@@ -52,8 +52,9 @@ def _found(n_points, n_inliers, agreement, icp_inliers=None):
 
 def test_the_category_model_weighs_what_each_network_found():
     """The detector's favourite loses to a candidate whose network segmented the whole part and
-    whose pose agrees; every feature counts in its direction (with depth the agreement against the
-    box's best); a candidate without a pose has none."""
+    whose pose agrees; the detection score, the agreement (with depth: against the box's best) and
+    ICP's inliers count in their direction, and so do the pixels with the image alone (with depth the
+    fit gave them a small negative weight); a candidate without a pose has none."""
     det = _det(0, 1, 0.6, (10, 10, 50, 50))
     for icp in (False, True):
         ici = (lambda f: f) if icp else (lambda f: None)
