@@ -97,15 +97,15 @@ def category_features(options: list[tuple[bop.Detection, object]], icp: bool) ->
     """The :data:`FEATURES` per candidate among (detection, :class:`decode.Decoded` or None); None for
     a candidate without a pose. icp: the poses were refined by ICP (a pose whose ICP did not run has
     an ICP inlier fraction of 0)."""
-    posed = [dec for _, dec in options if dec is not None]
-    most = max((dec.n_points for dec in posed), default=1) or 1
-    best = max((1.0 if dec.agreement is None else float(dec.agreement) for dec in posed), default=1.0) or 1.0
+    agreements = [None if dec is None else 1.0 if dec.agreement is None else float(dec.agreement)
+                  for _, dec in options]
+    most = max((dec.n_points for _, dec in options if dec is not None), default=1) or 1
+    best = max((a for a in agreements if a is not None), default=1.0) or 1.0
     out: list[dict[str, float] | None] = []
-    for det, dec in options:
+    for (det, dec), agreement in zip(options, agreements):
         if dec is None:
             out.append(None)
             continue
-        agreement = 1.0 if dec.agreement is None else float(dec.agreement)
         inliers = dec.refine.get("inlier_fraction", 0.0) if icp else dec.n_inliers / max(dec.n_points, 1)
         out.append({"log_score": float(np.log(max(det.score, 1e-4))), "agreement": agreement,
                     "points": dec.n_points / most, "inliers": float(inliers), "agreement_ratio": agreement / best})
