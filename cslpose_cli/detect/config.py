@@ -86,6 +86,8 @@ class DetectTrainConfig(ScheduleConfig):
     checkpoint_every: int = default(ScheduleConfig, "checkpoint_every", 250)
     steps: int = _f(3000, lo=1, help="optimizer steps (with minutes = 0)")
     weight_decay: float = _f(1e-4, lo=0.0, help="AdamW weight decay")
+    init: str = _f("scratch", help="start weights: scratch (model.encoder's, the rest random) or a PATH of a detector "
+                   "run folder or its checkpoint.pt (every weight; same categories and model keys): to train on")
 
 
 @dataclass
@@ -134,6 +136,8 @@ def load_detect_config(path: str | Path, overrides: list[str] = ()) -> DetectRun
     if cfg.data.dataset:
         cfg.data.dataset = str(Path(cfg.data.dataset).expanduser().absolute())
     cfg.out = str(Path(cfg.out).expanduser().absolute())
+    if cfg.train.init != "scratch":
+        cfg.train.init = str(Path(cfg.train.init).expanduser().absolute())
     return cfg.check(where)
 
 

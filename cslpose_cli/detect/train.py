@@ -4,7 +4,8 @@ Run folder (``cfg.out``), laid out as a pose run::
 
     OUT/config.yaml              the resolved config (task: detect)
     OUT/run.json                 {"schema": "cslpose.detector-run/1", "categories", "image_size",
-                                  "input_size", "networks": [{"name": "detector", "budget"?}]}
+                                  "input_size", "precision", "networks": [{"name": "detector", "budget"?}],
+                                  "init": {"init": "scratch" or the checkpoint, "fingerprint"?}}
     OUT/detector/checkpoint.pt   the latest checkpoint (schema cslpose.detector-checkpoint/1)
     OUT/detector/metrics.jsonl   losses every log_every steps; {"step", "val": {AP, AP50, AP75, ...}} lines
     OUT/detector/curves.png      losses, held-out AP, learning rate
@@ -20,7 +21,7 @@ from torch.nn import functional as F
 
 from .. import bop
 from ..config import load_yaml
-from ..errors import FormatError
+from ..errors import ConfigError, FormatError
 from ..training.checkpoint import read_checkpoint
 from ..training.dist import Dist, distributed, fused_optimizer, resolve_precision
 from ..training.engine import Engine, Outcome, Progress, Task
@@ -86,6 +87,29 @@ def read_detector_checkpoint(path: str | Path, map_location="cpu") -> dict:
     return read_checkpoint(path, CHECKPOINT_SCHEMA, CHECKPOINT_KEYS, map_location)
 
 
+def start_from(model: DenseDetector, source: str | Path, categories: list[int]) -> dict:
+    """Load every weight of a detector run folder or checkpoint.pt (``train.init``) into ``model``.
+    ConfigError when its categories differ, FormatError when its network does not fit the model
+    keys. Returns what run.json records: {"init": file, "fingerprint": SHA-256 of it}."""
+    from ..nn.trunk import fingerprint
+
+    path = Path(source)
+    if path.is_dir():
+        path = path / NAME / "checkpoint.pt"
+    ckpt = read_detector_checkpoint(path)
+    if list(ckpt["categories"]) != list(categories):
+        raise ConfigError(f"the detector has categories {list(ckpt['categories'])}, this split {list(categories)}",
+                          path=str(path), entry="train.init")
+    try:
+        model.load_state_dict(ckpt["model"])
+    except RuntimeError as err:  # missing / unexpected keys, other shapes
+        lines = str(err).strip().splitlines()  # torch's first line is a header; the second names a tensor
+        detail = (lines[1] if len(lines) > 1 else lines[0]).strip()
+        detail = detail if len(detail) <= 160 else detail[:157] + "..."
+        raise FormatError(f"the detector does not fit this config's model keys ({detail})", path=path) from None
+    return {"init": str(path), "fingerprint": fingerprint(path)}
+
+
 class DetectorTask(Task):
     """The detector's training: model, AdamW, whole-image samples, forward and losses, held-out COCO AP."""
 
@@ -100,6 +124,7 @@ class DetectorTask(Task):
         self.model = DenseDetector(cfg.model, len(categories), self.encoder)
         if state:  # a resumed run then loads its own checkpoint over it
             self.model.encoder.load_state_dict(state)
+        self.init = None if cfg.train.init == "scratch" else start_from(self.model, cfg.train.init, categories)
         self.model.to(device).to(memory_format=torch.channels_last)  # 1.4x the steps on CPU (oneDNN)
         mk = lambda items, train: DetectDataset(items, categories, cfg.data, cfg.model.input_width,  # noqa: E731
                                                 cfg.augment, cfg.train.seed, train=train)
@@ -192,7 +217,8 @@ def train_detector(cfg: DetectRunConfig, *, resume: bool = False, progress: Prog
         task = DetectorTask(cfg, dist.device, train_items, val_items, categories)
         precision = resolve_precision(cfg.train.precision, dist.device)
         info = {"schema": RUN_SCHEMA, "categories": categories, "image_size": list(task.ds.size),
-                "input_size": list(task.ds.input_size), "precision": precision, "networks": [{"name": NAME}]}
+                "input_size": list(task.ds.input_size), "precision": precision, "networks": [{"name": NAME}],
+                "init": task.init or {"init": "scratch"}}
         folder = RunFolder(cfg, dist, info, resume=resume, resumable=RESUMABLE_CHANGES)
         engine = Engine(task, dist, precision=precision, progress=progress)
         return engine.run(resume, folder.budget(NAME), lambda b: folder.record_budget(NAME, b))
