@@ -44,7 +44,7 @@ train:
   warmup_steps: 200          # linear warm-up steps
   decay_start: 0.3           # fraction of the steps before the decay starts
   weight_decay: 0.0001       # AdamW weight decay
-  init: scratch              # start weights: scratch (model.encoder's, the rest random) or a detector run folder / checkpoint.pt to train on
+  init: scratch              # start weights: scratch (model.encoder's), or a detector run / checkpoint.pt to go on from
   precision: auto            # bf16 where the CPU/GPU has it natively, else fp32
   seed: 0                    # seeds the weights, the sample order and the augmentation
   device: auto               # CUDA when present

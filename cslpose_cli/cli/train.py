@@ -31,8 +31,9 @@ def train_cmd(
                                           "machines and joined by `cslpose merge`."),
     init: Optional[str] = typer.Option(None, "--init", help="Start weights (train.init): scratch; trunk (the "
                                        "pretrained trunk shipped with cslpose, for configs/cpu.yaml's widths: best "
-                                       "for short CPU budgets); or a trunk folder, run folder or checkpoint.pt. A detector config: scratch, or a "
-                                       "detector run folder or checkpoint.pt to train on from."),
+                                       "for short CPU budgets); or a trunk folder, run folder or checkpoint.pt. "
+                                       "For a detector config: scratch, or a detector run folder or checkpoint.pt "
+                                       "to go on training from."),
     overrides: Optional[List[str]] = typer.Option(None, "--set", help="Override a key, e.g. --set train.batch_size=8 "
                                                   "(repeatable; the value is read as YAML)."),
 ) -> None:

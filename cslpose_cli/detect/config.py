@@ -86,8 +86,9 @@ class DetectTrainConfig(ScheduleConfig):
     checkpoint_every: int = default(ScheduleConfig, "checkpoint_every", 250)
     steps: int = _f(3000, lo=1, help="optimizer steps (with minutes = 0)")
     weight_decay: float = _f(1e-4, lo=0.0, help="AdamW weight decay")
-    init: str = _f("scratch", help="start weights: scratch (model.encoder's, the rest random) or a PATH of a detector "
-                   "run folder or its checkpoint.pt (every weight; same categories and model keys): to train on")
+    init: str = _f("scratch", help="start weights: scratch (model.encoder's, the rest random) or a PATH of a "
+                   "detector run folder or its checkpoint.pt (every weight; same categories and model keys) to go "
+                   "on training from")
 
 
 @dataclass

@@ -261,11 +261,11 @@ def test_init_starts_every_weight_from_a_detector_run(data, det_run, cli, tmp_pa
     out = tmp_path / "more"
     proc = cli("train", _config(tmp_path, data, steps=1, lr=1e-9), "--init", det_run, "--out", out)
     assert proc.returncode == 0, proc.stderr
-    val = lambda run: [json.loads(line)["val"] for line in (run / "detector" / "metrics.jsonl").read_text()  # noqa: E731
-                       .splitlines() if "val" in line]
-    first, last = val(out)[0], val(det_run)[-1]
-    assert {k: first[k] for k in ("instances", "AP", "AP50", "AP75")} == {k: last[k] for k in
-                                                                          ("instances", "AP", "AP50", "AP75")}
+    def val(run):
+        rows = [json.loads(line) for line in (run / "detector" / "metrics.jsonl").read_text().splitlines()]
+        return [{k: r["val"][k] for k in ("instances", "AP", "AP50", "AP75")} for r in rows if "val" in r]
+
+    assert val(out)[0] == val(det_run)[-1]
     a = torch.load(det_run / "detector" / "checkpoint.pt", weights_only=True)["model"]
     b = torch.load(out / "detector" / "checkpoint.pt", weights_only=True)["model"]
     weights = [k for k in a if k.endswith("weight")]
@@ -274,11 +274,11 @@ def test_init_starts_every_weight_from_a_detector_run(data, det_run, cli, tmp_pa
     assert init["init"] == str(det_run / "detector" / "checkpoint.pt") and len(init["fingerprint"]) == 64
     assert json.loads((det_run / "run.json").read_text())["init"] == {"init": "scratch"}
     first_category = json.loads((det_run / "run.json").read_text())["categories"][0]
-    for sets, words in ((["model.head_width=16"], "model keys"), ([f"data.objects=[{first_category}]"], "categories"),
-                        (["train.init=" + str(tmp_path / "nowhere")], "not found")):
+    for args, words in ((["--init", det_run, "--set", "model.head_width=16"], "model keys"),
+                        (["--init", det_run, "--set", f"data.objects=[{first_category}]"], "categories"),
+                        (["--init", tmp_path / "nowhere"], "not found")):
         bad = tmp_path / f"bad-{words[:3]}"
-        args = ["--init", det_run] if "train.init" not in sets[0] else []
-        proc = cli("train", _config(tmp_path, data), *args, *[x for s in sets for x in ("--set", s)], "--out", bad)
+        proc = cli("train", _config(tmp_path, data), *args, "--out", bad)
         assert proc.returncode == 1 and words in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
         assert len(proc.stderr.strip().splitlines()) == 1
         assert not (bad / "detector" / "checkpoint.pt").exists()
