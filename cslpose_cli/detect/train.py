@@ -96,7 +96,10 @@ def start_from(model: DenseDetector, source: str | Path, categories: list[int]) 
     path = Path(source)
     if path.is_dir():
         path = path / NAME / "checkpoint.pt"
-    ckpt = read_detector_checkpoint(path)
+    try:
+        ckpt = read_detector_checkpoint(path)
+    except FormatError as err:  # say that it is the start (a resumed run reads it again)
+        raise FormatError(err.message, path=err.path, entry="train.init") from None
     if list(ckpt["categories"]) != list(categories):
         raise ConfigError(f"the detector has categories {list(ckpt['categories'])}, this split {list(categories)}",
                           path=str(path), entry="train.init")
