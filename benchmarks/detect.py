@@ -38,7 +38,9 @@ where no detection hits the box).
 from __future__ import annotations
 
 import argparse
+import fcntl
 import json
+import os
 import statistics
 import time
 from pathlib import Path
@@ -251,9 +253,14 @@ def main() -> None:
     row["AR_ratio_rgbd"] = round(row["AR_det_rgbd"] / row["AR_gt_rgbd"], 3) if row["AR_gt_rgbd"] else None
     print(json.dumps(row, indent=1))
     path = RESULTS / "detect.json"
-    rows = [r for r in (json.loads(path.read_text()) if path.is_file() else []) if r["label"] != row["label"]]
-    rows.append(row)
-    write_text_atomic(path, json.dumps(rows, indent=1) + "\n")
+    folder = os.open(RESULTS, os.O_RDONLY)  # locked: two rows that finish at once both land
+    try:
+        fcntl.flock(folder, fcntl.LOCK_EX)
+        rows = [r for r in (json.loads(path.read_text()) if path.is_file() else []) if r["label"] != row["label"]]
+        rows.append(row)
+        write_text_atomic(path, json.dumps(rows, indent=1) + "\n")
+    finally:
+        os.close(folder)
 
 
 if __name__ == "__main__":
