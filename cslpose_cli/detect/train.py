@@ -109,7 +109,8 @@ def start_from(model: DenseDetector, source: str | Path, categories: list[int]) 
         lines = str(err).strip().splitlines()  # torch's first line is a header; the second names a tensor
         detail = (lines[1] if len(lines) > 1 else lines[0]).strip()
         detail = detail if len(detail) <= 160 else detail[:157] + "..."
-        raise FormatError(f"the detector does not fit this config's model keys ({detail})", path=path) from None
+        raise FormatError(f"the detector does not fit this config's model keys ({detail})", path=path,
+                          entry="train.init") from None
     return {"init": str(path), "fingerprint": fingerprint(path)}
 
 
