@@ -27,7 +27,7 @@ from ..training.dist import Dist, distributed, fused_optimizer, resolve_precisio
 from ..training.engine import Engine, Outcome, Progress, Task
 from ..training.loader import make_loader
 from ..training.metrics import Panel, plot_curves
-from ..training.run_folder import RESUMABLE_CHANGES, RunFolder
+from ..training.run_folder import RESUMABLE_CHANGES, RunFolder, read_run_info
 from .config import DetectRunConfig, detect_config_from_dict
 from .data import STRIDE, DetectDataset, index_images, split_categories
 from .model import DenseDetector, decode, trunk_encoder
@@ -98,7 +98,7 @@ def start_from(model: DenseDetector, source: str | Path, categories: list[int]) 
         path = path / NAME / "checkpoint.pt"
     try:
         ckpt = read_detector_checkpoint(path)
-    except FormatError as err:  # say that it is the start (a resumed run reads it again)
+    except FormatError as err:  # say that it is the start
         raise FormatError(err.message, path=err.path, entry="train.init") from None
     if list(ckpt["categories"]) != list(categories):
         raise ConfigError(f"the detector has categories {list(ckpt['categories'])}, this split {list(categories)}",
@@ -121,14 +121,16 @@ class DetectorTask(Task):
     checkpoint_schema = CHECKPOINT_SCHEMA
     checkpoint_required = CHECKPOINT_KEYS
 
-    def __init__(self, cfg: DetectRunConfig, device: torch.device, train_items, val_items, categories: list[int]):
+    def __init__(self, cfg: DetectRunConfig, device: torch.device, train_items, val_items, categories: list[int],
+                 *, start: bool = True):
         self.cfg, self.device, self.categories = cfg, device, categories
         torch.manual_seed(cfg.train.seed)
         self.encoder, state = trunk_encoder(cfg.model.encoder)
         self.model = DenseDetector(cfg.model, len(categories), self.encoder)
         if state:  # a resumed run then loads its own checkpoint over it
             self.model.encoder.load_state_dict(state)
-        self.init = None if cfg.train.init == "scratch" else start_from(self.model, cfg.train.init, categories)
+        use_init = start and cfg.train.init != "scratch"  # start=False: a checkpoint will replace the weights
+        self.init = start_from(self.model, cfg.train.init, categories) if use_init else None
         self.model.to(device).to(memory_format=torch.channels_last)  # 1.4x the steps on CPU (oneDNN)
         mk = lambda items, train: DetectDataset(items, categories, cfg.data, cfg.model.input_width,  # noqa: E731
                                                 cfg.augment, cfg.train.seed, train=train)
@@ -218,11 +220,14 @@ def train_detector(cfg: DetectRunConfig, *, resume: bool = False, progress: Prog
         if not categories:
             raise FormatError(f"no object at least {cfg.data.min_visib_fract} visible in the split",
                               path=Path(cfg.data.dataset) / cfg.data.split)
-        task = DetectorTask(cfg, dist.device, train_items, val_items, categories)
+        out = Path(cfg.out)
+        resuming = resume and (out / NAME / "checkpoint.pt").is_file()  # train.init's start is not read again
+        task = DetectorTask(cfg, dist.device, train_items, val_items, categories, start=not resuming)
+        init = task.init or (read_run_info(out, RUN_SCHEMA, "detector run").get("init") if resuming else None)
         precision = resolve_precision(cfg.train.precision, dist.device)
         info = {"schema": RUN_SCHEMA, "categories": categories, "image_size": list(task.ds.size),
                 "input_size": list(task.ds.input_size), "precision": precision, "networks": [{"name": NAME}],
-                "init": task.init or {"init": "scratch"}}
+                "init": init or {"init": "scratch"}}
         folder = RunFolder(cfg, dist, info, resume=resume, resumable=RESUMABLE_CHANGES)
         engine = Engine(task, dist, precision=precision, progress=progress)
         return engine.run(resume, folder.budget(NAME), lambda b: folder.record_budget(NAME, b))

@@ -284,6 +284,31 @@ def test_init_starts_every_weight_from_a_detector_run(data, det_run, cli, tmp_pa
         assert not (bad / "detector" / "checkpoint.pt").exists()
 
 
+def test_a_run_from_init_resumes_without_its_start(data, det_run, tmp_path):
+    """A run started with train.init resumes from its own checkpoint when the start has gone since,
+    and run.json keeps the start's record."""
+    from cslpose_cli.detect.config import load_detect_config
+    from cslpose_cli.detect.train import train_detector
+    from cslpose_cli.training.engine import StopTraining
+
+    start = tmp_path / "start"
+    shutil.copytree(det_run, start)
+    cfg = load_detect_config(_config(tmp_path, data), [f"out={tmp_path / 'on'}", f"train.init={start}"])
+
+    def stop_at_4(ev):
+        if ev["step"] == 4:
+            raise StopTraining
+
+    with pytest.raises(StopTraining):
+        train_detector(cfg, progress=stop_at_4)
+    recorded = json.loads((tmp_path / "on" / "run.json").read_text())["init"]
+    assert recorded["init"] == str(start / "detector" / "checkpoint.pt")
+    shutil.rmtree(start)
+    res = train_detector(cfg, resume=True)
+    assert res.finished and res.step == 6
+    assert json.loads((tmp_path / "on" / "run.json").read_text())["init"] == recorded
+
+
 def test_existing_run_needs_resume(data, det_run, cli, tmp_path):
     proc = cli("train", _config(tmp_path, data), "--out", det_run)
     assert proc.returncode == 1 and "--resume" in proc.stderr and "Traceback" not in proc.stderr
